@@ -1,0 +1,150 @@
+"""Closed-loop simulation in one process, with exactly the node stack's discretization.
+
+At each sample t_k = k dt (k = 0..N, N = duration/dt):
+  1. the reference r_k = (y_r, y_r', ..., y_r^(n)) at t_k and the plant state x_k are sampled;
+  2. the controller computes u_c(k) from (x_k, r_k) and its estimates, which it then advances
+     over the period by forward Euler of (28);
+  3. faults due at t_k take effect; each actuator moves its hysteresis from u_c(k-1) to u_c(k)
+     (eq. 2, exact) and outputs u_k = rho v_k + u_stuck (eq. 4);
+  4. the plant is integrated from t_k to t_{k+1} with u_k held (RK4, ``substeps`` sub-steps).
+The node stack runs the same four steps in four processes; this module is its reference.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .actuator import HystereticActuator
+from .config import Scenario
+from .controller import AdaptiveController
+from .failure import FaultBook
+from .plant import StrictFeedbackPlant
+from .reference import Reference
+
+__all__ = ["ClosedLoop", "SimResult", "simulate", "DIVERGENCE_LIMIT", "step_time"]
+
+#: A state or command beyond this magnitude counts as unbounded and stops the run.
+DIVERGENCE_LIMIT = 1e6
+
+
+def step_time(k: int, dt: float) -> float:
+    """t_k = k dt, computed the same way everywhere (simulator, nodes, analysis)."""
+    return k * dt
+
+
+@dataclass
+class SimResult:
+    scenario: Scenario
+    t: np.ndarray          # (N+1,)
+    x: np.ndarray          # (N+1, n)
+    r: np.ndarray          # (N+1, n+1) reference y_r^(0..n)
+    z: np.ndarray          # (N+1, n)
+    uc: np.ndarray         # (N+1, m)
+    u: np.ndarray          # (N+1, m)
+    v: np.ndarray          # (N+1, m)
+    estimates: np.ndarray  # (N+1, p + m + 3) after the update of each sample
+    alpha: np.ndarray      # (N+1,) final virtual control
+    projection: np.ndarray  # (N+1,) bool: b_hat projection active
+    estimate_names: list
+    events: list = field(default_factory=list)
+    diverged_at: float | None = None
+    wall_time: float = 0.0
+
+    @property
+    def samples(self) -> int:
+        return len(self.t)
+
+
+class ClosedLoop:
+    """The four parts of the loop wired together, advanced one sample at a time."""
+
+    def __init__(self, scenario: Scenario, controller: AdaptiveController | None = None):
+        self.scenario = scenario
+        self.plant = StrictFeedbackPlant(scenario.plant)
+        self.reference = Reference(scenario.reference_expr, scenario.n)
+        self.controller = controller or AdaptiveController(scenario)
+        self.actuators = [HystereticActuator(a, i + 1) for i, a in enumerate(scenario.actuators)]
+        self.faults = FaultBook(scenario.m, scenario.faults)
+        self.x = np.array(scenario.plant.x0, dtype=float)
+        self.dt = scenario.simulation.dt
+        self.substeps = scenario.simulation.substeps
+
+
+def _bounded(x, uc, ctrl) -> bool:
+    # abs(nan) < L is False, so this also catches NaN
+    return (all(abs(v) < DIVERGENCE_LIMIT for v in x) and all(abs(v) < DIVERGENCE_LIMIT for v in uc)
+            and all(abs(v) < DIVERGENCE_LIMIT for v in ctrl.estimates()))
+
+
+def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = None,
+             progress_every: float = 0.5) -> SimResult:
+    """Run the scenario to its duration; stops early (``diverged_at``) if anything blows up."""
+    loop = ClosedLoop(scenario)
+    sim = scenario.simulation
+    n, m = scenario.n, scenario.m
+    N = sim.steps
+    dt = sim.dt
+    ctrl, plant, acts, ref = loop.controller, loop.plant, loop.actuators, loop.reference
+    q = len(ctrl.estimates())
+    T = np.empty(N + 1)
+    X = np.empty((N + 1, n))
+    R = np.empty((N + 1, n + 1))
+    Z = np.empty((N + 1, n))
+    UC = np.empty((N + 1, m))
+    U = np.empty((N + 1, m))
+    V = np.empty((N + 1, m))
+    EST = np.empty((N + 1, q))
+    ALPHA = np.empty(N + 1)
+    PROJ = np.zeros(N + 1, dtype=bool)
+    events = []
+    x = list(loop.x)
+    diverged = None
+    wall0 = _time.perf_counter()
+    next_report = wall0 + progress_every
+    last = N
+    for k in range(N + 1):
+        t = step_time(k, dt)
+        r = ref(t)
+        s = ctrl.step(x, r, dt)
+        for f in loop.faults.due(t):
+            acts[f.actuator - 1].fail(f)
+            events.append({"t": t, "step": k, "actuator": f.actuator, "kind": f.kind,
+                           "value": f.value, "rho": f.rho, "u_stuck": f.u_stuck,
+                           "source": f.source, "requested_time": f.time})
+        T[k] = t
+        X[k] = x
+        R[k] = r
+        Z[k] = s.z
+        UC[k] = s.uc
+        ALPHA[k] = s.alpha
+        for i, a in enumerate(acts):
+            U[k, i], V[k, i] = a.step(s.uc[i]) if math.isfinite(s.uc[i]) else (math.nan, math.nan)
+        EST[k] = ctrl.estimates()
+        PROJ[k] = ctrl.projection_active
+        if not _bounded(x, s.uc, ctrl):
+            diverged = t
+            last = k
+            break
+        if k < N:
+            try:
+                x = plant.step(t, x, U[k], dt, loop.substeps)
+            except (OverflowError, ZeroDivisionError, ValueError):  # math range/domain: blew up
+                diverged = t
+                last = k
+                break
+        if progress is not None and (k & 1023) == 0:
+            now = _time.perf_counter()
+            if now >= next_report:
+                progress(k, N)
+                next_report = now + progress_every
+    if progress is not None:
+        progress(last, N)
+    sl = slice(0, last + 1)
+    return SimResult(scenario=scenario, t=T[sl], x=X[sl], r=R[sl], z=Z[sl], uc=UC[sl], u=U[sl],
+                     v=V[sl], estimates=EST[sl], alpha=ALPHA[sl], projection=PROJ[sl],
+                     estimate_names=ctrl.estimate_names(), events=events, diverged_at=diverged,
+                     wall_time=_time.perf_counter() - wall0)

@@ -1,0 +1,30 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "hyst_adaptive"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*", "bench"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+    ],
+    # Versions are pinned in requirements.txt only.
+    install_requires=["numpy", "sympy", "PyYAML", "matplotlib", "mcap", "mcap-ros2-support",
+                      "rosbags"],
+    zip_safe=True,
+    maintainer="hyst_adaptive developers",
+    maintainer_email="hyst-adaptive@example.invalid",
+    description="Robust adaptive failure compensation of hysteretic actuators for parametric "
+                "strict-feedback systems: control core, ROS 2 node stack, MCAP analysis.",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "hyst-adaptive = hyst_adaptive.cli:main",
+        ],
+    },
+)

@@ -114,6 +114,17 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", help="validate a scenario and print it resolved")
     c.add_argument("config")
     c.set_defaults(func=cmd_check)
+    # Subcommands of the node stack (launch, inject, faults) and of the analysis (analyze,
+    # replay) live beside their code; each module exposes register(subparsers).
+    import importlib
+    for mod in ("hyst_adaptive.cli_stack", "hyst_adaptive.cli_analysis"):
+        try:
+            module = importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            if exc.name != mod:
+                raise
+            continue
+        module.register(sub)
     return p
 
 

@@ -28,7 +28,11 @@ controller:
   kappa_hat0: [0.0, 0.0, 0.0]
   D_hat0: 0.0
   b_hat0: 0.6
-  sign: {mode: tanh, epsilon: 0.02}
+  # Shipped default realisation of sign(z_n) at dt = 1 ms: boundary layer tanh(z_n / 0.005), and a
+  # dead zone |z_n| <= 0.003 on the update laws (no adaptation inside it) so that kappa_hat stays
+  # bounded on long runs. config/paper_stuck_sign.yaml is the paper-exact law (sign, no dead zone).
+  sign: {mode: tanh, epsilon: 0.005}
+  robust: {dead_zone: 0.003, sigma: 0.0, kappa_max: null}
 reference: "sin(t)"
 faults:
   - {actuator: 2, time: 2.0, stuck: 4.5}

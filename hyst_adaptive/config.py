@@ -231,7 +231,7 @@ class SignConfig:
     """
 
     mode: str = "tanh"
-    epsilon: float = 0.02
+    epsilon: float = 0.005
 
     def __post_init__(self):
         if self.mode not in SIGN_MODES:
@@ -245,13 +245,16 @@ class SignConfig:
 
 @dataclass
 class RobustConfig:
-    """Optional robust modifications of the update laws (28); all off reproduces the paper.
+    """Robust modifications of the update laws (28); all zero/None reproduces the paper.
+
+    The default dead zone (3e-3, above the steady |z_n| inside the default tanh boundary layer at
+    dt = 1 ms) stops the slow kappa_hat drift that a sampled loop otherwise accumulates.
 
     ``dead_zone``: no adaptation while |z_n| <= dead_zone. ``sigma``: leakage -sigma*Gamma_k*kappa_hat
     on the kappa update. ``kappa_max``: projection of kappa_hat onto the ball ||kappa_hat|| <= kappa_max.
     """
 
-    dead_zone: float = 0.0
+    dead_zone: float = 0.003
     sigma: float = 0.0
     kappa_max: float | None = None
 

@@ -446,10 +446,6 @@ class Scenario:
             check_faults(self.faults, m)
         except FaultError as exc:
             raise ConfigError(str(exc)) from None
-        for k, f in enumerate(self.faults):
-            if f.time > self.simulation.duration:
-                raise ConfigError(f"faults[{k}].time: {f.time:g} s is after the end of the run "
-                                  f"({self.simulation.duration:g} s)")
 
     @property
     def n(self):

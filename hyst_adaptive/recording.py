@@ -23,6 +23,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import struct
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -139,6 +140,36 @@ def fault_event_message(ns: int, ev: dict):
     return types[DIAGNOSTIC_ARRAY](header=_header(ns), status=[status])
 
 
+class JointStateEncoder:
+    """CDR bytes of JointState messages with fixed names, from a template made by rosbags.
+
+    The layout of a JointState with a given name list is fixed; only the stamp and the position
+    values change. The template is serialized once by rosbags and the offsets of the stamp and of
+    the values are located in it, so each message is two struct.pack_into calls (about 10x faster
+    than serializing an object). Tests check the bytes against rosbags' own serialization.
+    """
+
+    def __init__(self, names):
+        self.names = list(names)
+        k = len(self.names)
+        sentinel = [1.0e-300 * (7 + i) for i in range(k)]
+        tmpl = typestore().serialize_cdr(joint_state(0, self.names, sentinel), JOINT_STATE).tobytes()
+        if tmpl[:2] != b"\x00\x01":
+            raise RuntimeError("expected little-endian CDR from rosbags")
+        packed = struct.pack(f"<{k}d", *sentinel)
+        self._off = tmpl.find(packed) if k else len(tmpl)
+        if k and (self._off < 0 or tmpl.find(packed, self._off + 1) >= 0):
+            raise RuntimeError("cannot locate JointState positions in the CDR template")
+        self._fmt = f"<{k}d"
+        self._tmpl = tmpl
+
+    def encode(self, ns: int, values) -> bytes:
+        buf = bytearray(self._tmpl)
+        struct.pack_into("<iI", buf, 4, ns // 1_000_000_000, ns % 1_000_000_000)  # header.stamp
+        struct.pack_into(self._fmt, buf, self._off, *values)
+        return bytes(buf)
+
+
 def time_ns(t: float) -> int:
     return int(round(t * 1e9))
 
@@ -206,24 +237,26 @@ def write_simulation(result, path, source: str = "simulate") -> Path:
     ev_by_step: dict[int, list] = {}
     for ev in result.events:
         ev_by_step.setdefault(ev["step"], []).append(ev)
+    enc = {topic: JointStateEncoder(nm) for topic, nm in names.items()}
+    clock = typestore().serialize_cdr(clock_message(0), CLOCK).tobytes()
+    vector_topics = [(TOPIC_REFERENCE, result.r), (TOPIC_STATE, result.x),
+                     (TOPIC_TRACKING_ERROR, result.z), (TOPIC_COMMAND, result.uc)]
+    act = [(actuator_topic(i + 1), np.stack([result.u[:, i], result.v[:, i]], axis=1))
+           for i in range(m)]
     try:
         for k in range(result.samples):
             ns = time_ns(result.t[k])
-            w.write(TOPIC_CLOCK, CLOCK, clock_message(ns), ns)
-            w.write(TOPIC_REFERENCE, JOINT_STATE,
-                    joint_state(ns, names[TOPIC_REFERENCE], result.r[k]), ns)
-            w.write(TOPIC_STATE, JOINT_STATE, joint_state(ns, names[TOPIC_STATE], result.x[k]), ns)
-            w.write(TOPIC_TRACKING_ERROR, JOINT_STATE,
-                    joint_state(ns, names[TOPIC_TRACKING_ERROR], result.z[k]), ns)
-            w.write(TOPIC_COMMAND, JOINT_STATE,
-                    joint_state(ns, names[TOPIC_COMMAND], result.uc[k]), ns)
+            cbuf = bytearray(clock)
+            struct.pack_into("<iI", cbuf, 4, ns // 1_000_000_000, ns % 1_000_000_000)
+            w.write_raw(TOPIC_CLOCK, CLOCK, bytes(cbuf), ns)
+            for topic, arr in vector_topics:
+                w.write_raw(topic, JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
             for ev in ev_by_step.get(k, ()):
                 w.write(TOPIC_FAULT_EVENTS, DIAGNOSTIC_ARRAY, fault_event_message(ns, ev), ns)
-            for i in range(m):
-                w.write(actuator_topic(i + 1), JOINT_STATE,
-                        joint_state(ns, ("u", "v"), (result.u[k, i], result.v[k, i])), ns)
-            w.write(TOPIC_ESTIMATES, JOINT_STATE,
-                    joint_state(ns, names[TOPIC_ESTIMATES], result.estimates[k]), ns)
+            for topic, arr in act:
+                w.write_raw(topic, JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
+            w.write_raw(TOPIC_ESTIMATES, JOINT_STATE,
+                        enc[TOPIC_ESTIMATES].encode(ns, result.estimates[k].tolist()), ns)
     finally:
         w.close({"complete": "true" if result.diverged_at is None else "diverged",
                  "diverged_at": result.diverged_at, "samples": result.samples})

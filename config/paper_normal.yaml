@@ -29,10 +29,10 @@ controller:
   D_hat0: 0.0
   b_hat0: 0.6
   # Shipped default realisation of sign(z_n) at dt = 1 ms: boundary layer tanh(z_n / 0.005), and a
-  # dead zone |z_n| <= 0.003 on the update laws (no adaptation inside it) so that kappa_hat stays
+  # dead zone |z_n| <= 0.0025 on the update laws (no adaptation inside it) so that kappa_hat stays
   # bounded on long runs. config/paper_stuck_sign.yaml is the paper-exact law (sign, no dead zone).
   sign: {mode: tanh, epsilon: 0.005}
-  robust: {dead_zone: 0.003, sigma: 0.0, kappa_max: null}
+  robust: {dead_zone: 0.0025, sigma: 0.0, kappa_max: null}
 reference: "sin(t)"
 faults: []
 simulation: {dt: 0.001, duration: 20.0, integrator: rk4, substeps: 1}

@@ -30,7 +30,7 @@ controller:
   h_n: {auto: true, epsilon: 0.01}
   b_hat0: 0.6
   sign: {mode: tanh, epsilon: 0.005}
-  robust: {dead_zone: 0.003}
+  robust: {dead_zone: 0.0025}
 reference: "0.5*sin(t)"
 faults:
   - {actuator: 2, time: 5.0, stuck: 1.0}

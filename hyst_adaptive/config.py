@@ -247,14 +247,14 @@ class SignConfig:
 class RobustConfig:
     """Robust modifications of the update laws (28); all zero/None reproduces the paper.
 
-    The default dead zone (3e-3, above the steady |z_n| inside the default tanh boundary layer at
+    The default dead zone (2.5e-3, above the steady |z_n| inside the default tanh boundary layer at
     dt = 1 ms) stops the slow kappa_hat drift that a sampled loop otherwise accumulates.
 
     ``dead_zone``: no adaptation while |z_n| <= dead_zone. ``sigma``: leakage -sigma*Gamma_k*kappa_hat
     on the kappa update. ``kappa_max``: projection of kappa_hat onto the ball ||kappa_hat|| <= kappa_max.
     """
 
-    dead_zone: float = 0.003
+    dead_zone: float = 0.0025
     sigma: float = 0.0
     kappa_max: float | None = None
 
@@ -323,9 +323,11 @@ class ControllerConfig:
                                      + plant.delta_expr) ** 2 + eps)  # eq. (22)
         else:
             self.h_n_expr = _expr(self.h_n, f"{w}.h_n", xs, smooth=True)
-            hv = float(self.h_n_expr.subs(dict(zip(xs, plant.x0))).evalf())
-            if not hv > 0:
-                raise ConfigError(f"{w}.h_n: h_n(x0) = {hv:g} must be > 0 (eq. 22)")
+            # complex(): float() raises TypeError when h_n(x0) is complex or undefined
+            hv = complex(self.h_n_expr.subs(dict(zip(xs, plant.x0))).evalf())
+            if not (hv.imag == 0 and hv.real > 0):
+                shown = f"{hv.real:g}" if hv.imag == 0 else f"{hv:g}"
+                raise ConfigError(f"{w}.h_n: h_n(x0) = {shown} must be > 0 (eq. 22)")
         self.theta_hat0 = _vector(self.theta_hat0 if self.theta_hat0 is not None else [0.0] * p,
                                   f"{w}.theta_hat0", p)
         self.kappa_hat0 = _vector(self.kappa_hat0 if self.kappa_hat0 is not None

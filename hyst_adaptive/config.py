@@ -161,12 +161,19 @@ class PlantConfig:
         self.x0 = _vector(self.x0, f"{w}.x0", n)
         self.phi0_expr = _expr(self.phi0, f"{w}.phi0", xs, smooth=True)
         self.delta_expr = _expr(self.delta, f"{w}.delta", xs)
+        dv = complex(self.delta_expr.subs(dict(zip(xs, self.x0))).evalf())
+        if dv.imag != 0 or not dv.real >= 0:
+            raise ConfigError(f"{w}.delta: delta(x0) = {dv.real:g}; delta(x) bounds |eta| and must "
+                              f"be >= 0")
         self.disturbance_expr = _expr(self.disturbance, f"{w}.disturbance", [T])
         self.eta_expr = _expr(self.eta, f"{w}.eta", xs + [T])
         x0 = dict(zip(xs, self.x0))
         for k, be in enumerate(self.beta_expr):
             val = complex(be.subs(x0).evalf())
-            if val.imag != 0 or not math.isfinite(val.real) or val.real == 0:
+            if val.imag != 0 or not math.isfinite(val.real):
+                raise ConfigError(f"{w}.beta[{k}]: beta_{k + 1}(x0) = {val} is not a finite real "
+                                  f"number")
+            if val.real == 0:
                 raise ConfigError(f"{w}.beta[{k}]: beta_{k + 1}(x0) = {val.real:g}; "
                                   f"beta_i(x) must be nonzero (Assumption 2)")
 
@@ -386,6 +393,10 @@ class SimulationConfig:
         if self.dt > self.duration:
             raise ConfigError(f"{w}.dt: dt = {self.dt:g} is longer than the duration "
                               f"{self.duration:g}")
+        ratio = self.duration / self.dt
+        if abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
+            raise ConfigError(f"{w}.duration: {self.duration:g} s is not a whole number of steps of "
+                              f"dt = {self.dt:g} s (the run ends at a sample t_N = N dt)")
         if self.integrator != "rk4":
             raise ConfigError(f"{w}.integrator: only 'rk4' is available, got {self.integrator!r}")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:

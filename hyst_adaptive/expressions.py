@@ -57,7 +57,6 @@ _BINOPS = {
     ast.Mult: lambda a, b: a * b,
     ast.Div: lambda a, b: a / b,
     ast.Pow: lambda a, b: a ** b,
-    ast.BitXor: lambda a, b: a ** b,  # accept the common "x^2" notation as power
 }
 
 
@@ -78,7 +77,10 @@ def parse_expression(text, allowed: Iterable[sp.Symbol], field: str,
         raise ExpressionError(f"{field}: expected an expression or a number, got {text!r}")
     names = {s.name: s for s in allowed}
     try:
-        tree = ast.parse(text.strip(), mode="eval")
+        # "^" is power (the common "x^2" notation). It is rewritten to "**" before parsing so that
+        # it gets the precedence and right-associativity of a power: parsed as Python's xor,
+        # "x1^2 + 1" would mean x1**3. (Strings are refused, so every "^" is an operator.)
+        tree = ast.parse(text.strip().replace("^", "**"), mode="eval")
     except SyntaxError as exc:
         raise ExpressionError(f"{field}: cannot parse {text!r}: {exc.msg}") from None
 
@@ -101,7 +103,12 @@ def parse_expression(text, allowed: Iterable[sp.Symbol], field: str,
                 f"{field}: unknown symbol {node.id!r} in {text!r} (allowed symbols: {allowed_txt}; "
                 f"constants: pi, e)")
         if isinstance(node, ast.BinOp) and type(node.op) in _BINOPS:
-            return _BINOPS[type(node.op)](walk(node.left), walk(node.right))
+            left, right = walk(node.left), walk(node.right)
+            if (isinstance(node.op, ast.Pow) and left.is_number and right.is_number
+                    and left != 0 and float(right) * math.log10(abs(float(left))) > 308):
+                # sympy would compute e.g. 9**9**9 exactly (hundreds of millions of digits)
+                raise ExpressionError(f"{field}: {text!r} is too large (not finite as a float)")
+            return _BINOPS[type(node.op)](left, right)
         if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
             val = walk(node.operand)
             return -val if isinstance(node.op, ast.USub) else val
@@ -131,6 +138,8 @@ def parse_expression(text, allowed: Iterable[sp.Symbol], field: str,
     expr = sp.sympify(expr)
     if expr.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
         raise ExpressionError(f"{field}: {text!r} evaluates to an infinite or undefined value")
+    if expr.has(sp.I) or (expr.is_number and not expr.is_real):
+        raise ExpressionError(f"{field}: {text!r} is not real (complex values are not allowed)")
     return expr
 
 

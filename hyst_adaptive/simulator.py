@@ -109,7 +109,15 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
     for k in range(N + 1):
         t = step_time(k, dt)
         r = ref(t)
-        s = ctrl.step(x, r, dt)
+        try:
+            s = ctrl.step(x, r, dt)
+        except (OverflowError, ZeroDivisionError, ValueError):  # the law itself blew up here
+            T[k], X[k], R[k] = t, x, r
+            Z[k] = UC[k] = U[k] = V[k] = ALPHA[k] = math.nan
+            EST[k] = ctrl.estimates()
+            diverged = t
+            last = k
+            break
         for f in loop.faults.due(t):
             acts[f.actuator - 1].fail(f)
             events.append({"t": t, "step": k, "actuator": f.actuator, "kind": f.kind,

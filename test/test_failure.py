@@ -1,0 +1,177 @@
+"""The failure model (eq. 4), Remark 2 (fail once, never back) and Assumption 1 (<= m-1 total)."""
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from hyst_adaptive.failure import FailureState, Fault, FaultBook, FaultError, check_faults
+
+
+# ----------------------------------------------------------------------------- Fault
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(actuator=0, time=1.0), r"actuator must be an integer index starting at 1"),
+    (dict(actuator=-2, time=1.0), r"actuator must be an integer index starting at 1"),
+    (dict(actuator=1.0, time=1.0), r"actuator must be an integer index starting at 1"),
+    (dict(actuator=True, time=1.0), r"actuator must be an integer index starting at 1"),
+    (dict(actuator=1, time=-0.5), r"time = -0\.5 must be >= 0"),
+    (dict(actuator=1, time=math.nan), r"time = nan is not finite"),
+    (dict(actuator=1, time=math.inf), r"time = inf is not finite"),
+    (dict(actuator=1, time="1"), r"time must be a number"),
+    (dict(actuator=1, time=1.0, rho=1.5), r"rho = 1\.5 is outside \[0, 1\] \(eq\. 4\)"),
+    (dict(actuator=1, time=1.0, rho=-1e-9), r"rho = -1e-09 is outside \[0, 1\]"),
+    (dict(actuator=1, time=1.0, rho=1.0), r"rho = 1 is the normal actuator"),
+    (dict(actuator=1, time=1.0, rho=math.nan), r"rho = nan is not finite"),
+    (dict(actuator=1, time=1.0, u_stuck=math.inf), r"u_stuck = inf is not finite"),
+    (dict(actuator=1, time=1.0, rho=0.5, u_stuck=2.0), r"rho \* u_stuck must be 0 \(eq\. 4\)"),
+    (dict(actuator=1, time=1.0, source="ros"), r"source must be one of"),
+])
+def test_fault_validation(kwargs, message):
+    with pytest.raises(FaultError, match=r"^fault on actuator .*: " + message):
+        Fault(**kwargs)
+
+
+def test_fault_constructors_and_properties():
+    s = Fault.stuck(2, 1, 4.5)
+    assert (s.actuator, s.time, s.rho, s.u_stuck, s.total, s.kind, s.value) == \
+        (2, 1.0, 0.0, 4.5, True, "stuck", 4.5)
+    assert isinstance(s.time, float)
+    p = Fault.loss(1, 0.5, 0.3, source="service")
+    assert (p.rho, p.u_stuck, p.total, p.kind, p.value, p.source) == \
+        (0.3, 0.0, False, "loss", 0.3, "service")
+    z = Fault.stuck(1, 0.0, 0.0)                      # stuck at zero is still a total failure
+    assert z.total and z.kind == "stuck"
+    assert "stuck at 4.5" in s.describe() and "rho=0.3" in p.describe()
+    with pytest.raises(Exception):                    # frozen
+        s.rho = 0.5
+
+
+# ----------------------------------------------------------------------------- check_faults
+@pytest.mark.parametrize("faults, m", [
+    ([], 1),
+    ([Fault.loss(1, 0.0, 0.2)], 1),                  # a partial loss of the only actuator
+    ([Fault.stuck(2, 1.0, 4.5)], 2),
+    ([Fault.loss(1, 1.0, 0.5), Fault.loss(2, 1.0, 0.5)], 2),   # all partial at once (Remark 1)
+    ([Fault.stuck(1, 1.0, 0.0), Fault.stuck(2, 2.0, 1.0), Fault.loss(3, 3.0, 0.1)], 3),
+])
+def test_check_faults_accepts(faults, m):
+    check_faults(faults, m)
+
+
+@pytest.mark.parametrize("faults, m, message", [
+    ([Fault.stuck(1, 1.0, 0.0)], 1, r"^faults: 1 of 1 actuators fail totally; at most m - 1 = 0"),
+    ([Fault.stuck(1, 1.0, 0.0), Fault.stuck(2, 2.0, 1.0)], 2, r"^faults: 2 of 2 actuators fail totally"),
+    ([Fault.loss(1, 1.0, 0.5), Fault.stuck(1, 2.0, 1.0)], 2,
+     r"^faults\[1\]: actuator 1 already fails in faults\[0\]; .*never returns to normal \(Remark 2\)"),
+    ([Fault.loss(2, 1.0, 0.5), Fault.loss(2, 1.0, 0.5)], 3, r"^faults\[1\]: actuator 2 already fails"),
+    ([Fault.loss(3, 1.0, 0.5)], 2, r"^faults\[0\]: actuator 3 does not exist \(there are 2 actuators"),
+])
+def test_check_faults_refuses(faults, m, message):
+    with pytest.raises(FaultError, match=message):
+        check_faults(faults, m)
+
+
+def test_check_faults_field_name():
+    with pytest.raises(FaultError, match=r"^fault request\[0\]: actuator 5 does not exist"):
+        check_faults([Fault.stuck(5, 0.0, 1.0)], 2, field="fault request")
+
+
+# ----------------------------------------------------------------------------- FailureState (eq. 4)
+V_VALUES = np.array([-7.3, -1.0, 0.0, 0.25, 3.0, 12.5])
+
+
+def test_failure_state_normal():
+    st = FailureState()
+    assert (st.rho, st.u_stuck, st.health, st.fault) == (1.0, 0.0, "normal", None)
+    np.testing.assert_allclose([st.output(v) for v in V_VALUES], V_VALUES, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("rho", [0.0001, 0.3, 0.5, 0.999])
+def test_failure_state_partial_loss(rho):
+    st = FailureState()
+    st.apply_fault(Fault.loss(1, 1.0, rho))
+    assert st.health == "loss"
+    np.testing.assert_allclose([st.output(v) for v in V_VALUES], rho * V_VALUES, rtol=1e-15, atol=0)
+
+
+@pytest.mark.parametrize("u_k", [4.5, 0.0, -2.0])
+def test_failure_state_stuck(u_k):
+    st = FailureState()
+    st.apply_fault(Fault.stuck(2, 2.0, u_k))
+    assert st.health == "stuck"
+    out = [st.output(v) for v in V_VALUES]
+    assert out == [u_k] * len(V_VALUES)              # exactly u_k whatever v does
+
+
+def test_failure_state_fails_only_once():
+    st = FailureState()
+    st.apply_fault(Fault.loss(1, 1.0, 0.5))
+    with pytest.raises(FaultError, match=r"actuator 1 has already failed .*only once \(Remark 2\)"):
+        st.apply_fault(Fault.stuck(1, 2.0, 3.0))
+    assert (st.rho, st.u_stuck, st.health) == (0.5, 0.0, "loss")   # unchanged
+
+
+# ----------------------------------------------------------------------------- FaultBook
+def _snapshot(book):
+    return copy.deepcopy((book.accepted, book._pending, book.health()))
+
+
+@pytest.mark.parametrize("existing, new, message", [
+    ([Fault.loss(1, 1.0, 0.5)], Fault.stuck(1, 3.0, 1.0), r"actuator 1 already fails"),
+    ([Fault.stuck(1, 1.0, 0.0)], Fault.stuck(2, 3.0, 1.0), r"2 of 2 actuators fail totally"),
+    ([], Fault.loss(3, 1.0, 0.5), r"actuator 3 does not exist"),
+    ([Fault.stuck(2, 5.0, 1.0)], Fault.stuck(1, 0.5, 1.0), r"2 of 2 actuators fail totally"),
+])
+def test_faultbook_request_refused_changes_nothing(existing, new, message):
+    book = FaultBook(2, existing)
+    before = _snapshot(book)
+    with pytest.raises(FaultError, match=r"^fault request.*" + message):
+        book.request(new, now=0.7)
+    assert _snapshot(book) == before
+    # and the pending faults still come out as before
+    assert book.due(100.0) == sorted(existing, key=lambda f: f.time)
+
+
+def test_faultbook_schedule_is_validated():
+    with pytest.raises(FaultError, match=r"already fails"):
+        FaultBook(2, [Fault.loss(1, 1.0, 0.5), Fault.loss(1, 2.0, 0.2)])
+
+
+def test_faultbook_due_order_and_once():
+    sched = [Fault.stuck(3, 5.0, 1.0), Fault.loss(1, 1.0, 0.5), Fault.loss(2, 2.0, 0.3),
+             Fault.loss(4, 2.0, 0.7)]
+    book = FaultBook(4, sched)
+    assert book.due(0.999) == []
+    assert book.due(1.0) == [sched[1]]
+    assert book.due(1.0) == []                       # returned only once
+    got = book.due(4.0)
+    assert got == [sched[2], sched[3]]               # time order; ties keep insertion order
+    assert book.due(5.0 - 1e-10) == [sched[0]]       # round-off tolerance of t = k dt
+    assert book.due(1e9) == []
+
+
+def test_faultbook_due_round_off():
+    # t_k = k * dt computed in floats: 0.1 * 3 = 0.30000000000000004 > 0.3 but also 0.3 ~ 3 * 0.1
+    book = FaultBook(2, [Fault.loss(1, 3 * 0.1, 0.5)])
+    assert book.due(0.3) != []
+
+
+def test_faultbook_runtime_request_in_the_past_is_moved_to_now():
+    book = FaultBook(2, [Fault.loss(1, 10.0, 0.5)])
+    got = book.request(Fault.stuck(2, 0.0, 2.5, source="service"), now=3.25)
+    assert (got.time, got.actuator, got.u_stuck, got.source) == (3.25, 2, 2.5, "service")
+    future = FaultBook(2).request(Fault.loss(1, 8.0, 0.2), now=3.0)
+    assert future.time == 8.0                        # a future request keeps its time
+    assert book.due(3.25) == [got]
+    assert book.due(10.0)[0].actuator == 1
+
+
+def test_faultbook_health():
+    book = FaultBook(3, [Fault.loss(2, 1.0, 0.4)])
+    book.request(Fault.stuck(3, 2.0, -1.5, source="service"))
+    h = book.health()
+    assert [r["state"] for r in h] == ["normal", "loss", "stuck"]
+    assert [r["rho"] for r in h] == [1.0, 0.4, 0.0]
+    assert [r["u_stuck"] for r in h] == [0.0, 0.0, -1.5]
+    assert [r["source"] for r in h] == [None, "schedule", "service"]
+    assert [r["time"] for r in h] == [None, 1.0, 2.0]

@@ -1,0 +1,269 @@
+"""Closed-loop simulation, the MCAP recording it writes, and the ``simulate`` CLI."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from hyst_adaptive import cli
+from hyst_adaptive.config import Scenario, load_scenario
+from hyst_adaptive.hysteresis import BacklashHysteresis
+from hyst_adaptive.recording import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
+                                     TOPIC_FAULT_EVENTS, TOPIC_REFERENCE, TOPIC_STATE,
+                                     TOPIC_TRACKING_ERROR, actuator_topic, read_recording,
+                                     signal_names, write_simulation)
+from hyst_adaptive.simulator import DIVERGENCE_LIMIT, simulate, step_time
+from hyst_adaptive.summary import summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "config" / "paper_stuck.yaml"
+DURATION = 3.0
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    sc = load_scenario(PAPER).replace(duration=DURATION)
+    return sc, simulate(sc)
+
+
+@pytest.fixture(scope="module")
+def recording(paper_run, tmp_path_factory):
+    sc, res = paper_run
+    path = tmp_path_factory.mktemp("rec") / "paper_stuck.mcap"
+    write_simulation(res, path)
+    return path, read_recording(path)
+
+
+# ----------------------------------------------------------------------------- the paper run
+def test_paper_stuck_is_bounded_and_tracks(paper_run):
+    sc, res = paper_run
+    N = sc.simulation.steps
+    assert res.diverged_at is None
+    assert res.samples == N + 1
+    np.testing.assert_allclose(res.t, [step_time(k, sc.simulation.dt) for k in range(N + 1)],
+                               rtol=0, atol=0)
+    for arr in (res.x, res.z, res.uc, res.u, res.v, res.estimates, res.alpha):
+        assert np.all(np.isfinite(arr))
+    assert res.x[0, 0] == 0.5 and abs(res.z[0, 0] - 0.5) < 1e-15    # z(0) = 0.5 (Section IV)
+    np.testing.assert_allclose(res.z[:, 0], res.x[:, 0] - np.sin(res.t), rtol=0, atol=1e-12)
+    assert np.max(np.abs(res.z)) <= 0.5 + 1e-12                     # never worse than z(0)
+    # tracks before the failure at 2 s, and again 0.5 s after it (Figs. 1 and 4)
+    before = (res.t >= 0.5) & (res.t < 2.0)
+    after = res.t >= 2.5
+    assert np.max(np.abs(res.z[before])) < 0.05
+    assert np.max(np.abs(res.z[after])) < 0.05
+    assert np.max(np.abs(res.z[res.t >= 2.0])) > np.max(np.abs(res.z[before]))   # a visible kick
+    assert np.max(np.abs(res.uc)) < 100
+    lo, hi = sc.controller.b_bounds
+    assert np.all((res.estimates[:, -1] >= lo) & (res.estimates[:, -1] <= hi))
+
+
+def test_stuck_actuator_outputs_exactly_the_stuck_value(paper_run):
+    sc, res = paper_run
+    fault = sc.faults[0]
+    assert (fault.actuator, fault.u_stuck) == (2, 4.5)
+    assert len(res.events) == 1
+    ev = res.events[0]
+    k = ev["step"]
+    assert ev["t"] == res.t[k] and k == round(fault.time / sc.simulation.dt)
+    assert (ev["actuator"], ev["kind"], ev["u_stuck"], ev["rho"]) == (2, "stuck", 4.5, 0.0)
+    i = fault.actuator - 1
+    assert np.all(res.u[k:, i] == 4.5)                          # exactly, from the fault step on
+    np.testing.assert_array_equal(res.u[:k, i], res.v[:k, i])   # normal before
+    np.testing.assert_array_equal(res.u[:, 0], res.v[:, 0])     # actuator 1 never fails
+    # the hysteresis of the stuck actuator keeps following its command (eq. 2, from its start)
+    for j, a in enumerate(sc.actuators):
+        h = BacklashHysteresis(a.alpha, a.c, a.B1, a.uc0, a.v0)
+        v = np.array([h.step(uc) for uc in res.uc[:, j]])
+        np.testing.assert_allclose(res.v[:, j], v, rtol=1e-15, atol=0)
+    assert np.ptp(res.v[k:, i]) > 0.1                           # ... and moves
+
+
+def test_simulation_is_deterministic(paper_run):
+    sc, res = paper_run
+    again = simulate(sc.replace(duration=1.0))
+    n = again.samples
+    for name in ("x", "z", "uc", "u", "v", "estimates", "alpha"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(res, name)[:n])
+
+
+# ----------------------------------------------------------------------------- the recording
+def test_recording_decodes_to_the_same_arrays(paper_run, recording):
+    sc, res = paper_run
+    _, rec = recording
+    names = signal_names(sc.n, sc.m, sc.p)
+    expect = {TOPIC_REFERENCE: res.r, TOPIC_STATE: res.x, TOPIC_TRACKING_ERROR: res.z,
+              TOPIC_COMMAND: res.uc, TOPIC_ESTIMATES: res.estimates}
+    for i in range(sc.m):
+        expect[actuator_topic(i + 1)] = np.stack([res.u[:, i], res.v[:, i]], axis=1)
+    for topic, arr in expect.items():
+        td = rec[topic]
+        assert td.names == names[topic]
+        np.testing.assert_allclose(td.values, arr, rtol=0, atol=0)
+        np.testing.assert_allclose(td.t, res.t, rtol=0, atol=1e-9)      # ns stamps
+        np.testing.assert_array_equal(td.log_ns, np.round(res.t * 1e9).astype(np.int64))
+    np.testing.assert_allclose(rec[TOPIC_CLOCK].t, res.t, rtol=0, atol=1e-9)
+    assert rec.end["complete"] == "true"
+    assert [(e["actuator"], e["kind"], e["u_stuck"], e["step"]) for e in rec.events] == \
+        [(2, "stuck", 4.5, res.events[0]["step"])]
+
+
+def test_recording_metadata_holds_the_resolved_scenario(paper_run, recording):
+    sc, _ = paper_run
+    _, rec = recording
+    assert rec.metadata["format_version"] == "1"
+    assert rec.metadata["source"] == "simulate"
+    d = json.loads(rec.metadata["scenario"])
+    assert d == rec.scenario_dict == json.loads(json.dumps(sc.to_dict()))
+    again = Scenario.from_dict(d)
+    assert again.to_dict() == sc.to_dict()
+    assert float(rec.metadata["dt"]) == sc.simulation.dt
+
+
+def test_recording_opens_with_an_independent_reader(paper_run, recording):
+    from mcap_ros2.reader import read_ros2_messages
+    sc, res = paper_run
+    path, _ = recording
+    counts, state, events, act2 = {}, {}, [], {}
+    for msg in read_ros2_messages(str(path)):
+        topic = msg.channel.topic
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic == TOPIC_STATE:
+            st = msg.ros_msg.header.stamp
+            state[st.sec * 10 ** 9 + st.nanosec] = (list(msg.ros_msg.name),
+                                                   list(msg.ros_msg.position))
+            assert msg.log_time_ns == st.sec * 10 ** 9 + st.nanosec
+        elif topic == TOPIC_FAULT_EVENTS:
+            events.append(msg.ros_msg)
+        elif topic == actuator_topic(2):
+            st = msg.ros_msg.header.stamp
+            act2[st.sec * 10 ** 9 + st.nanosec] = list(msg.ros_msg.position)
+    N = res.samples
+    want = {TOPIC_CLOCK: N, TOPIC_REFERENCE: N, TOPIC_STATE: N, TOPIC_TRACKING_ERROR: N,
+            TOPIC_COMMAND: N, TOPIC_ESTIMATES: N, TOPIC_FAULT_EVENTS: 1}
+    want.update({actuator_topic(i + 1): N for i in range(sc.m)})
+    assert counts == want
+    for k in (0, 1, N // 2, N - 1):
+        ns = int(round(res.t[k] * 1e9))
+        names, pos = state[ns]
+        assert names == ["x1"]
+        np.testing.assert_allclose(pos, res.x[k], rtol=0, atol=0)
+    k_f = res.events[0]["step"]
+    assert act2[int(round(res.t[k_f] * 1e9))][0] == 4.5
+    assert act2[int(round(res.t[k_f - 1] * 1e9))][0] != 4.5
+    (ev,) = events
+    st = ev.status[0]
+    kv = {x.key: x.value for x in st.values}
+    assert st.name == "actuator_2" and st.level == 2
+    assert float(kv["u_stuck"]) == 4.5 and kv["kind"] == "stuck" and int(kv["actuator"]) == 2
+
+
+# ----------------------------------------------------------------------------- CLI
+SUMMARY_KEYS = {"t_end", "samples", "complete", "bounded", "diverged_at", "rms_z1", "max_abs_z1",
+                "rms_z1_last25", "max_abs_z1_last25", "tv_uc_per_s", "tv_uc_per_s_last25",
+                "faults", "final_estimates", "wall_time_s", "steps_per_s"}
+
+
+def test_cli_simulate_writes_recording_plots_and_json(tmp_path, capsys):
+    out, plots, js = tmp_path / "run.mcap", tmp_path / "plots", tmp_path / "summary.json"
+    rc = cli.main(["simulate", str(PAPER), "--duration", "2.5", "--out", str(out),
+                   "--plots", str(plots), "--json", str(js), "--quiet"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "bounded        : yes" in captured.out
+    summ = json.loads(js.read_text())
+    assert SUMMARY_KEYS <= set(summ)
+    assert summ["bounded"] is True and summ["complete"] is True and summ["diverged_at"] is None
+    assert summ["t_end"] == pytest.approx(2.5)
+    assert [(f["actuator"], f["kind"], f["value"]) for f in summ["faults"]] == [(2, "stuck", 4.5)]
+    assert len(summ["tv_uc_per_s"]) == 2
+    assert set(summ["final_estimates"]) == {"theta_hat_1", "kappa_hat_1", "kappa_hat_2_1",
+                                            "kappa_hat_2_2", "D_hat", "b_hat"}
+    for name in ("tracking_error.png", "commands.png", "outputs.png", "estimates.png"):
+        f = plots / name
+        assert f.stat().st_size > 1000 and f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rec = read_recording(out)
+    assert rec[TOPIC_STATE].values.shape == (summ["samples"], 1)
+    np.testing.assert_allclose(np.max(np.abs(rec[TOPIC_TRACKING_ERROR].values[:, 0])),
+                               summ["max_abs_z1"], rtol=0, atol=0)
+
+
+def test_cli_simulate_refuses_an_unwritable_out(tmp_path, capsys):
+    rc = cli.main(["simulate", str(PAPER), "--duration", "0.1", "--quiet",
+                   "--out", str(tmp_path / "no" / "such" / "dir" / "x.mcap")])
+    assert rc == 2
+    assert "hyst-adaptive: error: --out: directory" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- divergence
+def _paper_dict(**controller):
+    d = yaml.safe_load(PAPER.read_text())
+    d["controller"].update(controller)
+    return d
+
+
+@pytest.mark.parametrize("changes, dt", [
+    (dict(K=[1e4], sign={"mode": "sign", "epsilon": 0.02}), 0.01),      # huge gain
+    (dict(K=[1.0], sign={"mode": "sign", "epsilon": 0.02},
+          robust={"dead_zone": 0.0, "sigma": 0.0, "kappa_max": None}), 0.05),   # sign, large dt
+    (dict(K=[200.0], sign={"mode": "tanh", "epsilon": 0.02}), 0.02),
+])
+def test_divergence_is_reported_not_raised(changes, dt):
+    d = _paper_dict(**changes)
+    d["simulation"] = {"dt": dt, "duration": 5.0}
+    sc = Scenario.from_dict(d)
+    res = simulate(sc)
+    assert res.diverged_at is not None and 0.0 <= res.diverged_at < 5.0
+    assert res.samples < sc.simulation.steps + 1
+    assert res.t[-1] == pytest.approx(res.diverged_at)       # the run stops at that sample
+    # every sample before it was bounded; the last one either is not, or the plant blew up
+    # integrating from it (math range error), which also counts as divergence
+    for arr in (res.x[:-1], res.uc[:-1], res.estimates[:-1]):
+        assert np.all(np.abs(arr) < DIVERGENCE_LIMIT)
+    assert np.max(np.abs(res.x)) > 10 * np.max(np.abs(res.x[0])) or \
+        np.max(np.abs(res.uc)) > 1e3                          # it really was running away
+    summ = summarize(res.t, res.z[:, 0], res.uc, res.estimates, res.estimate_names, res.events,
+                     res.diverged_at, sc.simulation.duration)
+    assert summ["bounded"] is False and summ["complete"] is False
+    assert summ["diverged_at"] == res.diverged_at
+
+
+def test_divergence_inside_the_control_law_is_reported(tmp_path):
+    """A state where the law itself overflows (exp(-x1) squared in dalpha_1/dx1 at x1 = -400,
+    finite for the plant) must stop the run with diverged_at, not raise."""
+    act = {"alpha": 1.0, "c": 3.1635, "B1": 0.345}
+    sc = Scenario.from_dict({
+        "plant": {"n": 2, "phi": [["(1 - exp(-x1)) / (1 + exp(-x1))"], ["0"]],
+                  "beta": ["1", "1"], "theta": [1.0], "b": [1.0, 1.0], "x0": [-400.0, 0.0]},
+        "actuators": [act, act],
+        "controller": {"K": [1.0, 1.0], "b_min": [0.5, 0.5], "b_max": [1.5, 1.5]},
+        "simulation": {"dt": 0.001, "duration": 0.01}})
+    res = simulate(sc)
+    assert res.diverged_at == 0.0
+    assert res.samples == 1 and res.x[0, 0] == -400.0
+    assert np.all(np.isnan(res.uc[-1]))                     # no command could be computed
+    summ = summarize(res.t, res.z[:, 0], res.uc, res.estimates, res.estimate_names, res.events,
+                     res.diverged_at, sc.simulation.duration)
+    assert summ["bounded"] is False and summ["diverged_at"] == 0.0
+    path = tmp_path / "overflow.mcap"
+    write_simulation(res, path)
+    assert read_recording(path).end["complete"] == "diverged"
+
+
+def test_cli_reports_divergence_with_exit_code_3(tmp_path, capsys):
+    d = _paper_dict(K=[1e4], sign={"mode": "sign", "epsilon": 0.02})
+    d["simulation"] = {"dt": 0.01, "duration": 2.0}
+    p = tmp_path / "div.yaml"
+    p.write_text(yaml.safe_dump(d))
+    js = tmp_path / "s.json"
+    out = tmp_path / "div.mcap"
+    rc = cli.main(["simulate", str(p), "--quiet", "--json", str(js), "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 3
+    assert "DIVERGED at t =" in captured.out
+    summ = json.loads(js.read_text())
+    assert summ["bounded"] is False and summ["diverged_at"] is not None
+    rec = read_recording(out)
+    assert rec.end["complete"] == "diverged"
+    assert float(rec.end["diverged_at"]) == summ["diverged_at"]

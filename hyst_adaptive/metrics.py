@@ -4,7 +4,12 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["rms", "iae", "ise", "max_abs", "total_variation_per_s", "last_fraction",
-           "recovery_time", "fault_windows"]
+           "recovery_time", "fault_windows", "effort", "percentiles", "growth_check",
+           "GROWTH_FACTOR", "GROWTH_FLOOR"]
+
+#: the growth part of the "bounded" verdict (simulate's summary and analyze use the same rule)
+GROWTH_FACTOR = 2.0
+GROWTH_FLOOR = 1e-3
 
 
 def _trapz(y, t):
@@ -85,3 +90,47 @@ def fault_windows(t_end: float, fault_times, window: float | None = None):
             end = min(end, tf + window)
         out.append((tf, end))
     return out
+
+
+def effort(y, t) -> float:
+    """Control effort: integral of y^2 dt (trapezoid), e.g. for a command u_ci."""
+    return ise(y, t)
+
+
+def percentiles(y, qs=(50, 99)) -> dict:
+    """{'p50': .., 'p99': .., 'max': ..} of the finite samples of ``y`` (None when empty)."""
+    y = np.asarray(y, dtype=float)
+    y = y[np.isfinite(y)]
+    if y.size == 0:
+        return {**{f"p{q:g}": None for q in qs}, "max": None}
+    vals = np.percentile(y, qs)
+    return {**{f"p{q:g}": float(v) for q, v in zip(qs, vals)}, "max": float(y.max())}
+
+
+def growth_check(t, signals: dict, t_start: float, factor: float = GROWTH_FACTOR,
+                 floor: float = GROWTH_FLOOR) -> dict:
+    """Unbounded-growth test on the part of the run from ``t_start`` (the last fault) on.
+
+    A signal grows if its max |.| over the last quarter of that part exceeds ``factor`` x its max
+    |.| over the first three quarters + ``floor``. Non-finite signals are left to the caller.
+    Returns {"checked", "growing": {name: ratio}, "ratios": {name: ratio}}; with fewer than 20
+    samples on either side nothing is checked."""
+    t = np.asarray(t, dtype=float)
+    seg = t >= t_start
+    if not seg.any():
+        return {"checked": False, "growing": {}, "ratios": {}}
+    t0 = max(float(t_start), float(t[0]))
+    last = seg & (t >= t[-1] - 0.25 * (t[-1] - t0))
+    early = seg & ~last
+    checked = bool(early.sum() >= 20 and last.sum() >= 20)
+    ratios, growing = {}, {}
+    if checked:
+        for name, sig in signals.items():
+            a = np.abs(np.asarray(sig, dtype=float))
+            if not np.all(np.isfinite(a)):
+                continue
+            hi_last, hi_early = float(a[last].max()), float(a[early].max())
+            ratios[name] = hi_last / max(hi_early, floor)
+            if hi_last > factor * hi_early + floor:
+                growing[name] = ratios[name]
+    return {"checked": checked, "growing": growing, "ratios": ratios}

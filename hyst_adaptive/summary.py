@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import fault_windows, last_fraction, max_abs, rms, total_variation_per_s
+from .metrics import (fault_windows, growth_check, last_fraction, max_abs, rms,
+                      total_variation_per_s)
 
 __all__ = ["summarize", "format_summary"]
 
@@ -24,10 +25,16 @@ def summarize(t, z1, uc, estimates, estimate_names, events, diverged_at=None,
                        "max_abs_z1_after": max_abs(z1[sel]) if sel.any() else None})
     est = np.asarray(estimates, dtype=float)
     finite = bool(np.all(np.isfinite(z1)) and np.all(np.isfinite(uc)) and np.all(np.isfinite(est)))
+    # same growth rule as `analyze` (metrics.growth_check), on the signals simulate has
+    signals = {"z1": z1, **{f"uc{i + 1}": uc[:, i] for i in range(uc.shape[1])},
+               **{nm: est[:, j] for j, nm in enumerate(estimate_names)}}
+    growth = growth_check(t, signals, max([e["t"] for e in events], default=float(t[0])))
     return {
         "t_end": float(t[-1]), "samples": int(len(t)),
         "complete": bool(diverged_at is None and (duration is None or t[-1] >= duration - 1e-9)),
-        "bounded": diverged_at is None and finite, "diverged_at": diverged_at,
+        "bounded": bool(diverged_at is None and finite and not growth["growing"]),
+        "finite_and_below_limit": bool(diverged_at is None and finite),
+        "growing": sorted(growth["growing"]), "diverged_at": diverged_at,
         "rms_z1": rms(z1, t), "max_abs_z1": max_abs(z1),
         "rms_z1_last25": rms(z1[last], t[last]), "max_abs_z1_last25": max_abs(z1[last]),
         "tv_uc_per_s": [total_variation_per_s(uc[:, i], t) for i in range(uc.shape[1])],
@@ -46,7 +53,10 @@ def format_summary(s: dict, title: str = "") -> str:
         f"DIVERGED at t = {s['diverged_at']:.4g} s" if s["diverged_at"] is not None
         else f"stopped at t = {s['t_end']:.4g} s")
     lines.append(f"  run            : {s['samples']} samples to t = {s['t_end']:.4g} s, {status}")
-    lines.append(f"  bounded        : {'yes' if s['bounded'] else 'NO'}")
+    why = ""
+    if not s["bounded"] and s.get("growing"):
+        why = f" (growing over the last quarter: {', '.join(s['growing'])})"
+    lines.append(f"  bounded        : {'yes' if s['bounded'] else 'NO'}{why}")
     lines.append(f"  |z1| whole run : rms {s['rms_z1']:.3e}   max {s['max_abs_z1']:.3e}")
     lines.append(f"  |z1| last 25%  : rms {s['rms_z1_last25']:.3e}   max {s['max_abs_z1_last25']:.3e}")
     tv = "  ".join(f"uc{i + 1} {v:.3g}" for i, v in enumerate(s["tv_uc_per_s"]))

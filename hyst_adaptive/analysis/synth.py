@@ -1,0 +1,107 @@
+"""Small recordings for tests and benchmarks: short simulations, and synthetic node-stack-like
+recordings with wall-clock publish/receive stamps (to exercise the timing analysis)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..recording import (CLOCK, DIAGNOSTIC_ARRAY, JOINT_STATE, TOPIC_CLOCK, TOPIC_COMMAND,
+                         TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS, TOPIC_REFERENCE, TOPIC_STATE,
+                         TOPIC_TRACKING_ERROR, RecordingWriter, actuator_topic, clock_message,
+                         fault_event_message, joint_state, signal_names, time_ns, typestore)
+
+__all__ = ["short_scenario", "simulate_to", "write_stamped"]
+
+
+def short_scenario(config="config/paper_stuck.yaml", duration=4.0, dt=0.002, faults=None,
+                   **changes):
+    from ..config import load_scenario
+    sc = load_scenario(config)
+    kw = dict(duration=duration, dt=dt)
+    if faults is not None:
+        kw["faults"] = faults
+    kw.update(changes)
+    return sc.replace(**kw)
+
+
+def simulate_to(path, scenario):
+    """Simulate ``scenario`` and write the recording; returns the SimResult."""
+    from ..recording import write_simulation
+    from ..simulator import simulate
+    res = simulate(scenario)
+    write_simulation(res, path)
+    return res
+
+
+def write_stamped(path, result, state_lat=1e-4, cmd_lat=3e-4, out_lat=5e-4, recv_lat=2e-4,
+                  jitter=5e-5, drop=(), duplicate=(), seed=0, t0_wall=1_700_000_000.0,
+                  source="synthetic-realtime", mode="realtime", topics=None,
+                  node_stamps=False):
+    """Write ``result`` (a SimResult) like a realtime node-stack recording would look:
+    header.stamp = sample time t_k; MCAP publish_time = wall time at which the node published
+    (t0_wall + t_k + latency + jitter); log_time = publish_time + recv_lat (recorder receive).
+    ``drop``: sample indices whose messages are missing on every topic; ``duplicate``: sample
+    indices recorded twice. ``topics``: restrict to these topics (to make a bag lacking one).
+
+    ``node_stamps``: like the realtime node stack's recorder instead: every message stamped by
+    its sender with the run time at which it published (t_k + latency + jitter), MCAP
+    publish_time = that stamp, log_time = receive time on the same clock (stamp + recv_lat)."""
+    rng = np.random.default_rng(seed)
+    sc = result.scenario
+    n, m, p = sc.n, sc.m, sc.p
+    names = signal_names(n, m, p)
+    ser = typestore().serialize_cdr
+    w = RecordingWriter(path, sc.to_dict(), source, extra={"dt": sc.simulation.dt,
+                                                           "mode": mode})
+    ev_by_step = {}
+    for ev in result.events:
+        ev_by_step.setdefault(ev["step"], []).append(ev)
+    drop, duplicate = set(drop), set(duplicate)
+    wall0 = int(round(t0_wall * 1e9))
+
+    tick = {}
+
+    def put(topic, dtype, msg, ns, lat):
+        if topics is not None and topic not in topics:
+            return
+        if node_stamps:
+            # one stamp per node and tick (a node publishes all its topics with one stamp)
+            key = (ns, lat, topic if topic.startswith("/actuator_") else "")
+            if key not in tick:
+                tick[key] = ns + int(round((lat + abs(rng.normal(0, jitter))) * 1e9))
+            pub = tick[key]
+            st = msg.clock if dtype == CLOCK else msg.header.stamp
+            st.sec, st.nanosec = pub // 1_000_000_000, pub % 1_000_000_000
+        else:
+            pub = wall0 + ns + int(round((lat + abs(rng.normal(0, jitter))) * 1e9))
+        w.write_raw(topic, dtype, ser(msg, dtype).tobytes(), pub + int(recv_lat * 1e9), pub)
+
+    try:
+        for k in range(result.samples):
+            if k in drop:
+                continue
+            for _rep in range(2 if k in duplicate else 1):
+                ns = time_ns(result.t[k])
+                put(TOPIC_CLOCK, CLOCK, clock_message(ns), ns, 0.0)
+                put(TOPIC_REFERENCE, JOINT_STATE,
+                    joint_state(ns, names[TOPIC_REFERENCE], result.r[k]), ns, cmd_lat)
+                put(TOPIC_STATE, JOINT_STATE, joint_state(ns, names[TOPIC_STATE], result.x[k]),
+                    ns, state_lat)
+                put(TOPIC_TRACKING_ERROR, JOINT_STATE,
+                    joint_state(ns, names[TOPIC_TRACKING_ERROR], result.z[k]), ns, cmd_lat)
+                put(TOPIC_COMMAND, JOINT_STATE, joint_state(ns, names[TOPIC_COMMAND],
+                                                            result.uc[k]), ns, cmd_lat)
+                if _rep == 0:
+                    for ev in ev_by_step.get(k, ()):
+                        put(TOPIC_FAULT_EVENTS, DIAGNOSTIC_ARRAY, fault_event_message(ns, ev),
+                            ns, cmd_lat)
+                for i in range(m):
+                    put(actuator_topic(i + 1), JOINT_STATE,
+                        joint_state(ns, ("u", "v"), (result.u[k, i], result.v[k, i])), ns,
+                        out_lat)
+                put(TOPIC_ESTIMATES, JOINT_STATE,
+                    joint_state(ns, names[TOPIC_ESTIMATES], result.estimates[k]), ns, cmd_lat)
+    finally:
+        w.close({"complete": "true", "diverged_at": None, "samples": result.samples})
+    return Path(path)

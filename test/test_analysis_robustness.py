@@ -26,7 +26,10 @@ def _digest(path):
     return hashlib.sha256(path.read_bytes()).hexdigest(), st.st_size, st.st_mtime_ns
 
 
-@pytest.mark.parametrize("fraction", [0.15, 0.35, 0.6])
+# The 4 s bag (1 MiB chunks, zstd) has two chunks, the first ending at ~31 % of the file: these
+# cuts keep the first chunk. The mcap library yields a chunk's messages only once the whole chunk
+# has been read, so a cut chunk's messages are lost (see test_cut_inside_the_first_chunk).
+@pytest.mark.parametrize("fraction", [0.35, 0.6])
 def test_truncated_recording_is_analysed_as_far_as_it_goes(bag, tmp_path, fraction, capsys):
     path, res = bag
     data = path.read_bytes()
@@ -51,6 +54,18 @@ def test_truncated_recording_is_analysed_as_far_as_it_goes(bag, tmp_path, fracti
     assert "TRUNCATED at byte" in out.out and "truncated" in out.err
     assert json.loads(js.read_text())["runs"][0]["truncation"]["offset"] == tr["offset"]
     assert "truncated" in md.read_text() and str(tr["offset"]) in md.read_text()
+
+
+def test_cut_inside_the_first_chunk_is_a_clear_error(bag, tmp_path):
+    path, _ = bag
+    data = path.read_bytes()
+    cut = tmp_path / "cut15.mcap"
+    cut.write_bytes(data[:int(len(data) * 0.15)])   # metadata complete, first chunk cut off
+    rec = read_columnar(cut)
+    assert rec.truncated and rec.message_count == 0 and "cut off" in rec.truncation["reason"]
+    assert rec.metadata and 0 < rec.truncation["offset"] < len(data) * 0.15
+    with pytest.raises(RecordingError, match="lacks topic.*truncated at byte .*chunk cut off"):
+        analyze_file(cut)
 
 
 def test_cut_in_summary_keeps_all_data(bag, tmp_path):

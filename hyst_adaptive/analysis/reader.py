@@ -1,46 +1,60 @@
 """Fast, read-only, columnar reader of hyst_adaptive recordings (MCAP, recording format v1).
 
-The file is scanned record by record from the start (no footer or summary is needed), so a
-recording cut off by a crash is read as far as it goes and reported as truncated, with the byte
-offset and the last sample time reached. Chunks are decompressed one at a time; inside a chunk the
-messages of each channel are gathered with numpy and, because every JointState of a topic has the
-same CDR layout (same frame_id and names), decoded as fixed-offset columns: a float64 sample costs
-8 bytes in ``values`` plus 24 bytes per *message* for the three int64 time stamps, not a Python
-object per value. Messages whose layout differs from the topic's are decoded one by one.
+The records are read with the mcap package's sequential reader
+(:class:`mcap.stream_reader.StreamReader`): it reads the file from the start and needs no footer
+or summary, decompresses the chunks (zstd/lz4) and checks their CRCs and the data-section CRC.
+A recording cut off by a crash is therefore read as far as the library yields complete records
+and reported as truncated, with the byte offset where the unreadable part starts (the end of the
+last complete record, from the file position) and the last sample time reached. The library
+yields the messages of a chunk only once the whole chunk has been read and decompressed, so the
+messages of a chunk that was being written when the recording stopped (up to the recorder's
+chunk size, 1 MiB uncompressed by default) are lost; a chunk that fails its CRC, or a record that
+cannot be read, ends the reading the same way (everything before it is kept).
 
-Nothing is ever written: the file is opened ``rb`` and memory-mapped read-only.
+Decoding is done here, not by the library: the messages are gathered per channel in batches and,
+because every JointState of a topic has the same CDR layout (same frame_id and names), decoded
+with numpy as fixed-offset columns: a float64 sample costs 8 bytes in ``values`` plus 24 bytes
+per *message* for the three int64 time stamps, not a Python object per value. Messages whose
+layout differs from the topic's are decoded one by one.
+
+Nothing is ever written: the file is opened ``rb``.
 """
 from __future__ import annotations
 
 import json
-import mmap
 import struct
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from mcap.exceptions import McapError, RecordLengthLimitExceeded, UnsupportedCompressionError
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from ..recording import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE, METADATA_NAME,
                          TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS, TOPIC_STATE,
                          TOPIC_TRACKING_ERROR, RecordingError, actuator_topic)
+
+try:                                           # what the library's decompressors raise
+    from zstandard import ZstdError as _ZstdError
+except ImportError:                            # pragma: no cover
+    class _ZstdError(Exception):
+        pass
 
 __all__ = ["MAGIC", "TopicColumns", "ColumnarRecording", "read_columnar", "RecordingError",
            "required_topics", "RawMessages", "read_raw_messages"]
 
 MAGIC = b"\x89MCAP0\r\n"
 
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x07, 0x08, 0x09, 0x0A
-OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = (
-    0x0B, 0x0C, 0x0D, 0x0E, 0x0F)
-
-_REC = struct.Struct("<BQ")
-_MSG = struct.Struct("<HIQQ")
-_U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
-_CHUNK = struct.Struct("<QQQI")
+
+#: errors of the mcap reader that end the reading at the current record (cut file, corrupt data)
+_READ_ERRORS = (McapError, struct.error, ValueError, RuntimeError, EOFError, _ZstdError)
+#: messages gathered before they are handed to their channels' numpy decoding
+_BATCH = 8192
+#: progress callback interval [bytes]
+_PROGRESS_EVERY = 1 << 22
 
 #: types whose first field is a std_msgs/Header (stamp at CDR offset 4)
 _HEADER_TYPES = {JOINT_STATE, DIAGNOSTIC_ARRAY}
@@ -109,9 +123,14 @@ class ColumnarRecording:
     def require(self, topics) -> None:
         missing = [t for t in topics if t not in self.topics or self.topics[t].count == 0]
         if missing:
+            why = ""
+            if self.truncation is not None:
+                why = (f"; the file is truncated at byte {self.truncation['offset']} "
+                       f"({self.truncation['reason']}), the messages of a chunk cut off there "
+                       f"are lost")
             raise RecordingError(f"{self.path}: recording lacks topic(s) {', '.join(missing)} "
                                  f"needed for the analysis (present: "
-                                 f"{', '.join(sorted(self.topics)) or 'none'})")
+                                 f"{', '.join(sorted(self.topics)) or 'none'}{why})")
 
 
 def required_topics(m: int) -> list[str]:
@@ -251,40 +270,10 @@ class _Channel:
                             values=vals, irregular=self.irregular)
 
 
-def _parse_map(buf, off: int) -> tuple[dict, int]:
-    (nbytes,) = _U32.unpack_from(buf, off)
-    off += 4
-    end = off + nbytes
-    out = {}
-    while off < end:
-        (n,) = _U32.unpack_from(buf, off)
-        k = bytes(buf[off + 4:off + 4 + n]).decode()
-        off += 4 + n
-        (n,) = _U32.unpack_from(buf, off)
-        v = bytes(buf[off + 4:off + 4 + n]).decode()
-        off += 4 + n
-        out[k] = v
-    return out, end
+class _Records:
+    """Reads the records with :class:`mcap.stream_reader.StreamReader` and hands the messages
+    to :meth:`_messages` in batches (in file order)."""
 
-
-def _parse_str(buf, off: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, off)
-    return bytes(buf[off + 4:off + 4 + n]).decode(), off + 4 + n
-
-
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
-    if compression == "":
-        return bytes(data)
-    if compression == "zstd":
-        import zstandard
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if compression == "lz4":
-        import lz4.frame
-        return lz4.frame.decompress(data)
-    raise RecordingError(f"unsupported chunk compression {compression!r}")
-
-
-class _Scanner:
     def __init__(self, path: Path, progress: Callable[[int, int], None] | None):
         self.path = path
         self.progress = progress
@@ -297,179 +286,126 @@ class _Scanner:
         self.data_end = False
         self.footer = False
 
-    # records: content of an opcode at [off, end) in buffer ``buf`` (bytes-like)
-    def _schema(self, buf, off):
-        (sid,) = _U16.unpack_from(buf, off)
-        name, _ = _parse_str(buf, off + 2)
-        self.schemas[sid] = name
+    def _batch(self, msgs: list):
+        self._messages([m.channel_id for m in msgs], [m.log_time for m in msgs],
+                       [m.publish_time for m in msgs], [m.data for m in msgs])
 
-    def _channel(self, buf, off):
-        cid, sid = struct.unpack_from("<HH", buf, off)
-        topic, _ = _parse_str(buf, off + 4)
-        if cid not in self.channels:
-            self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""))
-
-    def _metadata(self, buf, off):
-        name, off = _parse_str(buf, off)
-        meta, _ = _parse_map(buf, off)
-        self.metadata[name] = meta
-
-    def _messages(self, buf: np.ndarray, starts: list, lens: list, heads: list):
-        """Dispatch messages (record content offsets) of one buffer to their channels."""
-        if not starts:
-            return
-        head = np.array(heads, dtype=np.uint64)      # (k, 3): channel, log, pub
-        data_off = np.array(starts, dtype=np.int64) + _MSG.size
-        data_len = np.array(lens, dtype=np.int64) - _MSG.size
-        ch = head[:, 0].astype(np.int64)
+    def _messages(self, cids: list, logs: list, pubs: list, datas: list):
+        """Dispatch a batch of messages to their channels (decoded per channel with numpy)."""
+        buf = np.frombuffer(b"".join(datas), dtype=np.uint8)
+        data_len = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
+        data_off = np.zeros_like(data_len)
+        np.cumsum(data_len[:-1], out=data_off[1:])
+        ch = np.array(cids, dtype=np.int64)
+        log = np.array(logs, dtype=np.int64)
+        pub = np.array(pubs, dtype=np.int64)
         for cid in np.unique(ch).tolist():
-            c = self.channels.get(cid)
-            if c is None:
-                raise RecordingError(f"{self.path}: message on undeclared channel {cid}")
+            c = self._channel_of(cid)
             sel = ch == cid
-            c.add(buf, data_off[sel], data_len[sel], head[sel, 1].astype(np.int64),
-                  head[sel, 2].astype(np.int64))
-        self.message_count += len(starts)
-        self.last_log = max(self.last_log or 0, int(head[:, 1].max()))
+            try:
+                c.add(buf, data_off[sel], data_len[sel], log[sel], pub[sel])
+            except (struct.error, UnicodeDecodeError, IndexError) as exc:
+                raise RecordingError(f"{self.path}: malformed {c.datatype} message on "
+                                     f"{c.topic} ({exc})") from None
+        self.message_count += len(cids)
+        self.last_log = max(self.last_log or 0, int(log.max()))
 
-    def _walk(self, buf, start: int, end: int, top: bool):
-        """Walk records in buf[start:end]; returns the offset where reading stopped."""
-        starts, lens, heads = [], [], []
-        unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
-        off = start
-        size = end
-        arr = None
-        next_report = off + (1 << 22)
-        try:
-            while off < end:
-                if off + 9 > size:
-                    if top:
-                        self._truncate(off, "record header cut off")
-                    break
-                op, ln = unpack_rec(buf, off)
-                c0 = off + 9
-                c1 = c0 + ln
-                if c1 > size:
-                    if not top:
-                        break
-                    self._truncate(off, f"record (opcode 0x{op:02x}) of {ln} bytes cut off "
-                                        f"after {size - c0} bytes")
-                    if op == OP_CHUNK and top:
-                        self._partial_chunk(buf, c0, size)
-                    break
-                if op == OP_MESSAGE:
-                    cid, _seq, lg, pb = unpack_msg(buf, c0)
-                    starts.append(c0)
-                    lens.append(ln)
-                    heads.append((cid, lg, pb))
-                else:
-                    if starts:                  # keep message order relative to other records
-                        if arr is None:
-                            arr = np.frombuffer(buf, dtype=np.uint8)
-                        self._messages(arr, starts, lens, heads)
-                        starts, lens, heads = [], [], []
-                    if op == OP_CHUNK and top:
-                        self._chunk(buf, c0, c1, off)
-                    elif op == OP_SCHEMA:
-                        self._schema(buf, c0)
-                    elif op == OP_CHANNEL:
-                        self._channel(buf, c0)
-                    elif op == OP_METADATA:
-                        self._metadata(buf, c0)
-                    elif op == OP_DATA_END and top:
-                        self.data_end = True
-                    elif op == OP_FOOTER and top:
-                        self.footer = True
-                        off = c1
-                        break
-                off = c1
-                if top and self.progress is not None and off >= next_report:
-                    self.progress(off, size)
-                    next_report = off + (1 << 22)
-        finally:
-            if starts:
-                if arr is None:
-                    arr = np.frombuffer(buf, dtype=np.uint8)
-                self._messages(arr, starts, lens, heads)
-        return off
+    def _channel_of(self, cid: int) -> _Channel:
+        c = self.channels.get(cid)
+        if c is None:
+            raise RecordingError(f"{self.path}: message on undeclared channel {cid}")
+        return c
 
-    def _chunk(self, buf, c0, c1, rec_off):
-        _start, _end, usize, crc = _CHUNK.unpack_from(buf, c0)
-        comp, off = _parse_str(buf, c0 + _CHUNK.size)
-        (rlen,) = struct.unpack_from("<Q", buf, off)
-        off += 8
-        if off + rlen > c1:
-            raise RecordingError(f"{self.path}: malformed chunk at byte {rec_off}")
-        try:
-            data = _decompress(comp, buf[off:off + rlen], usize)
-        except RecordingError:
-            raise
-        except Exception as exc:                # corrupt compressed data
-            self._truncate(rec_off, f"chunk cannot be decompressed ({exc})")
-            raise _Stop from None
-        if len(data) != usize or (crc and zlib.crc32(data) != crc):
-            self._truncate(rec_off, "chunk fails its CRC / size check")
-            raise _Stop
-        self._walk(data, 0, len(data), top=False)
+    def _record(self, rec):
+        t = type(rec)
+        if t is Schema:
+            self.schemas[rec.id] = rec.name
+        elif t is Channel:
+            if rec.id not in self.channels:     # the summary repeats the channels
+                self.channels[rec.id] = _Channel(rec.topic, self.schemas.get(rec.schema_id, ""))
+        elif t is Metadata:
+            self.metadata[rec.name] = dict(rec.metadata)
+        elif t is DataEnd:
+            self.data_end = True
+        elif t is Footer:
+            self.footer = True
 
-    def _partial_chunk(self, buf, c0, size):
-        """Salvage the complete records at the start of a chunk cut off by the end of file."""
-        try:
-            _start, _end, usize, _crc = _CHUNK.unpack_from(buf, c0)
-            comp, off = _parse_str(buf, c0 + _CHUNK.size)
-            off += 8
-            data = bytes(buf[off:size])
-            if comp == "zstd":
-                import zstandard
-                data = zstandard.ZstdDecompressor().decompressobj().decompress(data)
-            elif comp == "lz4":
-                import lz4.frame
-                data = lz4.frame.LZ4FrameDecompressor().decompress(data)
-            elif comp != "":
-                return
-        except Exception:                       # too little left to decode anything
-            return
-        n_before = self.message_count
-        self._walk(data, 0, len(data), top=False)
-        if self.truncation is not None:
-            self.truncation["salvaged_messages"] = self.message_count - n_before
+    def _stopped(self, exc: Exception, pos: int, now: int, size: int, finished: bool):
+        """The reader raised ``exc``; ``pos`` is the end of the last complete record read, ``now``
+        the file position reached, ``finished``: the file ends with the closing MCAP magic (so
+        it was not cut off: the data are corrupt)."""
+        if isinstance(exc, CRCValidationError):
+            what = "chunk" if isinstance(exc.record, Chunk) else "data section"
+            reason = (f"{what} fails its CRC check (expected 0x{exc.expected:08x}, "
+                      f"calculated 0x{exc.actual:08x})")
+        elif self.footer:
+            reason = "no closing MCAP magic after the footer"
+        elif finished:
+            reason = (f"corrupt record (the file ends with the MCAP magic, it is not cut off; "
+                      f"{type(exc).__name__}: {exc})")
+        elif now >= size and pos >= size:
+            reason = ("file ends after the magic" if pos <= len(MAGIC)
+                      else "file ends without a footer")
+        elif now >= size or isinstance(exc, RecordLengthLimitExceeded):
+            # (a record longer than the file (the reader's limit) extends past its end too)
+            reason = (f"record cut off by the end of the file ({size - pos} bytes of an "
+                      f"incomplete record)")
+        elif isinstance(exc, (_ZstdError, RuntimeError)):
+            reason = f"chunk cannot be decompressed ({exc})"
+        else:
+            reason = f"unreadable record ({type(exc).__name__}: {exc})"
+        self.truncation = {"offset": int(pos), "reason": reason}
 
-    def _truncate(self, off, reason):
-        if self.truncation is None:
-            self.truncation = {"offset": int(off), "reason": reason}
-
-    def run(self):
+    def run(self) -> int:
         path = self.path
         with open(path, "rb") as fh:
             size = fh.seek(0, 2)
             fh.seek(0)
             if size < len(MAGIC) or fh.read(len(MAGIC)) != MAGIC:
                 raise RecordingError(f"{path}: not an MCAP file (no MCAP magic at the start)")
-            if size == len(MAGIC):
-                self._truncate(len(MAGIC), "file ends after the magic")
-                return size
-            mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-            try:
-                try:
-                    stop = self._walk(mm, len(MAGIC), size, top=True)
-                except _Stop:
-                    stop = self.truncation["offset"]
-                if self.truncation is None and not self.footer:
-                    self._truncate(stop, "file ends without a footer")
-                elif self.truncation is None and mm[size - len(MAGIC):] != MAGIC:
-                    self._truncate(size, "no closing MCAP magic")
-            finally:
-                try:
-                    mm.close()
-                except BufferError:         # a view still referenced by a traceback: GC closes
-                    pass
-        if self.progress is not None:
-            self.progress(size, size)
+            fh.seek(0)
+            # no record can be longer than the file: a cut or corrupt length fails at once
+            reader = StreamReader(fh, validate_crcs=True, record_size_limit=max(size, 1))
+            tell, record, progress = fh.tell, self._record, self.progress
+            pos = len(MAGIC)                    # end of the last complete record
+            next_report = _PROGRESS_EVERY
+            batch: list = []                    # Message records not yet dispatched
+            pending = batch.append
+            next_record = reader.records.__next__
+            while True:
+                try:                            # only the library's reading is guarded here
+                    rec = next_record()
+                except StopIteration:           # footer and closing magic read
+                    break
+                except UnsupportedCompressionError as exc:
+                    raise RecordingError(f"{path}: {exc}") from None
+                except _READ_ERRORS as exc:     # cut off, corrupt, CRC failure: stop here
+                    now = tell()
+                    fh.seek(max(size - len(MAGIC), 0))
+                    self._stopped(exc, pos, now, size,
+                                  finished=size >= 2 * len(MAGIC) and fh.read() == MAGIC)
+                    break
+                if type(rec) is Message:
+                    pending(rec)
+                    if len(batch) >= _BATCH:
+                        self._batch(batch)
+                        batch = []
+                        pending = batch.append
+                else:
+                    if batch:                   # keep messages after the channels they use
+                        self._batch(batch)
+                        batch = []
+                        pending = batch.append
+                    record(rec)
+                pos = tell()
+                if progress is not None and pos >= next_report:
+                    progress(pos, size)
+                    next_report = pos + _PROGRESS_EVERY
+            if batch:
+                self._batch(batch)
+        if progress is not None:
+            progress(size, size)
         return size
-
-
-class _Stop(Exception):
-    pass
 
 
 def _diagnostic_array(buf: bytes):
@@ -527,11 +463,8 @@ def read_columnar(path, progress: Callable[[int, int], None] | None = None,
         raise RecordingError(f"{path}: no such file")
     if path.is_dir():
         raise RecordingError(f"{path}: is a directory, not an MCAP recording")
-    sc = _Scanner(path, progress)
-    try:
-        size = sc.run()
-    except (struct.error, UnicodeDecodeError, IndexError) as exc:
-        raise RecordingError(f"{path}: malformed MCAP ({exc})") from None
+    sc = _Records(path, progress)
+    size = sc.run()
     meta = sc.metadata.get(METADATA_NAME)
     if require_hyst and meta is None and sc.truncation is not None:
         raise RecordingError(f"{path}: truncated at byte {sc.truncation['offset']} of {size} "
@@ -543,10 +476,13 @@ def read_columnar(path, progress: Callable[[int, int], None] | None = None,
         raise RecordingError(f"{path}: not a hyst_adaptive recording (no '{METADATA_NAME}' "
                              f"metadata record; {what})")
     topics, events = {}, []
-    for c in sc.channels.values():
-        if c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_FAULT_EVENTS:
-            events = _parse_events(c)
-        topics[c.topic] = c.finish()
+    try:
+        for c in sc.channels.values():
+            if c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_FAULT_EVENTS:
+                events = _parse_events(c)
+            topics[c.topic] = c.finish()
+    except (struct.error, UnicodeDecodeError, IndexError) as exc:
+        raise RecordingError(f"{path}: malformed message ({exc})") from None
     trunc = None
     if sc.truncation is not None:
         trunc = dict(sc.truncation, file_size=size,
@@ -573,24 +509,20 @@ class RawMessages:
     truncation: dict | None
 
 
-class _RawScanner(_Scanner):
+class _RawRecords(_Records):
     def __init__(self, path, topics=None):
         super().__init__(path, None)
         self.topics = None if topics is None else set(topics)
         self.raw: list = []
 
-    def _messages(self, buf, starts, lens, heads):
-        chans = self.channels
+    def _messages(self, cids, logs, pubs, datas):
         keep = self.topics
-        for s, ln, (cid, lg, pb) in zip(starts, lens, heads):
-            c = chans.get(cid)
-            if c is None:
-                raise RecordingError(f"{self.path}: message on undeclared channel {cid}")
-            if keep is None or c.topic in keep:
-                self.raw.append((lg, pb, c.topic, buf[s + _MSG.size:s + ln].tobytes()))
-        self.message_count += len(starts)
-        if heads:
-            self.last_log = max(self.last_log or 0, max(h[1] for h in heads))
+        topic_of = {cid: self._channel_of(cid).topic for cid in set(cids)}
+        self.raw.extend((lg, pb, topic_of[cid], data)
+                        for cid, lg, pb, data in zip(cids, logs, pubs, datas)
+                        if keep is None or topic_of[cid] in keep)
+        self.message_count += len(cids)
+        self.last_log = max(self.last_log or 0, max(logs))
 
 
 def read_raw_messages(path, topics=None, require_hyst: bool = True) -> RawMessages:
@@ -598,11 +530,10 @@ def read_raw_messages(path, topics=None, require_hyst: bool = True) -> RawMessag
     path = Path(path)
     if not path.exists():
         raise RecordingError(f"{path}: no such file")
-    sc = _RawScanner(path, topics)
-    try:
-        size = sc.run()
-    except (struct.error, UnicodeDecodeError, IndexError) as exc:
-        raise RecordingError(f"{path}: malformed MCAP ({exc})") from None
+    if path.is_dir():
+        raise RecordingError(f"{path}: is a directory, not an MCAP recording")
+    sc = _RawRecords(path, topics)
+    size = sc.run()
     meta = sc.metadata.get(METADATA_NAME)
     if require_hyst and meta is None:
         raise RecordingError(f"{path}: not a hyst_adaptive recording (no '{METADATA_NAME}' "

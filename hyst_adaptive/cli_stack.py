@@ -1,0 +1,311 @@
+"""``hyst-adaptive launch | inject | faults``: the node stack from the command line.
+
+``inject`` and ``faults`` make the same service calls as ``ros2 param set`` /
+``ros2 service call`` (see docs/nodes.md), for users without ros2cli.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+__all__ = ["register", "cmd_launch", "cmd_inject", "cmd_faults", "InjectorClient", "inject",
+           "list_faults"]
+
+INJECTOR = "/fault_injector"
+_ids = __import__("itertools").count()
+
+
+def _domain(args) -> None:
+    if getattr(args, "domain_id", None) is not None:
+        if not 0 <= args.domain_id <= 232:
+            from .config import ConfigError
+            raise ConfigError(f"--domain-id: {args.domain_id} is outside 0..232")
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+
+
+def _node_params(items) -> dict:
+    """``--param plant.real_time_factor=1.0`` -> {"plant": {"real_time_factor": 1.0}}."""
+    from .config import ConfigError
+    out: dict = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        node, dot, name = key.partition(".")
+        if not sep or not dot or not name:
+            raise ConfigError(f"--param {item!r}: use NODE.NAME=VALUE, e.g. "
+                              f"plant.real_time_factor=1.0")
+        import yaml
+        out.setdefault(node, {})[name] = yaml.safe_load(text)
+    return out
+
+
+def cmd_launch(args) -> int:
+    from .launcher import launch_stack
+    _domain(args)
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        from .cli import _check_writable
+        _check_writable(out)
+    res = launch_stack(args.config, mode=args.mode, out=out, composed=args.composed,
+                       executor=args.executor, duration=args.duration, dt=args.dt,
+                       real_time_factor=args.real_time_factor,
+                       startup_timeout=args.startup_timeout, timeout=args.timeout,
+                       node_params=_node_params(args.param), log_dir=args.log_dir)
+    if args.plots and res.out is not None and res.out.exists():
+        files = plot_recording(res.out, args.plots)
+        print(f"  plots          : {', '.join(str(f) for f in files)}")
+    if args.json and res.summary is not None:
+        s = dict(res.summary)
+        s.update(status=res.status, connect_time_s=res.connect_time, run_time_s=res.run_time,
+                 steps_per_s=(res.steps / res.run_time if res.run_time else None),
+                 recording=str(res.out), mode=args.mode, composed=args.composed)
+        Path(args.json).write_text(json.dumps(s, indent=2))
+    if res.status and res.out is not None and res.out.exists():
+        print(f"launch: recording so far: {res.out}", file=sys.stderr)
+    return res.status
+
+
+def plot_recording(path, out_dir) -> list:
+    """The paper's figures (as ``simulate --plots``) from a node-stack recording."""
+    import numpy as np
+
+    from .plots import plot_run
+    from .recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
+                            actuator_topic, read_recording)
+    rec = read_recording(path)
+    z, uc, est = rec[TOPIC_TRACKING_ERROR], rec[TOPIC_COMMAND], rec[TOPIC_ESTIMATES]
+    m = uc.values.shape[1]
+    outs = [rec[actuator_topic(i + 1)] for i in range(m)]
+    n = min([len(z.t), len(uc.t), len(est.t)] + [len(o.t) for o in outs])
+    u = np.column_stack([o.values[:n, 0] for o in outs])
+    v = np.column_stack([o.values[:n, 1] for o in outs])
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    name = rec.scenario_dict.get("name", "")
+    return plot_run(out_dir, z.t[:n], z.values[:n, 0], uc.values[:n], u, v, rec.events,
+                    title=f"({name}, node stack)", estimates=est.values[:n],
+                    estimate_names=est.names)
+
+
+# ----------------------------------------------------------------------------- service calls
+class InjectorClient:
+    """Service client of the fault injector (one DDS participant for several calls)."""
+
+    def __init__(self, node: str = INJECTOR, timeout: float = 10.0):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        self.target, self.timeout = node, timeout
+        self.ctx = Context()
+        rclpy.init(context=self.ctx,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f"hyst_adaptive_cli_{os.getpid()}_{next(_ids)}",
+                                      context=self.ctx, start_parameter_services=False)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._clients = {}
+
+    def _client(self, srv_type, name: str):
+        cli = self._clients.get(name)
+        if cli is None:
+            cli = self._clients[name] = self.node.create_client(srv_type, f"{self.target}/{name}")
+        if not cli.wait_for_service(timeout_sec=self.timeout):
+            raise TimeoutError(f"no {cli.srv_name} service within {self.timeout:g} s (is the "
+                               f"stack running, on ROS_DOMAIN_ID="
+                               f"{os.environ.get('ROS_DOMAIN_ID', '0')}?)")
+        return cli
+
+    def _call(self, cli, request, resend):
+        """Send; if unanswered after 2 s, ``resend()`` decides: None = send again, else result.
+
+        A client that has just discovered a service can lose the first response (the server's
+        response writer may not have matched this client's reader yet, a Fast DDS race that
+        widens on a loaded machine).
+        """
+        import time
+        end = time.monotonic() + self.timeout
+        while True:
+            fut = cli.call_async(request)
+            self.executor.spin_until_future_complete(
+                fut, timeout_sec=max(0.1, min(2.0, end - time.monotonic())))
+            if fut.done():
+                return fut.result()
+            cli.remove_pending_request(fut)
+            if time.monotonic() >= end:
+                raise TimeoutError(f"{cli.srv_name}: no response within {self.timeout:g} s")
+            done = resend()
+            if done is not None:
+                return done
+
+    def call(self, srv_type, name: str, request):
+        """An idempotent call (resent until answered or ``timeout``)."""
+        return self._call(self._client(srv_type, name), request, lambda: None)
+
+    def _matches(self, actuator, stuck, loss, repair) -> bool:
+        row = self.list_faults()["actuators"][actuator - 1]
+        if repair:
+            return row["state"] == "normal"
+        if stuck is not None:
+            return row["state"] == "stuck" and row["u_stuck"] == stuck and \
+                row["source"] == "service"
+        return row["state"] == "loss" and row["rho"] == loss and row["source"] == "service"
+
+    def inject(self, actuator: int, stuck=None, loss=None, at=None,
+               repair=False) -> tuple[bool, str]:
+        """One atomic SetParametersAtomically call: (accepted, reason).
+
+        Not idempotent: an unanswered request is resent only if it did not take effect
+        (checked with ~/list_faults)."""
+        from rcl_interfaces.msg import SetParametersResult
+        from rcl_interfaces.srv import SetParametersAtomically
+        req = SetParametersAtomically.Request()
+        req.parameters = fault_parameters(actuator, stuck, loss, at, repair)
+        cli = self._client(SetParametersAtomically, "set_parameters_atomically")
+
+        def resend():
+            if self._matches(actuator, stuck, loss, repair):
+                return SetParametersAtomically.Response(
+                    result=SetParametersResult(successful=True))
+            return None
+        resp = self._call(cli, req, resend)
+        return bool(resp.result.successful), resp.result.reason
+
+    def list_faults(self) -> dict:
+        from std_srvs.srv import Trigger
+        return json.loads(self.call(Trigger, "list_faults", Trigger.Request()).message)
+
+    def close(self) -> None:
+        import rclpy
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def fault_parameters(actuator: int, stuck=None, loss=None, at=None, repair=False) -> list:
+    """The injector parameters of one request (see FaultInjectorNode)."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+
+    def dbl(name, v):
+        return Parameter(name=f"actuator_{actuator}.{name}", value=ParameterValue(
+            type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
+    if repair:
+        return [dbl("rho", 1.0)]
+    params = [dbl("stuck", stuck)] if stuck is not None else [dbl("rho", loss)]
+    if at is not None:
+        params.append(dbl("at", at))
+    return params
+
+
+def inject(actuator: int, stuck=None, loss=None, at=None, repair=False, timeout=10.0,
+           node=INJECTOR) -> tuple[bool, str]:
+    with InjectorClient(node, timeout) as c:
+        return c.inject(actuator, stuck, loss, at, repair)
+
+
+def list_faults(timeout=10.0, node=INJECTOR) -> dict:
+    with InjectorClient(node, timeout) as c:
+        return c.list_faults()
+
+
+def _format_health(h: dict) -> str:
+    lines = [f"t = {h['t']:.4g} s ({h['mode']}); refused requests: {h['refused_requests']}"]
+    for r in h["actuators"]:
+        if r["state"] == "normal":
+            what = "normal"
+        else:
+            what = (f"stuck at {r['u_stuck']:g}" if r["state"] == "stuck"
+                    else f"partial loss rho = {r['rho']:g}")
+            what += (f" from t = {r['time']:g} s ({r['source']})"
+                     + ("" if r.get("in_effect") else "  [pending]"))
+        lines.append(f"  actuator {r['actuator']}: {what}")
+    return "\n".join(lines)
+
+
+def cmd_inject(args) -> int:
+    _domain(args)
+    try:
+        with InjectorClient(args.node, args.timeout) as client:
+            m = len(client.list_faults()["actuators"])
+            if not 1 <= args.actuator <= m:
+                print(f"refused: actuator {args.actuator} does not exist (there are {m} "
+                      f"actuators, numbered 1..{m})", file=sys.stderr)
+                return 1
+            accepted, reason = client.inject(args.actuator, args.stuck, args.loss, args.at,
+                                             args.repair)
+            if not accepted:
+                print(f"refused: {reason}", file=sys.stderr)
+                return 1
+            row = client.list_faults()["actuators"][args.actuator - 1]
+    except TimeoutError as exc:
+        print(f"hyst-adaptive inject: {exc}", file=sys.stderr)
+        return 4
+    print(f"accepted: actuator {args.actuator} -> {row['state']}"
+          + (f" from t = {row['time']:g} s" if row["time"] is not None else ""))
+    return 0
+
+
+def cmd_faults(args) -> int:
+    _domain(args)
+    try:
+        h = list_faults(args.timeout, args.node)
+    except TimeoutError as exc:
+        print(f"hyst-adaptive faults: {exc}", file=sys.stderr)
+        return 4
+    print(json.dumps(h, indent=2) if args.json else _format_health(h))
+    return 0
+
+
+def register(sub) -> None:
+    la = sub.add_parser("launch", help="run a scenario through the ROS 2 node stack")
+    la.add_argument("config", help="scenario YAML (the same file simulate takes)")
+    la.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                    help="lockstep (default): deterministic, equals simulate; realtime: every "
+                         "node on its own wall timer")
+    la.add_argument("--out", help="MCAP recording (default bags/<scenario>_<mode>.mcap)")
+    la.add_argument("--composed", action="store_true",
+                    help="all nodes in this one process on one executor")
+    la.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
+    la.add_argument("--executor", choices=("events", "single"), default="events",
+                    help="events = rclpy.experimental.EventsExecutor (default, fastest here)")
+    la.add_argument("--duration", type=float, help="override simulation.duration [s]")
+    la.add_argument("--dt", type=float, help="override simulation.dt [s]")
+    la.add_argument("--real-time-factor", type=float, default=0.0,
+                    help="lockstep pacing (1.0 = real time); 0 = as fast as possible")
+    la.add_argument("--startup-timeout", type=float, default=30.0,
+                    help="seconds to wait until every node is connected")
+    la.add_argument("--timeout", type=float, help="give up after this many seconds in all")
+    la.add_argument("--param", action="append", metavar="NODE.NAME=VALUE",
+                    help="extra node parameter, e.g. fault_injector.allow_repair=true")
+    la.add_argument("--log-dir", help="keep each node's output here (default: a temp dir)")
+    la.add_argument("--json", metavar="FILE", help="write the summary numbers as JSON")
+    la.add_argument("--plots", metavar="DIR", help="write PNG figures (paper Figs. 1-6) here, "
+                    "from the recording")
+    la.set_defaults(func=cmd_launch)
+
+    inj = sub.add_parser("inject", help="inject an actuator fault into a running stack")
+    inj.add_argument("--actuator", type=int, required=True, help="actuator index (from 1)")
+    g = inj.add_mutually_exclusive_group(required=True)
+    g.add_argument("--stuck", type=float, metavar="VALUE", help="total failure: stuck at VALUE")
+    g.add_argument("--loss", type=float, metavar="RHO",
+                   help="partial loss of effectiveness: u = rho v (0 <= rho < 1)")
+    g.add_argument("--repair", action="store_true",
+                   help="test rig only: repair (needs fault_injector allow_repair:=true)")
+    inj.add_argument("--at", type=float, metavar="T", help="take effect at time T [s] "
+                     "(default: at once)")
+    inj.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
+    inj.add_argument("--node", default=INJECTOR, help="fault injector node (default %(default)s)")
+    inj.add_argument("--timeout", type=float, default=10.0)
+    inj.set_defaults(func=cmd_inject)
+
+    fa = sub.add_parser("faults", help="list the health of every actuator of a running stack")
+    fa.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
+    fa.add_argument("--node", default=INJECTOR, help="fault injector node (default %(default)s)")
+    fa.add_argument("--timeout", type=float, default=10.0)
+    fa.add_argument("--json", action="store_true", help="print the raw JSON")
+    fa.set_defaults(func=cmd_faults)

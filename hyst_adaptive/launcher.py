@@ -1,0 +1,485 @@
+"""Launch the node stack: every node its own OS process (as ``ros2 launch`` would), or composed.
+
+``launch_stack`` starts plant, controller, one actuator per actuator of the scenario, fault
+injector and recorder with the venv's interpreter, each with ``--ros-args --params-file`` (one
+generated parameter file, ``/**`` for the common parameters) and its own name/namespace. It
+watches /diagnostics until every node is connected (the plant's start barrier, with a timeout),
+follows the run, and stops everything with SIGINT (then SIGTERM, then SIGKILL, each after a
+timeout) once the recorder has closed the file. If a node dies, the others are stopped, the node
+and its exit status are named and the status is non-zero; the recorder finalizes the MCAP on
+SIGINT, so the file written so far stays readable.
+
+``composed=True`` creates the same node objects in this process on one executor.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .config import ConfigError, Scenario, load_scenario
+
+__all__ = ["NodeSpec", "LaunchResult", "launch_stack", "node_specs", "describe_exit",
+           "summary_from_recording"]
+
+NODE_MODULES = {
+    "plant": "hyst_adaptive.nodes.plant_node",
+    "controller": "hyst_adaptive.nodes.controller_node",
+    "actuator": "hyst_adaptive.nodes.actuator_node",
+    "fault_injector": "hyst_adaptive.nodes.fault_injector_node",
+    "recorder": "hyst_adaptive.nodes.recorder_node",
+}
+
+
+@dataclass
+class NodeSpec:
+    role: str                  # "plant", "actuator_2", ...
+    module: str
+    namespace: str = "/"
+    params: dict = field(default_factory=dict)
+
+    def argv(self, python: str, params_file: str) -> list[str]:
+        args = [python, "-m", self.module, "--ros-args", "--params-file", params_file]
+        if self.namespace != "/":
+            args += ["-r", f"__ns:={self.namespace}"]
+        for k, v in self.params.items():
+            args += ["-p", f"{k}:={_param_text(v)}"]
+        return args
+
+
+@dataclass
+class LaunchResult:
+    status: int
+    out: Path | None
+    summary: dict | None = None
+    message: str = ""
+    wall_time: float = 0.0
+    connect_time: float | None = None
+    run_time: float | None = None
+    steps: int = 0
+    pids: dict = field(default_factory=dict)
+    logs: Path | None = None
+
+
+def _param_text(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def node_specs(scenario: Scenario, out: Path, node_params: dict | None = None) -> list[NodeSpec]:
+    """The processes of one stack: plant, controller, m actuators, fault injector, recorder."""
+    node_params = node_params or {}
+    specs = [NodeSpec("plant", NODE_MODULES["plant"]),
+             NodeSpec("controller", NODE_MODULES["controller"])]
+    for i in range(1, scenario.m + 1):
+        specs.append(NodeSpec(f"actuator_{i}", NODE_MODULES["actuator"], f"/actuator_{i}",
+                              {"index": i}))
+    specs.append(NodeSpec("fault_injector", NODE_MODULES["fault_injector"]))
+    specs.append(NodeSpec("recorder", NODE_MODULES["recorder"], params={"output": str(out)}))
+    for s in specs:
+        key = "actuator" if s.role.startswith("actuator_") else s.role
+        s.params.update(node_params.get(key, {}))
+        s.params.update(node_params.get(s.role, {}))
+    return specs
+
+
+def describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit status {code}"
+
+
+def _pdeathsig():
+    """Child setup: own process group; SIGINT if the launcher itself dies (Linux)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGINT)       # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def summary_from_recording(path, duration=None) -> dict:
+    from .recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
+                            read_recording)
+    from .summary import summarize
+    rec = read_recording(path)
+    z = rec[TOPIC_TRACKING_ERROR]
+    uc = rec[TOPIC_COMMAND]
+    est = rec[TOPIC_ESTIMATES]
+    n = min(len(z.t), len(uc.t), len(est.t))
+    end = rec.end or {}
+    div = end.get("diverged_at")
+    div = None if div in (None, "None", "none", "") else float(div)
+    s = summarize(z.t[:n], z.values[:n, 0], uc.values[:n], est.values[:n], est.names,
+                  rec.events, div, duration)
+    s["recording_complete"] = end.get("complete")
+    return s
+
+
+class _Monitor:
+    """A small rclpy node in the launcher's process that follows /diagnostics."""
+
+    def __init__(self, context):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.node import Node
+
+        from .nodes import messages as M
+        self.node = Node("launch_monitor", context=context, start_parameter_services=False)
+        self.states: dict[str, dict] = {}
+        self.sub = self.node.create_subscription(DiagnosticArray, M.TOPIC_DIAGNOSTICS,
+                                                 self._cb, M.DIAG_QOS)
+
+    def _cb(self, msg) -> None:
+        from .nodes.messages import level_of, values_of
+        for st in msg.status:
+            v = values_of(st)
+            if "state" in v:
+                v["_level"] = level_of(st)
+                v["_message"] = st.message
+                self.states[st.hardware_id] = v
+
+
+def _log(stream, text):
+    if stream is not None:
+        stream.write(text + "\n")
+        stream.flush()
+
+
+def _tail(path: Path, lines: int = 12) -> str:
+    try:
+        data = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return "\n".join("      " + ln for ln in data[-lines:])
+
+
+def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = False,
+                 domain_id: int | None = None, executor: str = "events",
+                 duration: float | None = None, dt: float | None = None,
+                 real_time_factor: float = 0.0, startup_timeout: float = 30.0,
+                 timeout: float | None = None, node_params: dict | None = None,
+                 log_dir=None, stream=sys.stderr, on_running=None,
+                 summary: bool = True) -> LaunchResult:
+    """Run one scenario through the node stack and return the result (status 0 = complete).
+
+    ``on_running(result)`` is called once the run has started (tests use it to act mid-run).
+    """
+    config = Path(config).resolve()
+    scenario = load_scenario(config)
+    if dt or duration:
+        scenario = scenario.replace(**{k: v for k, v in (("dt", dt), ("duration", duration)) if v})
+    if mode not in ("lockstep", "realtime"):
+        raise ConfigError(f"--mode: must be lockstep or realtime, got {mode!r}")
+    if out is None:
+        out = Path("bags") / f"{scenario.name}_{mode}.mcap"
+    out = Path(out).resolve()
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out: directory {out.parent} does not exist")
+    if domain_id is not None:
+        if not 0 <= int(domain_id) <= 232:
+            raise ConfigError(f"--domain-id: {domain_id} is outside 0..232")
+        os.environ["ROS_DOMAIN_ID"] = str(int(domain_id))
+    common = {"scenario": str(config), "mode": mode, "executor": executor,
+              "dt": float(scenario.simulation.dt), "duration": float(scenario.simulation.duration),
+              "startup_timeout": float(startup_timeout)}
+    node_params = {k: dict(v) for k, v in (node_params or {}).items()}
+    if real_time_factor:
+        node_params.setdefault("plant", {})["real_time_factor"] = float(real_time_factor)
+    if timeout is None:
+        timeout = startup_timeout + (scenario.simulation.duration * 3 + 60 if mode == "realtime"
+                                     or real_time_factor else 3600.0)
+    if composed:
+        return _launch_composed(scenario, config, out, common, node_params, timeout, stream,
+                                on_running, summary)
+    return _launch_processes(scenario, out, common, node_params, timeout, stream, log_dir,
+                             on_running, summary)
+
+
+def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) -> LaunchResult:
+    from .summary import format_summary
+    if res.out is None or not res.out.exists():
+        return res
+    try:
+        s = summary_from_recording(res.out, scenario.simulation.duration)
+    except Exception as exc:       # a recording cut short may hold too little to summarize
+        _log(stream, f"launch: cannot summarize {res.out}: {exc}")
+        return res
+    res.summary = s
+    res.steps = s["samples"] - 1
+    if summary:
+        if "realtime" in title:
+            head = f"{scenario.name} ({s['samples']} controller samples in real time) [{title}]"
+        else:
+            rate = res.steps / res.run_time if res.run_time else 0.0
+            head = (f"{scenario.name} ({res.steps} steps in {res.run_time or 0:.2f} s, "
+                    f"{rate:,.0f} steps/s) [{title}]")
+        print(format_summary(s, head))
+        print(f"  recording      : {res.out}")
+    if res.status == 0 and not s["bounded"]:
+        res.status = 3
+    return res
+
+
+def _launch_processes(scenario, out, common, node_params, timeout, stream, log_dir, on_running,
+                      summary) -> LaunchResult:
+    import rclpy
+    from rclpy.context import Context
+    t0 = time.perf_counter()
+    specs = node_specs(scenario, out, node_params)
+    logs = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="hyst_adaptive_launch_"))
+    logs.mkdir(parents=True, exist_ok=True)
+    params_file = logs / "params.yaml"
+    params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": common}}))
+    res = LaunchResult(status=1, out=out, logs=logs)
+    procs: dict[str, subprocess.Popen] = {}
+    errs: dict[str, Path] = {}
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    monitor = None
+    started = None
+    previous = None
+    interrupted: list = []
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor(context=ctx)
+    try:
+        monitor = _Monitor(ctx)
+        ex.add_node(monitor.node)
+        for s in specs:
+            errs[s.role] = logs / f"{s.role}.log"
+            with open(errs[s.role], "wb") as fh:
+                procs[s.role] = subprocess.Popen(
+                    s.argv(sys.executable, str(params_file)), stdout=fh, stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_pdeathsig)
+        res.pids = {r: p.pid for r, p in procs.items()}
+        _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(procs)} processes "
+                     f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')}, logs {logs})")
+        deadline = time.monotonic() + timeout
+        last_report = time.monotonic()
+        previous = _catch_sigint(lambda: interrupted.append(1))
+        while True:
+            ex.spin_once(timeout_sec=0.02)
+            if interrupted:
+                raise KeyboardInterrupt
+            plant = monitor.states.get("plant", {})
+            if started is None and plant.get("state") in ("running", "finished"):
+                started = time.perf_counter()
+                res.connect_time = started - t0
+                _log(stream, f"launch: all {len(procs)} nodes connected after "
+                             f"{res.connect_time:.2f} s; running")
+                if on_running is not None:
+                    on_running(res)
+            dead = [(r, p.returncode) for r, p in procs.items() if p.poll() is not None]
+            rec_done = [d for d in dead if d[0] == "recorder" and d[1] == 0]
+            if rec_done:
+                res.run_time = time.perf_counter() - (started or t0)
+                res.status = 0
+                break
+            if dead:
+                role, code = dead[0]
+                tail = _tail(errs[role])
+                if role == "plant" and code == 3:
+                    res.message = (f"launch: start barrier failed: "
+                                   f"{plant.get('_message') or 'nodes not connected'}")
+                else:
+                    res.message = (f"launch: node {role} (pid {procs[role].pid}) died: "
+                                   f"{describe_exit(code)}; stopping the others")
+                _log(stream, res.message + (f"\n    last output of {role}:\n{tail}" if tail else ""))
+                res.status = 1
+                res.run_time = time.perf_counter() - (started or t0)
+                break
+            now = time.monotonic()
+            if now > deadline:
+                waiting = [f"{r}: {v.get('_message')}" for r, v in monitor.states.items()
+                           if v.get("state") != "running"]
+                res.message = (f"launch: timed out after {timeout:.0f} s"
+                               + (f" ({'; '.join(waiting)})" if waiting else ""))
+                _log(stream, res.message)
+                res.status = 124
+                res.run_time = time.perf_counter() - (started or t0)
+                break
+            if now - last_report > 2.0 and stream is not None:
+                last_report = now
+                if started is None:
+                    waiting = sorted(r for r, v in monitor.states.items()
+                                     if v.get("state") == "waiting")
+                    unseen = [s.role for s in specs if s.role not in monitor.states]
+                    _log(stream, "launch: waiting for " + ", ".join(waiting + unseen)
+                         if waiting or unseen else "launch: waiting for the start barrier")
+                elif plant.get("step"):
+                    _log(stream, f"launch: step {plant.get('step')}/{plant.get('steps')}"
+                                 + (f" ({plant['steps_per_s']} steps/s)"
+                                    if "steps_per_s" in plant else ""))
+    except KeyboardInterrupt:
+        res.status = 130
+        res.message = "launch: interrupted; stopping the nodes (the recording is finalized)"
+        _log(stream, res.message)
+        res.run_time = time.perf_counter() - (started or t0)
+    finally:
+        _restore_sigint(previous)
+        codes = _stop_all(procs, stream)
+        if monitor is not None:
+            monitor.node.destroy_node()
+        ex.shutdown()
+        rclpy.try_shutdown(context=ctx)
+        for role, code in codes.items():
+            if code not in (0, None) and res.status == 0 and role != "recorder":
+                _log(stream, f"launch: {role} exited with {describe_exit(code)} while stopping")
+    res.wall_time = time.perf_counter() - t0
+    return _finish_result(res, scenario, stream, f"node stack, {common['mode']}, "
+                          f"{len(procs)} processes", summary)
+
+
+def _catch_sigint(action):
+    """Ctrl-C runs ``action`` instead of raising inside an executor (main thread only)."""
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGINT, lambda signum, frame: action())
+
+
+def _restore_sigint(previous) -> None:
+    if previous is not None:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _stop_all(procs: dict, stream, grace: float = 5.0) -> dict:
+    """SIGINT every child still running, then SIGTERM, then SIGKILL (only our own PIDs)."""
+    for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+        alive = [p for p in procs.values() if p.poll() is None]
+        if not alive:
+            break
+        if sig != signal.SIGINT:
+            _log(stream, f"launch: {len(alive)} node(s) did not stop; sending {sig.name}")
+        for p in alive:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        end = time.monotonic() + wait
+        for p in alive:
+            try:
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    return {r: p.poll() for r, p in procs.items()}
+
+
+def build_composed(scenario, config, out, common, node_params, context):
+    """The stack's node objects, all in this process (sharing one loaded scenario)."""
+    from rclpy.parameter import Parameter
+
+    from .nodes.actuator_node import ActuatorNode
+    from .nodes.controller_node import ControllerNode
+    from .nodes.fault_injector_node import FaultInjectorNode
+    from .nodes.plant_node import PlantNode
+    from .nodes.recorder_node import RecorderNode
+
+    def overrides(role, extra=None):
+        p = dict(common)
+        key = "actuator" if role.startswith("actuator_") else role
+        p.update(node_params.get(key, {}))
+        p.update(node_params.get(role, {}))
+        p.update(extra or {})
+        return [Parameter(k, value=v) for k, v in p.items()]
+
+    nodes = [PlantNode(scenario=scenario, context=context, parameter_overrides=overrides("plant")),
+             ControllerNode(scenario=scenario, context=context,
+                            parameter_overrides=overrides("controller"))]
+    for i in range(1, scenario.m + 1):
+        nodes.append(ActuatorNode(index=i, scenario=scenario, context=context,
+                                  parameter_overrides=overrides(f"actuator_{i}", {"index": i})))
+    nodes.append(FaultInjectorNode(scenario=scenario, context=context,
+                                   parameter_overrides=overrides("fault_injector")))
+    nodes.append(RecorderNode(scenario=scenario, context=context,
+                              parameter_overrides=overrides("recorder", {"output": str(out)})))
+    return nodes
+
+
+def _launch_composed(scenario, config, out, common, node_params, timeout, stream, on_running,
+                     summary) -> LaunchResult:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.task import Future
+
+    from .nodes.base import make_executor, quiet_gc
+    t0 = time.perf_counter()
+    res = LaunchResult(status=1, out=out)
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    nodes = []
+    executor = None
+    try:
+        nodes = build_composed(scenario, config, out, common, node_params, ctx)
+        quiet_gc()
+        plant, recorder = nodes[0], nodes[-1]
+        executor = make_executor(common["executor"], context=ctx)
+        for n in nodes:
+            executor.add_node(n)
+        _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(nodes)} nodes composed in "
+                     f"one process on one {type(executor).__name__} "
+                     f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')})")
+        stop = Future()
+        plant.done.add_done_callback(lambda f: stop.done() or stop.set_result(("plant", f.result())))
+        recorder.done.add_done_callback(
+            lambda f: stop.done() or stop.set_result(("recorder", f.result())))
+        # Ctrl-C: a KeyboardInterrupt raised inside a callback run by the EventsExecutor's C++
+        # loop comes out as a pybind11 RuntimeError (seen here), so SIGINT only sets the stop
+        # future and the loop below ends within 0.5 s.
+        previous = _catch_sigint(lambda: stop.done() or stop.set_result(("interrupt", None)))
+        try:
+            deadline = time.monotonic() + timeout
+            while not plant.started and not stop.done() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            started = time.perf_counter()
+            res.connect_time = started - t0
+            if plant.started and not stop.done():
+                _log(stream, f"launch: connected after {res.connect_time:.2f} s; running")
+                if on_running is not None:
+                    on_running(res)
+            while not stop.done() and time.monotonic() < deadline:
+                executor.spin_until_future_complete(
+                    stop, timeout_sec=max(0.0, min(0.5, deadline - time.monotonic())))
+        finally:
+            _restore_sigint(previous)
+        res.run_time = time.perf_counter() - started
+        if stop.done() and stop.result()[0] == "interrupt":
+            raise KeyboardInterrupt
+        if stop.done() and stop.result()[0] == "recorder":
+            res.status = 0
+        elif stop.done():
+            res.message = f"launch: start barrier failed: {plant.detail}"
+            res.status = 1
+        else:
+            res.message = f"launch: timed out after {timeout:.0f} s"
+            res.status = 124
+        if res.message:
+            _log(stream, res.message)
+    except KeyboardInterrupt:
+        res.status = 130
+        res.message = "launch: interrupted; the recording is finalized"
+        _log(stream, res.message)
+    finally:
+        for n in nodes:
+            n.close()
+        if executor is not None:
+            executor.shutdown()
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    res.wall_time = time.perf_counter() - t0
+    return _finish_result(res, scenario, stream, f"node stack, {common['mode']}, composed",
+                          summary)

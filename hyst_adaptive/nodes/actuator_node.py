@@ -1,0 +1,230 @@
+"""actuator_node: one hysteretic actuator (eq. 2) with its failure map (eq. 4).
+
+Run one process per actuator, each in its own namespace with its ``index``:
+``ros2 run hyst_adaptive actuator_node --ros-args -r __ns:=/actuator_2 -p index:=2 ...``.
+It takes its element u_ci of /controller/command, moves the core's ``HystereticActuator`` and
+publishes /actuator_<i>/output (u, v); its health goes to /diagnostics.
+
+Faults come only from the fault injector's /faults/plan. In lockstep the actuator handles the
+command of sample k only once the plan's release horizon covers k, so a fault takes effect at
+exactly the sample the injector assigned (the first t_k >= t_f, as in ``simulate``).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import JointState
+
+from ..actuator import HystereticActuator
+from ..failure import FailureState, Fault
+from ..recording import TOPIC_COMMAND, actuator_topic
+from . import messages as M
+from .base import ERROR, OK, WARN, StackNode, run_node
+from .params import declare
+
+__all__ = ["ActuatorNode", "main"]
+
+_EPS = 1e-9
+
+
+class ActuatorNode(StackNode):
+
+    def __init__(self, index: int | None = None, **kw):
+        if index is not None and kw.get("namespace") is None:
+            kw["namespace"] = f"/actuator_{index}"
+        super().__init__("actuator", **kw)
+        sc = self.scenario
+        self.m = sc.m
+        self.index = declare(
+            self, "index", int(index or 1), f"Which actuator this is (1..m = 1..{sc.m}); its "
+            "topic is /actuator_<index>/output.", read_only=True, lo=1, hi=max(sc.m, 1))
+        if not 1 <= self.index <= sc.m:
+            from ..config import ConfigError
+            raise ConfigError(f"parameter index: {self.index} is not an actuator of the scenario "
+                              f"(1..{sc.m})")
+        self.role = f"actuator_{self.index}"
+        ns = self.get_namespace()
+        if ns not in ("/", f"/actuator_{self.index}"):
+            self.get_logger().warning(f"namespace {ns}: expected /actuator_{self.index}")
+        self.stale_periods = declare(
+            self, "stale_periods", 3, "Realtime: a command older than this many periods is stale "
+            "(reported; the actuator holds it).", lo=1, hi=100000)
+        self.input_timeout = declare(
+            self, "input_timeout", 0.1, "Realtime: seconds without a command before it is "
+            "reported as an ERROR.", lo=0.0, hi=3600.0)
+        self.actuator = HystereticActuator(sc.actuators[self.index - 1], self.index)
+        self._col = self.index - 1
+        self.out_pub = self.create_publisher(JointState, actuator_topic(self.index),
+                                             M.step_qos(self.lockstep))
+        self._out = M.VectorMsg(("u", "v"))
+        self.cmd_sub = self.create_subscription(
+            JointState, TOPIC_COMMAND, self._on_command_lockstep if self.lockstep
+            else self._on_command, M.step_qos(self.lockstep) if self.lockstep else M.LATEST_QOS,
+            raw=True)
+        self.plan_sub = self.create_subscription(DiagnosticArray, M.TOPIC_PLAN, self._on_plan,
+                                                 M.LATCHED_QOS)
+        self.horizon = -1
+        self.plan_seen = False
+        self._entries: list[dict] = []     # this actuator's plan entries
+        self._applied = None               # the entry in force
+        self._pending = None               # lockstep command waiting for the horizon
+        self._applied_t = None             # sample/run time the entry in force took effect
+        self.samples = 0
+        # realtime
+        self._uc = None
+        self._uc_rx = None
+        self._timer = None
+        self._last_tick = None
+        self.ticks = 0
+        self.missed = 0
+        self.finished = False
+
+    def missing(self) -> list[str]:
+        miss = []
+        if self.cmd_sub.get_publisher_count() < 1:
+            miss.append(f"publisher of {TOPIC_COMMAND}")
+        if self.out_pub.get_subscription_count() < 1:
+            miss.append(f"subscriber of {actuator_topic(self.index)}")
+        if not self.plan_seen:
+            miss.append(f"fault plan on {M.TOPIC_PLAN}")
+        return miss
+
+    # ------------------------------------------------------------------ faults
+    def _on_plan(self, msg: DiagnosticArray) -> None:
+        horizon, _gen, entries = M.parse_plan(msg)
+        self._entries = [e for e in entries if e["actuator"] == self.index]
+        self.horizon = horizon
+        self.plan_seen = True
+        if self._pending is not None and self.step_of(self._pending[0]) <= horizon:
+            pending, self._pending = self._pending, None
+            self._handle(*pending)
+
+    def _active(self, k: int | None, t: float):
+        """The plan entry in force at sample k (lockstep) or run time t (realtime)."""
+        act = None
+        for e in self._entries:
+            if k is not None:
+                on = e["step"] <= k and (e["repaired_step"] is None or e["repaired_step"] > k)
+            else:
+                on = e["time"] <= t + _EPS and (e["repaired_time"] is None
+                                               or e["repaired_time"] > t + _EPS)
+            if on:
+                act = e
+        return act
+
+    def _apply_faults(self, k: int | None, t: float) -> None:
+        e = self._active(k, t)
+        if e is self._applied or (e is not None and self._applied is not None
+                                  and _same(e, self._applied)):
+            return
+        if self._applied is not None:         # test-rig repair: back to a healthy failure map
+            self.actuator.failure = FailureState()
+        if e is not None:
+            self.actuator.fail(Fault(self.index, e["time"], e["rho"], e["u_stuck"], e["source"]))
+        self._applied = e
+        self._applied_t = t
+        self._report_health(t)
+
+    def _report_health(self, t: float) -> None:
+        f = self.actuator.failure.fault
+        if f is None:
+            self.set_state(self.state, OK, f"normal (repaired at t = {t:g} s)")
+        elif f.total:
+            self.set_state(self.state, ERROR, f"stuck at {f.u_stuck:g} since t = {t:g} s "
+                           f"({f.source})")
+        else:
+            self.set_state(self.state, WARN, f"partial loss rho = {f.rho:g} since t = {t:g} s "
+                           f"({f.source})")
+
+    # ------------------------------------------------------------------ lockstep
+    def _on_command_lockstep(self, data: bytes) -> None:
+        ns, uc = M.decode_vector(data)
+        if self.step_of(ns) > self.horizon:
+            self._pending = (ns, uc)            # released by the next plan
+            return
+        self._handle(ns, uc)
+
+    def _handle(self, ns: int, ucs) -> None:
+        k = self.step_of(ns)
+        self._apply_faults(k, k * self.dt)
+        uc = ucs[self._col]
+        u, v = self.actuator.step(uc) if math.isfinite(uc) else (math.nan, math.nan)
+        self.out_pub.publish(self._out.fill(ns, (u, v)))
+        self.samples += 1
+
+    # ------------------------------------------------------------------ realtime
+    def _on_command(self, data: bytes) -> None:
+        self._uc = M.decode_vector(data)[1][self._col]
+        self._uc_rx = time.monotonic_ns()
+
+    def on_start(self) -> None:
+        if not self.lockstep:
+            self._timer = self.create_timer(self.dt, self._tick, clock=self._wall)
+
+    def _tick(self) -> None:
+        now = self.run_ns()
+        if now < 0 or self.finished:
+            return
+        mono = time.monotonic_ns()
+        if self._last_tick is not None and mono - self._last_tick > 1.5 * self.dt_ns:
+            self.missed += int(round((mono - self._last_tick) / self.dt_ns)) - 1
+        self._last_tick = mono
+        self.ticks += 1
+        t = now * 1e-9
+        self._apply_faults(None, t)
+        if self._uc is None:
+            if self.actuator.failure.fault is None:
+                self._report(ERROR if t > self.input_timeout else WARN,
+                             f"no {TOPIC_COMMAND} yet: holding u_c = {self.actuator.hysteresis.uc:g}")
+            u, v = self.actuator.output
+        else:
+            age = mono - self._uc_rx
+            if age > self.stale_periods * self.dt_ns and self.actuator.failure.fault is None:
+                self._report(ERROR if age > self.input_timeout * 1e9 else WARN,
+                             f"{TOPIC_COMMAND} stale ({age * 1e-6:.1f} ms old): holding it")
+            elif self.actuator.failure.fault is None and self.level != OK:
+                self._report(OK, "normal")
+            u, v = (self.actuator.step(self._uc) if math.isfinite(self._uc)
+                    else (math.nan, math.nan))
+        self.out_pub.publish(self._out.fill(now, (u, v)))
+        self.samples += 1
+        if t >= self.duration:
+            self.finished = True
+            self._timer.cancel()
+            self.set_state("finished", self.level, self.detail)
+
+    def _report(self, level: int, detail: str) -> None:
+        if level != self.level or detail.split(" (")[0] != self.detail.split(" (")[0]:
+            self.set_state(self.state, level, detail)
+
+    def apply_parameter(self, name, value) -> None:
+        super().apply_parameter(name, value)
+        if name in ("stale_periods", "input_timeout"):
+            setattr(self, name, value)
+
+    def extra_values(self) -> dict:
+        f = self.actuator.failure
+        v = {"health": f.health, "rho": repr(f.rho), "u_stuck": repr(f.u_stuck),
+             "samples": self.samples, "horizon_step": self.horizon}
+        if f.fault is not None:
+            v.update(fault_time=repr(f.fault.time), fault_source=f.fault.source,
+                     applied_time=repr(self._applied_t))
+        if not self.lockstep:
+            v.update(ticks=self.ticks, missed_periods=self.missed)
+        return v
+
+
+def _same(a: dict, b: dict) -> bool:
+    keys = ("step", "kind", "rho", "u_stuck", "source", "repaired_step")
+    return all(a.get(k) == b.get(k) for k in keys)
+
+
+def main(args=None):
+    sys.exit(run_node(ActuatorNode, args))
+
+
+if __name__ == "__main__":
+    main()

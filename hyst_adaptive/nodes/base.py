@@ -1,0 +1,262 @@
+"""What every node of the stack shares: scenario parameters, time mode, readiness, diagnostics.
+
+Each node declares ``scenario`` (the YAML that ``hyst-adaptive simulate`` takes) plus a few
+overridable parameters, loads the scenario with the core's ``load_scenario`` and reports its
+state on ``/diagnostics`` (``waiting`` until every topic it needs is matched, then ``ready``,
+``running`` once the plant has started the run, ``finished``). The plant starts the run when
+every node of the stack reports ready (the start barrier), by publishing ``/stack/start``.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from ..config import ConfigError, Scenario, load_scenario
+from . import messages as M
+from .params import EXECUTORS, MODES, declare, ok, refuse
+
+__all__ = ["StackNode", "make_executor", "run_node", "OK", "WARN", "ERROR", "STALE"]
+
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+_NS = 1_000_000_000
+
+
+def make_executor(kind: str = "events", context=None):
+    """``events``: rclpy.experimental.EventsExecutor (measured fastest here and correct with sim
+    time); ``single``: SingleThreadedExecutor."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if kind == "single":
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {kind!r}")
+
+
+def resolve_scenario(scenario: Scenario, dt: float, duration: float) -> Scenario:
+    changes = {}
+    if dt > 0 and dt != scenario.simulation.dt:
+        changes["dt"] = dt
+    if duration > 0 and duration != scenario.simulation.duration:
+        changes["duration"] = duration
+    return scenario.replace(**changes) if changes else scenario
+
+
+class StackNode(Node):
+    """Base class: common parameters, scenario, time mode, readiness and diagnostics."""
+
+    #: key of this node in the stack (DiagnosticStatus.hardware_id), e.g. "plant", "actuator_2"
+    role = "node"
+
+    def __init__(self, node_name: str, *, scenario: Scenario | None = None, context=None,
+                 namespace: str | None = None, parameter_overrides=None, cli_args=None):
+        super().__init__(node_name, context=context, namespace=namespace,
+                         parameter_overrides=parameter_overrides, cli_args=cli_args)
+        self.scenario_path = declare(
+            self, "scenario", "", "Scenario YAML file, the same file `hyst-adaptive simulate` "
+            "takes (plant, actuators, controller, reference, faults, simulation).", read_only=True)
+        self.mode = declare(
+            self, "mode", "lockstep", "lockstep: deterministic, sim time owned by the plant, "
+            "equals `simulate` step for step; realtime: every node on its own wall timer.",
+            read_only=True, choices=MODES)
+        dt = declare(self, "dt", 0.0, "Control period [s]; 0 keeps the scenario's simulation.dt.",
+                     read_only=True, lo=0.0, hi=1.0)
+        duration = declare(self, "duration", 0.0, "Run duration [s]; 0 keeps the scenario's "
+                           "simulation.duration.", read_only=True, lo=0.0, hi=1e7)
+        self.executor_kind = declare(
+            self, "executor", "events", "Executor used by this node's process: events "
+            "(rclpy.experimental.EventsExecutor, fastest here) or single "
+            "(SingleThreadedExecutor).", read_only=True, choices=EXECUTORS)
+        self.startup_timeout = declare(
+            self, "startup_timeout", 30.0, "Seconds to wait for the other nodes of the stack "
+            "before reporting an error (the plant then exits with status 3).", lo=0.5, hi=3600.0)
+        self.diagnostics_period = declare(
+            self, "diagnostics_period", 1.0, "Seconds between /diagnostics reports while running "
+            "(changes of state are reported at once).", lo=0.05, hi=60.0)
+        for name, value, allowed in (("mode", self.mode, MODES),
+                                     ("executor", self.executor_kind, EXECUTORS)):
+            if value not in allowed:
+                raise ConfigError(f"parameter {name}: must be one of {', '.join(allowed)}, "
+                                  f"got {value!r}")
+        if scenario is None:
+            if not self.scenario_path:
+                raise ConfigError("parameter scenario: give the scenario YAML, e.g. "
+                                  "--ros-args -p scenario:=config/paper_stuck.yaml")
+            scenario = load_scenario(self.scenario_path)
+        self.scenario = resolve_scenario(scenario, dt, duration)
+        self.dt = self.scenario.simulation.dt
+        self.steps = self.scenario.simulation.steps          # N: samples k = 0..N
+        self.duration = self.scenario.simulation.duration
+        self.dt_ns = int(round(self.dt * 1e9))
+        self.lockstep = self.mode == "lockstep"
+        if self.lockstep:
+            self.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_pub = self.create_publisher(DiagnosticArray, M.TOPIC_DIAGNOSTICS, M.DIAG_QOS)
+        self.state = "waiting"
+        self.level = OK
+        self.detail = "starting"
+        self.epoch_ns: int | None = None       # realtime: wall (system) time of t = 0
+        self.started = False
+        self.done = Future()                   # set by nodes that finish on their own
+        self._created = time.monotonic()
+        self._last_diag = 0.0
+        self._last_sent = None
+        self._start_sub = self.create_subscription(ClockMsg, M.TOPIC_START, self._on_start_msg,
+                                                   M.LATCHED_QOS)
+        self._wall_timer = self.create_timer(0.05, self._wall_tick, clock=self._wall)
+
+    # ------------------------------------------------------------------ parameters
+    def _on_set_parameters(self, params):
+        for p in params:
+            reason = self.validate_parameter(p.name, p.value)
+            if reason:
+                return refuse(reason)
+        for p in params:
+            self.apply_parameter(p.name, p.value)
+        return ok()
+
+    def validate_parameter(self, name, value) -> str | None:
+        """Reason to refuse ``name = value``, or None. Read-only ones rclpy refuses itself."""
+        return None
+
+    def apply_parameter(self, name, value) -> None:
+        if name == "startup_timeout":
+            self.startup_timeout = value
+        elif name == "diagnostics_period":
+            self.diagnostics_period = value
+
+    # ------------------------------------------------------------------ time
+    def wall_ns(self) -> int:
+        return time.time_ns()
+
+    def run_ns(self) -> int:
+        """Realtime: nanoseconds since the run's t = 0 (negative before it)."""
+        return time.time_ns() - (self.epoch_ns or 0)
+
+    def step_of(self, ns: int) -> int:
+        """The sample index k of a lockstep stamp t_k = k dt."""
+        return int(round(ns / self.dt_ns))
+
+    def step_ns(self, k: int) -> int:
+        from ..recording import time_ns
+        from ..simulator import step_time
+        return time_ns(step_time(k, self.dt))
+
+    # ------------------------------------------------------------------ readiness
+    def missing(self) -> list[str]:
+        """What this node still waits for (topics not matched yet); empty when connected."""
+        return []
+
+    def extra_values(self) -> dict:
+        return {}
+
+    def _on_start_msg(self, msg: ClockMsg) -> None:
+        if self.started:
+            return
+        self.epoch_ns = msg.clock.sec * _NS + msg.clock.nanosec
+        self.started = True
+        self.set_state("running", OK, "run started")
+        self.on_start()
+
+    def on_start(self) -> None:
+        """Called once when the run starts (lockstep and realtime)."""
+
+    def set_state(self, state: str, level: int = OK, detail: str = "") -> None:
+        changed = (state, level, detail) != (self.state, self.level, self.detail)
+        self.state, self.level, self.detail = state, level, detail
+        if changed:
+            self.publish_diagnostics()
+
+    def _wall_tick(self) -> None:
+        now = time.monotonic()
+        if self.state in ("waiting", "ready"):
+            miss = self.missing()
+            if miss:
+                waited = now - self._created
+                if waited > self.startup_timeout:
+                    self.set_state("waiting", ERROR, f"not connected after {waited:.0f} s: "
+                                   + ", ".join(miss))
+                else:
+                    self.set_state("waiting", OK, "waiting for " + ", ".join(miss))
+            elif self.state == "waiting":
+                self.set_state("ready", OK, "connected")
+            self.on_waiting()
+            period = 0.1                           # the start barrier listens for these
+        else:
+            period = self.diagnostics_period
+        if now - self._last_diag >= period:
+            self.publish_diagnostics()
+
+    def on_waiting(self) -> None:
+        """Called every 50 ms of wall time until the run starts."""
+
+    def diagnostic_status(self) -> DiagnosticStatus:
+        values = {"state": self.state, "mode": self.mode}
+        values.update(self.extra_values())
+        return M.status(self.get_fully_qualified_name(), self.role, self.level, self.detail,
+                        values)
+
+    def publish_diagnostics(self, extra: list | None = None) -> None:
+        self._last_diag = time.monotonic()
+        arr = DiagnosticArray()
+        M.set_time(arr.header.stamp, self.get_clock().now().nanoseconds)
+        arr.status = [self.diagnostic_status()] + list(extra or [])
+        try:
+            self._diag_pub.publish(arr)
+        except Exception:  # context already shut down while stopping
+            pass
+
+    def close(self) -> None:
+        """Release files etc. before destroy_node (the recorder finalizes its MCAP here)."""
+
+
+def quiet_gc() -> None:
+    """Move everything allocated so far (sympy's expression graphs, lambdified code) out of the
+    garbage collector's view: a full collection over it stalled a 1 kHz loop for ~30 ms."""
+    import gc
+    gc.collect()
+    gc.freeze()
+
+
+def run_node(factory, args=None) -> int:
+    """The Jazzy main pattern for one node in its own process; returns the exit status."""
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = factory()
+        quiet_gc()
+        executor = make_executor(node.executor_kind)
+        executor.add_node(node)
+        # rclpy 7.1.6's EventsExecutor livelocks in spin_until_future_complete without a
+        # timeout (no callback ever runs, SIGINT is never seen): always give one.
+        while not node.done.done():
+            executor.spin_until_future_complete(node.done, timeout_sec=0.5)
+        status = int(node.done.result() or 0) if node.done.done() else 0
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ConfigError, ParameterException) as exc:
+        print(f"[{getattr(factory, '__name__', 'node')}] configuration error: {exc}",
+              file=sys.stderr)
+        status = 2
+    except Exception:
+        # SIGTERM shuts the context down under a running callback (RCLError etc.): a clean stop
+        if node is not None and node.context.ok():
+            raise
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status

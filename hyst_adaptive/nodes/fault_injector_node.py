@@ -1,0 +1,381 @@
+"""fault_injector_node: the single place where actuator faults enter the stack.
+
+Faults come from the scenario's schedule and from runtime requests, both validated by the core's
+``FaultBook`` (Remark 2: an actuator fails once; Assumption 1: at most m - 1 total failures).
+The interface is plain ROS 2 parameters (rcl_interfaces services every node has):
+
+* ``actuator_<i>.stuck`` (double): stuck value u_k of a total failure; NaN = not stuck.
+* ``actuator_<i>.rho`` (double in [0, 1]): remaining effectiveness; 1 = normal; 0 <= rho < 1 is
+  a failure (eq. 4). Setting 1.0 is a repair, refused unless ``allow_repair`` (test rig).
+* ``actuator_<i>.at`` (double): time [s] at which the fault takes effect, set together with
+  stuck/rho in one ``set_parameters_atomically`` call; -1 (or not given) = now.
+
+``ros2 param set /fault_injector actuator_2.stuck 4.5`` injects at once; a refused request
+returns ``successful: false`` with the reason and changes nothing. ``~/list_faults``
+(std_srvs/Trigger) returns the health of every actuator as JSON. Accepted faults are published on
+/faults/events (recording format) when they take effect, and as the cumulative plan on
+/faults/plan that the actuators follow.
+
+Lockstep: the injector releases samples to the actuators in blocks (``fault_lead_steps``, the
+plan's horizon); a fault requested for "now" takes effect at the first sample not yet released,
+so it lands on one deterministic sample in every actuator and in the recording.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_srvs.srv import Trigger
+
+from ..config import ConfigError
+from ..failure import Fault, FaultBook, FaultError, check_faults
+from ..recording import TOPIC_FAULT_EVENTS
+from ..simulator import step_time
+from . import messages as M
+from .base import ERROR, OK, WARN, StackNode, run_node
+from .params import declare, ok, refuse
+
+__all__ = ["FaultInjectorNode", "main", "effective_step"]
+
+_EPS = 1e-9
+_FIELDS = ("stuck", "rho", "at")
+
+
+def effective_step(t: float, dt: float) -> int:
+    """The first sample k with t_k >= t (within the FaultBook's 1e-9 s), as ``simulate``."""
+    k = max(0, int(math.ceil((t - _EPS) / dt)))
+    while k > 0 and step_time(k - 1, dt) >= t - _EPS:
+        k -= 1
+    while step_time(k, dt) < t - _EPS:
+        k += 1
+    return k
+
+
+class FaultInjectorNode(StackNode):
+    role = "fault_injector"
+
+    def __init__(self, **kw):
+        self._internal = True                  # declarations are not requests
+        super().__init__("fault_injector", **kw)
+        sc = self.scenario
+        self.m = sc.m
+        self.allow_repair = declare(
+            self, "allow_repair", False, "Test rig only: allow setting actuator_<i>.rho back to "
+            "1.0 to repair an actuator (the paper's actuators never recover, Remark 2).",
+            read_only=True)
+        self.lead = declare(
+            self, "fault_lead_steps", 200, "Lockstep: samples released to the actuators ahead of "
+            "the plant; a fault requested for 'now' takes effect at the first unreleased sample.",
+            read_only=True, lo=2, hi=1_000_000)
+        sched = {f.actuator: f for f in sc.faults}
+        for i in range(1, self.m + 1):
+            f = sched.get(i)
+            declare(self, f"actuator_{i}.stuck", f.u_stuck if f is not None and f.total
+                    else math.nan, f"Actuator {i} stuck at this value u_k (total failure, "
+                    f"rho = 0, eq. 4); NaN = not stuck. Setting it injects the fault.")
+            declare(self, f"actuator_{i}.rho", f.rho if f is not None else 1.0,
+                    f"Actuator {i} effectiveness rho (eq. 4): 1 = normal, 0 <= rho < 1 = failure. "
+                    f"Setting it injects a partial loss (1.0 = repair, test rig only).",
+                    lo=0.0, hi=1.0)
+            declare(self, f"actuator_{i}.at", f.time if f is not None else -1.0,
+                    f"Time [s] at which actuator {i}'s fault takes effect; -1 = at once. Set it "
+                    f"together with stuck or rho (set_parameters_atomically).",
+                    lo=-1.0, hi=1e7)
+        self.book = FaultBook(self.m)
+        self.entries: list[dict] = []
+        self.generation = 0
+        self.horizon = self.lead if self.lockstep else self.steps
+        self.horizon = min(self.horizon, self.steps)
+        self.k_now = -1
+        self.refused = 0
+        self._announced: set[int] = set()
+        self._event_timers = []
+        self.events_pub = self.create_publisher(DiagnosticArray, TOPIC_FAULT_EVENTS, M.EVENTS_QOS)
+        # warm up the event encoder (rosbags type store, first use ~15 ms) before the run
+        M.fault_event_msg(0, {"actuator": 1, "kind": "stuck", "value": 0.0, "rho": 0.0,
+                              "u_stuck": 0.0, "source": "schedule", "requested_time": 0.0,
+                              "step": 0, "t": 0.0})
+        self.plan_pub = self.create_publisher(DiagnosticArray, M.TOPIC_PLAN, M.LATCHED_QOS)
+        try:
+            for f in self._schedule_from_parameters():
+                self._accept(f, requested=f.time)
+        except FaultError as exc:
+            raise ConfigError(f"fault schedule: {exc}") from None
+        if self.lockstep:
+            self.clock_sub = self.create_subscription(ClockMsg, "/clock", self._on_clock,
+                                                      M.step_qos(self.lockstep), raw=True)
+        else:
+            # realtime: the event carries the time the actuator really applied the fault (its
+            # tick), reported on /diagnostics; a plan that reaches a starved actuator late must
+            # not make the recording claim an earlier effect
+            self.diag_sub = self.create_subscription(DiagnosticArray, M.TOPIC_DIAGNOSTICS,
+                                                     self._on_diagnostics, M.DIAG_QOS)
+        self.list_srv = self.create_service(Trigger, "~/list_faults", self._on_list)
+        self.add_post_set_parameters_callback(self._after_set)
+        self._internal = False
+        self._publish_plan()
+
+    # ------------------------------------------------------------------ schedule
+    def _schedule_from_parameters(self) -> list[Fault]:
+        out = []
+        for i in range(1, self.m + 1):
+            stuck = self.get_parameter(f"actuator_{i}.stuck").value
+            rho = self.get_parameter(f"actuator_{i}.rho").value
+            at = self.get_parameter(f"actuator_{i}.at").value
+            if math.isnan(stuck) and rho == 1.0:
+                continue
+            t = max(at, 0.0)
+            if not math.isnan(stuck):
+                out.append(Fault(i, t, 0.0 if rho == 1.0 else rho, stuck, "schedule"))
+            else:
+                out.append(Fault(i, t, rho, 0.0, "schedule"))
+        check_faults(out, self.m, field="fault schedule")
+        return out
+
+    # ------------------------------------------------------------------ time
+    def now_s(self) -> float:
+        """Lockstep: the first sample not yet released; realtime: the run time."""
+        if self.lockstep:
+            return step_time(self.horizon + 1, self.dt)
+        return max(self.run_ns() * 1e-9, 0.0) if self.started else 0.0
+
+    def _accept(self, fault: Fault, requested: float) -> dict:
+        now = self.now_s() if fault.source == "service" else None
+        f = self.book.request(fault, now=now)
+        k = effective_step(f.time, self.dt)
+        e = {"actuator": f.actuator, "kind": f.kind, "rho": f.rho, "u_stuck": f.u_stuck,
+             "source": f.source, "requested_time": float(requested),
+             "time": step_time(k, self.dt) if self.lockstep else f.time, "step": k,
+             "repaired_step": None, "repaired_time": None, "fault": f}
+        self.entries.append(e)
+        self.generation += 1
+        if not self.lockstep and self.started:
+            self._arm_event_timer(len(self.entries) - 1)
+        return e
+
+    # ------------------------------------------------------------------ requests
+    def validate_parameter(self, name, value):   # only for non-fault parameters (see below)
+        return None
+
+    def _on_set_parameters(self, params):
+        if self._internal:
+            return ok()
+        groups: dict[int, dict] = {}
+        others = []
+        for p in params:
+            head, _, tail = p.name.partition(".")
+            if head.startswith("actuator_") and tail in _FIELDS:
+                groups.setdefault(int(head.split("_")[1]), {})[tail] = p.value
+            else:
+                others.append(p)
+        result = super()._on_set_parameters(others)
+        if not result.successful or not groups:
+            return result
+        try:
+            plan = [self._request_of(i, g) for i, g in sorted(groups.items())]
+            faults = [f for kind, f, _ in plan if kind == "fault"]
+            if faults:
+                check_faults(self.book.accepted + faults, self.m, field="fault request")
+        except FaultError as exc:
+            self.refused += 1
+            self.get_logger().warning(f"refused: {exc}")
+            return refuse(str(exc))
+        self._accepted_now = []
+        for kind, f, requested in plan:
+            if kind == "repair":
+                self._repair(f)
+            else:
+                e = self._accept(f, requested)
+                self._accepted_now.append(e)
+                self.get_logger().info(f"accepted: {f.describe()} -> takes effect at step "
+                                       f"{e['step']} (t = {e['time']:g} s)")
+        self._publish_plan()
+        return ok()
+
+    def _request_of(self, i: int, g: dict):
+        """One actuator's part of a request -> ("fault", Fault, requested) or ("repair", i, None)."""
+        if not 1 <= i <= self.m:
+            raise FaultError(f"actuator {i} does not exist (there are {self.m} actuators, "
+                             f"numbered 1..{self.m})")
+        if self.lockstep and self.k_now >= self.steps:
+            raise FaultError("the run has finished")
+        if set(g) == {"at"}:
+            raise FaultError(f"actuator_{i}.at alone changes nothing: set it together with "
+                             f"actuator_{i}.stuck or actuator_{i}.rho in one "
+                             f"set_parameters_atomically request")
+        at = g.get("at", -1.0)
+        if not (isinstance(at, float) and math.isfinite(at)):
+            raise FaultError(f"actuator_{i}.at = {at!r} is not finite")
+        if "rho" in g and g["rho"] == 1.0 and "stuck" not in g:
+            if not self.allow_repair:
+                raise FaultError(
+                    f"actuator {i}: rho = 1 would repair it, but actuators never return to normal "
+                    f"(Remark 2); repairs are a test-rig action: start the fault injector with "
+                    f"allow_repair:=true")
+            if not any(f.actuator == i for f in self.book.accepted):
+                raise FaultError(f"actuator {i} is normal: nothing to repair")
+            return ("repair", i, None)
+        prior = [f for f in self.book.accepted if f.actuator == i]
+        if prior:
+            raise FaultError(f"actuator {i} has already failed ({prior[0].describe()}); an "
+                             f"actuator fails only once and never returns to normal (Remark 2)")
+        stuck = g.get("stuck")
+        rho = g.get("rho", 0.0)
+        if stuck is None:
+            stuck = 0.0
+        now = self.now_s()
+        t = now if at < 0 else at
+        if t > self.duration + _EPS:
+            raise FaultError(f"t = {t:g} s is after the end of the run ({self.duration:g} s)")
+        fault = Fault(i, float(max(t, now)), float(rho), float(stuck), "service")
+        return ("fault", fault, float(t if at >= 0 else now))
+
+    def _after_set(self, params) -> None:
+        if self._internal:
+            return
+        new = getattr(self, "_accepted_now", [])
+        self._accepted_now = []
+        updates = []
+        for e in new:
+            i = e["actuator"]
+            updates += [Parameter(f"actuator_{i}.at", Parameter.Type.DOUBLE, float(e["time"])),
+                        Parameter(f"actuator_{i}.stuck", Parameter.Type.DOUBLE,
+                                  e["u_stuck"] if e["kind"] == "stuck" else math.nan),
+                        Parameter(f"actuator_{i}.rho", Parameter.Type.DOUBLE, float(e["rho"]))]
+        for i in getattr(self, "_repaired_now", []):
+            updates += [Parameter(f"actuator_{i}.at", Parameter.Type.DOUBLE, -1.0),
+                        Parameter(f"actuator_{i}.stuck", Parameter.Type.DOUBLE, math.nan),
+                        Parameter(f"actuator_{i}.rho", Parameter.Type.DOUBLE, 1.0)]
+        self._repaired_now = []
+        if updates:
+            self._internal = True
+            try:
+                self.set_parameters(updates)       # mirror what was accepted (effective time)
+            finally:
+                self._internal = False
+
+    def _repair(self, i: int) -> None:
+        now = self.now_s()
+        for e in self.entries:
+            if e["actuator"] == i and e["repaired_step"] is None:
+                e["repaired_step"] = effective_step(now, self.dt)
+                e["repaired_time"] = now
+        keep = [f for f in self.book.accepted if f.actuator != i]
+        self.book = FaultBook(self.m, keep)
+        self.generation += 1
+        self._repaired_now = getattr(self, "_repaired_now", []) + [i]
+        self.get_logger().warning(f"test rig: actuator {i} repaired at t = {now:g} s")
+        self.set_state(self.state, WARN, f"actuator {i} repaired at t = {now:g} s (test rig)")
+
+    # ------------------------------------------------------------------ plan and events
+    def _publish_plan(self) -> None:
+        ns = self.get_clock().now().nanoseconds
+        self.plan_pub.publish(M.plan_msg(ns, self.horizon, self.generation, self.entries))
+
+    def _on_clock(self, data: bytes) -> None:
+        k = self.step_of(M.cdr_stamp_ns(data))
+        self.k_now = k
+        for idx, e in enumerate(self.entries):
+            if idx not in self._announced and e["step"] <= k:
+                self._announce(idx)
+        if self.horizon < self.steps and self.horizon - k < self.lead // 2:
+            self.horizon = min(self.steps, k + self.lead)
+            self._publish_plan()
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            if not st.hardware_id.startswith("actuator_"):
+                continue
+            v = M.values_of(st)
+            if v.get("health") not in ("stuck", "loss") or v.get("applied_time") in (None,
+                                                                                   "None"):
+                continue
+            i = int(st.hardware_id.split("_")[1])
+            for idx, e in enumerate(self.entries):
+                if (idx not in self._announced and e["actuator"] == i and e["kind"] == v["health"]
+                        and e["repaired_time"] is None):
+                    self._announce(idx, float(v["applied_time"]))
+
+    def _announce(self, idx: int, applied: float | None = None) -> None:
+        self._announced.add(idx)
+        e = self.entries[idx]
+        f = e["fault"]
+        t = e["time"] if applied is None else applied
+        ev = {"t": t, "step": e["step"] if applied is None else int(round(t / self.dt)), "actuator": f.actuator, "kind": f.kind,
+              "value": f.value, "rho": f.rho, "u_stuck": f.u_stuck, "source": f.source,
+              "requested_time": e["requested_time"]}
+        from ..recording import time_ns
+        self.events_pub.publish(M.fault_event_msg(time_ns(t), ev))
+        lvl = ERROR if f.total else WARN
+        self.set_state(self.state, lvl, f"actuator {f.actuator} {f.kind} at t = {t:g} s "
+                       f"({f.source})")
+
+    def on_start(self) -> None:
+        if not self.lockstep:
+            for idx in range(len(self.entries)):
+                self._arm_event_timer(idx)
+
+    def _arm_event_timer(self, idx: int) -> None:
+        """Realtime fallback: announce at the planned time + 1 s if no actuator confirmed."""
+        delay = self.entries[idx]["time"] + 1.0 - self.run_ns() * 1e-9
+
+        def fire():
+            timer.cancel()
+            if idx not in self._announced:
+                self.get_logger().warning(
+                    f"actuator {self.entries[idx]['actuator']} did not confirm its fault within "
+                    f"1 s; event stamped with the planned time")
+                self._announce(idx)
+        timer = self.create_timer(max(delay, 1e-4), fire, clock=self._wall)
+        self._event_timers.append(timer)
+
+    def missing(self) -> list[str]:
+        miss = []
+        if self.plan_pub.get_subscription_count() < self.m:
+            miss.append(f"{self.m} subscribers of {M.TOPIC_PLAN}")
+        if self.lockstep and self.clock_sub.get_publisher_count() < 1:
+            miss.append("publisher of /clock")
+        return miss
+
+    # ------------------------------------------------------------------ health
+    def health(self) -> dict:
+        rows = self.book.health()
+        t = self.now_s()
+        for r in rows:
+            r["in_effect"] = bool(r["time"] is not None and (
+                self.k_now >= effective_step(r["time"], self.dt) if self.lockstep
+                else t >= r["time"]))
+        return {"t": (self.k_now * self.dt if self.lockstep else t), "mode": self.mode,
+                "actuators": rows, "refused_requests": self.refused,
+                "repairs_allowed": self.allow_repair,
+                "events": [{k: v for k, v in e.items() if k != "fault"} for e in self.entries]}
+
+    def _on_list(self, request, response):
+        response.success = True
+        response.message = json.dumps(self.health())
+        return response
+
+    def publish_diagnostics(self, extra=None) -> None:
+        rows = []
+        for r in self.book.health():
+            lvl = OK if r["state"] == "normal" else (ERROR if r["state"] == "stuck" else WARN)
+            rows.append(M.status(f"{self.get_fully_qualified_name()}: actuator_{r['actuator']}",
+                                 "fault_injector", lvl, r["state"],
+                                 {k: r[k] for k in ("rho", "u_stuck", "time", "source")}))
+        super().publish_diagnostics(rows)
+
+    def extra_values(self) -> dict:
+        return {"accepted": len(self.book.accepted), "refused": self.refused,
+                "horizon_step": self.horizon}
+
+
+def main(args=None):
+    sys.exit(run_node(FaultInjectorNode, args))
+
+
+if __name__ == "__main__":
+    main()

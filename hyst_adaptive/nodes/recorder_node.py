@@ -1,0 +1,210 @@
+"""recorder_node: writes every topic of the recording format to MCAP (chunked, zstd).
+
+Messages are taken as serialized CDR (``raw=True``, no decoding) and written with the core's
+``RecordingWriter``; the resolved scenario goes into the MCAP metadata. Subscriptions are
+reliable with a deep history (depth 1000: depth 10 dropped messages at 1 kHz here).
+
+Lockstep: MCAP log time = the sample time t_k of the message; the recording is complete when every
+per-sample topic has samples 0..K (K = N, or the sample where the plant stopped on divergence)
+and every fault event of the plan up to K has arrived. It then writes the end record and exits
+(``exit_when_complete``). Realtime: log time = receive time (run time), publish time = the
+sender's stamp; the file is finished ``drain`` seconds after the run's duration. Ctrl-C, SIGTERM
+or an error finalize the file too (end record ``complete: false``).
+"""
+from __future__ import annotations
+
+import os
+import queue
+import sys
+import threading
+from pathlib import Path
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.serialization import deserialize_message
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+
+from .. import recording as R
+from ..config import ConfigError
+from . import messages as M
+from .base import OK, StackNode, run_node
+from .params import declare
+
+__all__ = ["RecorderNode", "main"]
+
+
+class RecorderNode(StackNode):
+    role = "recorder"
+
+    def __init__(self, **kw):
+        super().__init__("recorder", **kw)
+        sc = self.scenario
+        self.output = declare(self, "output", "", "MCAP file to write (its directory must exist).",
+                              read_only=True)
+        self.exit_when_complete = declare(
+            self, "exit_when_complete", True, "Close the file and exit once the run is complete.",
+            read_only=True)
+        self.drain = declare(self, "drain", 0.3, "Realtime: seconds after the run's duration "
+                             "before the file is closed.", read_only=True, lo=0.0, hi=60.0)
+        self.record_diagnostics = declare(self, "record_diagnostics", True,
+                                          "Also record /diagnostics (health, stale inputs).",
+                                          read_only=True)
+        self.chunk_size = declare(self, "chunk_size", 1 << 18, "MCAP chunk size [bytes] "
+                                  "(zstd-compressed).", read_only=True, lo=1024, hi=1 << 30)
+        if not self.output:
+            raise ConfigError("parameter output: give the MCAP file, e.g. -p output:=bags/run.mcap")
+        out = Path(self.output)
+        if not out.resolve().parent.is_dir():
+            raise ConfigError(f"parameter output: directory {out.resolve().parent} does not exist")
+        names = R.signal_names(sc.n, sc.m, sc.p)
+        self.step_topics = [R.TOPIC_CLOCK] + [t for t in names]
+        self.counts = {t: 0 for t in self.step_topics}
+        self.events = 0
+        self.expected_events = 0
+        self.last_step = None          # set when the plant reports where it stopped
+        self.diverged_at = None
+        self.complete = False
+        self.writer = R.RecordingWriter(
+            out, sc.to_dict(), "node_stack", chunk_size=self.chunk_size,
+            extra={"dt": self.dt, "mode": self.mode, "executor": self.executor_kind,
+                   "scenario_file": self.scenario_path,
+                   "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0")})
+        self.writer_thread = declare(
+            self, "writer_thread", True, "Write the MCAP in a background thread, so that chunk "
+            "compression (~30 ms per 1 MiB chunk here) never blocks this process's executor "
+            "(in a composed stack: every node's timers).", read_only=True)
+        self._q = None
+        self._thread = None
+        if self.writer_thread:
+            self._q = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._write_loop, name="mcap_writer",
+                                            daemon=True)
+            self._thread.start()
+        self.subs = []
+        for topic in self.step_topics:
+            typ, name = ((ClockMsg, R.CLOCK) if topic == R.TOPIC_CLOCK else
+                         (JointState, R.JOINT_STATE))
+            self.subs.append(self.create_subscription(
+                typ, topic, self._writer_cb(topic, name, count=True), M.step_qos(self.lockstep),
+                raw=True))
+        self.subs.append(self.create_subscription(
+            DiagnosticArray, R.TOPIC_FAULT_EVENTS, self._writer_cb(
+                R.TOPIC_FAULT_EVENTS, R.DIAGNOSTIC_ARRAY, event=True), M.EVENTS_QOS, raw=True))
+        self._diag_write = self._writer_cb(M.TOPIC_DIAGNOSTICS, R.DIAGNOSTIC_ARRAY)
+        self.diag_sub = self.create_subscription(DiagnosticArray, M.TOPIC_DIAGNOSTICS,
+                                                 self._on_diagnostics, M.DIAG_QOS, raw=True)
+        self.plan_sub = self.create_subscription(DiagnosticArray, M.TOPIC_PLAN, self._on_plan,
+                                                 M.LATCHED_QOS)
+        self._plan_entries = []
+        self._timer = self.create_timer(0.05, self._check_done, clock=self._wall)
+
+    def _write_loop(self) -> None:
+        get, write = self._q.get, self.writer.write_raw
+        while True:
+            item = get()
+            if item is None:
+                return
+            write(*item)
+
+    def _writer_cb(self, topic, datatype, count=False, event=False):
+        write = (self.writer.write_raw if self._q is None
+                 else (lambda *item: self._q.put(item)))
+        counts = self.counts
+        lockstep = self.lockstep
+
+        def cb(data: bytes) -> None:
+            if self.complete:
+                return
+            stamp = M.cdr_stamp_ns(data)
+            if lockstep:
+                write(topic, datatype, data, stamp, stamp)
+            else:
+                write(topic, datatype, data, max(self.run_ns(), 0) if self.epoch_ns else 0, stamp)
+            if count:
+                counts[topic] += 1
+                if lockstep and topic == R.TOPIC_ESTIMATES:
+                    self._check_done()
+            elif event:
+                self.events += 1
+        return cb
+
+    def _on_diagnostics(self, data: bytes) -> None:
+        if self.record_diagnostics:
+            self._diag_write(data)
+        if self.last_step is not None:
+            return
+        msg = deserialize_message(data, DiagnosticArray)
+        for st in msg.status:
+            if st.hardware_id == "plant":
+                v = M.values_of(st)
+                if v.get("state") == "finished" and "last_step" in v:
+                    self.last_step = int(v["last_step"])
+                    d = v.get("diverged_at", "none")
+                    self.diverged_at = None if d == "none" else float(d)
+
+    def _on_plan(self, msg: DiagnosticArray) -> None:
+        self._plan_entries = M.parse_plan(msg)[2]
+
+    def missing(self) -> list[str]:
+        return [f"publisher of {s.topic_name}" for s in self.subs if s.get_publisher_count() < 1]
+
+    def _check_done(self) -> None:
+        if self.complete:
+            return
+        if self.lockstep:
+            K = self.steps if self.last_step is None else self.last_step
+            if min(self.counts.values()) < K + 1:
+                return
+            self.expected_events = sum(1 for e in self._plan_entries if e["step"] <= K)
+            if self.events < self.expected_events:
+                return
+            if self.last_step is None and K < self.steps:
+                return
+        else:
+            if not self.started or self.run_ns() * 1e-9 < self.duration + self.drain:
+                return
+        self._finish()
+
+    def _finish(self) -> None:
+        self.complete = True
+        samples = min(self.counts.values())
+        if self.lockstep:
+            status = "true" if self.diverged_at is None else "diverged"
+        else:
+            status = "true" if self.counts[R.TOPIC_STATE] else "false"
+        self._drain()
+        self.writer.close({"complete": status, "diverged_at": self.diverged_at,
+                           "samples": samples, "messages": self.writer.count,
+                           "mode": self.mode})
+        self.set_state("finished", OK, f"recording complete: {self.output} "
+                       f"({self.writer.count} messages)")
+        self.get_logger().info(self.detail)
+        if self.exit_when_complete and not self.done.done():
+            self.done.set_result(0)
+
+    def _drain(self) -> None:
+        """Let the writer thread write everything queued so far, then stop it."""
+        if self._thread is not None:
+            self._q.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def close(self) -> None:
+        if not self.complete:
+            self.complete = True
+            self._drain()
+            self.writer.close({"complete": "false", "reason": "stopped before the end of the run",
+                               "samples": min(self.counts.values()),
+                               "messages": self.writer.count, "mode": self.mode})
+
+    def extra_values(self) -> dict:
+        return {"messages": self.writer.count, "samples": min(self.counts.values()),
+                "events": self.events, "output": self.output}
+
+
+def main(args=None):
+    sys.exit(run_node(RecorderNode, args))
+
+
+if __name__ == "__main__":
+    main()

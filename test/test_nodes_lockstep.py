@@ -1,0 +1,142 @@
+"""Lockstep in-process: the release horizon of faults, and a composed run equal to simulate."""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.context import Context  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+from hyst_adaptive.config import load_scenario  # noqa: E402
+from stack_support import CONFIG, isolate  # noqa: E402
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def ctx(monkeypatch):
+    isolate(monkeypatch)
+    c = Context()
+    rclpy.init(context=c)
+    try:
+        yield c
+    finally:
+        rclpy.try_shutdown(context=c)
+
+
+def _scenario(duration=0.3, fault_time=0.1):
+    sc = load_scenario(CONFIG)
+    return sc.replace(duration=duration,
+                      faults=[{"actuator": 2, "time": fault_time, "stuck": 4.5}])
+
+
+def test_actuator_waits_for_the_release_horizon(ctx):
+    from hyst_adaptive.nodes import messages as M
+    from hyst_adaptive.nodes.actuator_node import ActuatorNode
+    sc = _scenario()
+    act = ActuatorNode(index=2, scenario=sc, context=ctx, parameter_overrides=[
+        Parameter("scenario", value=str(CONFIG)), Parameter("index", value=2)])
+    try:
+        sent = []
+        act.out_pub.publish = lambda data: sent.append(M.decode_vector(data))
+        cmd = M.VectorMsg(["uc1", "uc2"])
+
+        def command(k, uc2):
+            return cmd.fill(act.step_ns(k), [0.0, uc2])
+        act._on_plan(M.plan_msg(0, 99, 1, []))
+        act._on_command_lockstep(command(99, 1.0))
+        assert len(sent) == 1                                    # released: handled at once
+        act._on_command_lockstep(command(100, 1.5))
+        assert len(sent) == 1 and act._pending is not None     # beyond the horizon: waits
+        entry = {"actuator": 2, "kind": "stuck", "rho": 0.0, "u_stuck": 4.5,
+                 "source": "service", "requested_time": 0.05, "time": 0.1, "step": 100}
+        act._on_plan(M.plan_msg(0, 300, 2, [entry]))
+        assert len(sent) == 2
+        assert sent[1][1][0] == 4.5                              # fault in force at step 100
+        assert sent[1][0] == act.step_ns(100)
+        assert act.actuator.failure.fault.u_stuck == 4.5
+    finally:
+        act.destroy_node()
+
+
+def test_composed_lockstep_equals_simulate(ctx):
+    """All nodes on one executor on a private Context; the recording equals simulate exactly."""
+    from hyst_adaptive.launcher import build_composed
+    from hyst_adaptive.nodes.base import make_executor
+    from hyst_adaptive.recording import (TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR, actuator_topic,
+                                         read_recording)
+    from hyst_adaptive.simulator import simulate
+    sc = _scenario()
+    out = Path(tempfile.mkdtemp()) / "composed.mcap"
+    common = {"scenario": str(CONFIG), "mode": "lockstep", "executor": "events",
+              "dt": sc.simulation.dt, "duration": sc.simulation.duration,
+              "startup_timeout": 20.0}
+    nodes = build_composed(sc, CONFIG, out, common, {}, ctx)
+    ex = make_executor("events", ctx)
+    for n in nodes:
+        ex.add_node(n)
+    recorder = nodes[-1]
+    try:
+        ex.spin_until_future_complete(recorder.done, timeout_sec=60)
+        assert recorder.done.done(), [f"{n.role}: {n.state} {n.detail}" for n in nodes]
+    finally:
+        for n in nodes:
+            n.close()
+        ex.shutdown()
+        for n in nodes:
+            n.destroy_node()
+    ref = simulate(sc)
+    rec = read_recording(out)
+    z = rec[TOPIC_TRACKING_ERROR].values
+    assert z.shape == ref.z.shape
+    assert np.max(np.abs(z[:, 0] - ref.z[:, 0])) <= 1e-9
+    assert np.array_equal(rec[actuator_topic(2)].values[:, 0], ref.u[:, 1])
+    assert np.array_equal(rec[TOPIC_ESTIMATES].values, ref.estimates)
+    assert [(e["step"], e["actuator"], e["kind"], e["source"]) for e in rec.events] == \
+        [(e["step"], e["actuator"], e["kind"], e["source"]) for e in ref.events] == \
+        [(100, 2, "stuck", "schedule")]
+    assert rec.end["complete"] == "true"
+
+
+def test_composed_diverging_run_stops_where_simulate_does(ctx):
+    """A run that blows up ends at the same sample as simulate, marked diverged."""
+    from hyst_adaptive.launcher import build_composed
+    from hyst_adaptive.nodes.base import make_executor
+    from hyst_adaptive.recording import TOPIC_TRACKING_ERROR, read_recording
+    from hyst_adaptive.simulator import simulate
+    d = load_scenario(CONFIG).to_dict()
+    d["controller"]["Gamma_kappa"] = [[200.0 if i == j else 0.0 for j in range(3)]
+                                      for i in range(3)]
+    d["controller"]["robust"] = {"dead_zone": 0.0, "sigma": 0.0, "kappa_max": None}
+    d["simulation"].update(dt=0.01, duration=10.0)
+    from hyst_adaptive.config import Scenario
+    sc = Scenario.from_dict(d)
+    ref = simulate(sc)
+    assert ref.diverged_at is not None
+    out = Path(tempfile.mkdtemp()) / "diverging.mcap"
+    common = {"scenario": str(CONFIG), "mode": "lockstep", "executor": "events",
+              "dt": 0.01, "duration": 10.0, "startup_timeout": 20.0}
+    nodes = build_composed(sc, CONFIG, out, common, {}, ctx)
+    ex = make_executor("events", ctx)
+    for n in nodes:
+        ex.add_node(n)
+    try:
+        ex.spin_until_future_complete(nodes[-1].done, timeout_sec=60)
+        assert nodes[-1].done.done()
+        assert nodes[0].diverged_at == ref.diverged_at
+    finally:
+        for n in nodes:
+            n.close()
+        ex.shutdown()
+        for n in nodes:
+            n.destroy_node()
+    rec = read_recording(out)
+    assert rec.end["complete"] == "diverged"
+    assert float(rec.end["diverged_at"]) == ref.diverged_at
+    z = rec[TOPIC_TRACKING_ERROR].values[:, 0]
+    assert len(z) == ref.samples
+    assert np.array_equal(z, ref.z[:, 0], equal_nan=True)

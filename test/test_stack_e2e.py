@@ -1,0 +1,234 @@
+"""End to end with real processes: launch, service-call fault injection, node death, Ctrl-C.
+
+Each test runs on its own ROS_DOMAIN_ID (1..100, from the pid) with localhost discovery, and
+every process it starts is stopped by PID (timeouts everywhere).
+HYST_E2E_DURATION shortens the lockstep comparison run (default: the paper's full 20 s).
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import threading
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from hyst_adaptive.config import load_scenario  # noqa: E402
+from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_TRACKING_ERROR,  # noqa: E402
+                                     actuator_topic, read_recording)
+from stack_support import CONFIG, ROOT, env_for, fresh_domain, isolate  # noqa: E402
+
+HYST = str(ROOT / ".venv" / "bin" / "hyst-adaptive")
+DURATION = float(os.environ.get("HYST_E2E_DURATION", "20"))
+
+
+def _run(args, domain, timeout):
+    p = subprocess.Popen([HYST, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env=env_for(domain), cwd=ROOT)
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGINT)
+        try:
+            out, err = p.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out, err = p.communicate()
+        pytest.fail(f"hyst-adaptive {' '.join(args)} timed out\n{err[-3000:]}")
+    return p.returncode, out, err
+
+
+def _mcap_ros2_messages(path) -> int:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from mcap_ros2.reader import read_ros2_messages
+        return sum(1 for _ in read_ros2_messages(str(path)))
+
+
+@pytest.mark.timeout(300)
+def test_lockstep_processes_equal_simulate(tmp_path):
+    """paper_stuck through 6 processes == simulate, step for step; same printed summary."""
+    from hyst_adaptive.simulator import simulate
+    from hyst_adaptive.summary import format_summary, summarize
+    dom = fresh_domain()
+    out = tmp_path / "lockstep.mcap"
+    rc, stdout, stderr = _run(["launch", str(CONFIG), "--out", str(out), "--domain-id", str(dom),
+                               "--duration", repr(DURATION), "--log-dir", str(tmp_path / "logs")],
+                              dom, timeout=240)
+    assert rc == 0, stderr[-3000:]
+    assert "6 processes" in stdout and "all 6 nodes connected" in stderr
+    sc = load_scenario(CONFIG).replace(duration=DURATION)
+    ref = simulate(sc)
+    rec = read_recording(out)
+    z = rec[TOPIC_TRACKING_ERROR].values
+    assert z.shape == ref.z.shape == (sc.simulation.steps + 1, 1)
+    assert np.max(np.abs(z[:, 0] - ref.z[:, 0])) <= 1e-9
+    assert np.max(np.abs(rec[TOPIC_COMMAND].values - ref.uc)) <= 1e-9
+    for i in range(sc.m):
+        assert np.max(np.abs(rec[actuator_topic(i + 1)].values[:, 0] - ref.u[:, i])) <= 1e-9
+    assert [(e["step"], e["actuator"], e["kind"], e["value"]) for e in rec.events] == \
+        [(e["step"], e["actuator"], e["kind"], e["value"]) for e in ref.events]
+    assert rec.end["complete"] == "true"
+    # the same summary as simulate (title line aside)
+    s = summarize(ref.t, ref.z[:, 0], ref.uc, ref.estimates, ref.estimate_names, ref.events,
+                  ref.diverged_at, sc.simulation.duration)
+    want = format_summary(s).splitlines()
+    got = [ln for ln in stdout.splitlines() if ln.startswith("  ") and "recording" not in ln]
+    assert got == want
+    assert _mcap_ros2_messages(out) == _message_count(out)      # mcap_ros2 decodes it all
+
+
+def _message_count(path) -> int:
+    from mcap.reader import make_reader
+    with open(path, "rb") as fh:
+        return make_reader(fh).get_summary().statistics.message_count
+
+
+@pytest.mark.timeout(200)
+def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
+    """Realtime: refused requests change nothing; an accepted one shows up in the recording."""
+    from hyst_adaptive.cli_stack import InjectorClient
+    from hyst_adaptive.launcher import launch_stack
+    dom = isolate(monkeypatch)
+    out = tmp_path / "realtime.mcap"
+    report: dict = {}
+    # The paper's law as it is (tanh, eps 0.02, no robust terms) drifts and diverges under the
+    # 2-4 ms latency of a loaded 2-core machine in real time; dead zone + sigma keep it bounded.
+    import yaml
+    d = yaml.safe_load(CONFIG.read_text())
+    d["controller"]["sign"] = {"mode": "tanh", "epsilon": 0.1}
+    d["controller"]["robust"] = {"dead_zone": 0.02, "sigma": 0.05}
+    config = tmp_path / "paper_stuck_robust.yaml"
+    config.write_text(yaml.safe_dump(d))
+
+    def cli_call():
+        try:   # the CLI, as a user without ros2cli runs it: its own process, real service calls
+            report["inject"] = _run(["inject", "--actuator", "1", "--loss", "0.5",
+                                     "--domain-id", str(dom), "--timeout", "30"], dom, timeout=60)
+        except Exception as exc:      # reported by the assertions below
+            report["error"] = repr(exc)
+
+    def cli_faults():
+        try:
+            report["faults"] = _run(["faults", "--domain-id", str(dom), "--timeout", "30"], dom,
+                                    timeout=60)
+        except Exception as exc:
+            report["error3"] = repr(exc)
+
+    def refusals():
+        try:
+            with InjectorClient(timeout=30) as c:
+                report["refused"] = [
+                    c.inject(2, loss=0.5),                # already stuck (scheduled)
+                    c.inject(2, stuck=1.0),               # fails only once
+                    c.inject(2, loss=1.5),                # rho outside [0, 1]
+                    c.inject(1, at=1e9, loss=0.5),        # after the end of the run
+                ]
+        except Exception as exc:
+            report["error2"] = repr(exc)
+
+    threads = []
+
+    def on_running(res):
+        for target in (cli_call, refusals, cli_faults):
+            th = threading.Thread(target=target, daemon=True)
+            th.start()
+            threads.append(th)
+
+    # 500 Hz: at 1 kHz the stack saturates 2 shared cores and a new client needs ~10 s to
+    # discover the injector (see docs/nodes.md)
+    res = launch_stack(config, mode="realtime", out=out, duration=10.0, dt=0.002,
+                       on_running=on_running,
+                       log_dir=tmp_path / "logs", summary=False)
+    for th in threads:
+        th.join(timeout=30)
+    assert not [k for k in report if k.startswith("error")], report
+    assert res.status == 0, res.message
+    for accepted, reason in report["refused"]:
+        assert not accepted and reason
+    assert "already failed" in report["refused"][0][1]
+    assert "already failed" in report["refused"][1][1]
+    assert "range" in report["refused"][2][1]
+    assert "out of range" in report["refused"][3][1] or "after the end" in report["refused"][3][1]
+    rc, so, se = report["inject"]
+    assert rc == 0 and "accepted" in so, se
+    assert report["faults"][0] == 0, report["faults"][2]
+    assert "actuator 2: stuck at 4.5 from t = 2 s (schedule)" in report["faults"][1]
+    rec = read_recording(out)
+    evs = sorted(rec.events, key=lambda e: e["t"])
+    assert [(e["actuator"], e["kind"], e["source"]) for e in evs] == [
+        (1, "loss", "service"), (2, "stuck", "schedule")] or \
+        [(e["actuator"], e["kind"], e["source"]) for e in evs] == [
+        (2, "stuck", "schedule"), (1, "loss", "service")]
+    t_f = [e["t"] for e in evs if e["source"] == "service"][0]
+    assert 0.1 < t_f < 9.0
+    a1 = rec[actuator_topic(1)]
+    u, v = a1.values[:, 0], a1.values[:, 1]
+    # realtime events carry the tick at which the actuator applied the fault: exact split
+    before, after = a1.t < t_f - 1e-6, a1.t >= t_f - 1e-6
+    assert before.sum() > 20 and after.sum() > 20
+    assert np.array_equal(u[before], v[before])                  # healthy: u = v
+    assert np.allclose(u[after], 0.5 * v[after], rtol=0, atol=1e-12)   # eq. (4), rho = 0.5
+    a2 = rec[actuator_topic(2)]
+    assert np.all(a2.values[a2.t > 2.01, 0] == 4.5)              # refused requests changed nothing
+    # measured periods are in the recording (stamps of the plant's state)
+    st = rec["/plant/state"].t
+    assert np.median(np.diff(st)) == pytest.approx(0.002, abs=4e-4)
+
+
+@pytest.mark.timeout(120)
+def test_killed_node_stops_the_launch(tmp_path, monkeypatch):
+    from hyst_adaptive.launcher import launch_stack
+    isolate(monkeypatch)
+    out = tmp_path / "killed.mcap"
+
+    def on_running(res):
+        def kill():
+            time.sleep(1.0)
+            os.kill(res.pids["actuator_2"], signal.SIGKILL)    # a PID this test started
+        threading.Thread(target=kill, daemon=True).start()
+
+    t0 = time.monotonic()
+    res = launch_stack(CONFIG, out=out, on_running=on_running, log_dir=tmp_path / "logs",
+                       summary=False, real_time_factor=1.0)
+    assert time.monotonic() - t0 < 60
+    assert res.status == 1
+    assert "node actuator_2" in res.message and "SIGKILL" in res.message
+    rec = read_recording(out)                                    # readable, marked incomplete
+    assert rec.end["complete"] == "false"
+    assert len(rec[TOPIC_TRACKING_ERROR].t) > 100
+    assert _mcap_ros2_messages(out) > 100
+    for pid in res.pids.values():                                # nothing left running
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_finalizes_the_recording(tmp_path):
+    dom = fresh_domain()
+    out = tmp_path / "interrupted.mcap"
+    p = subprocess.Popen([HYST, "launch", str(CONFIG), "--composed", "--out", str(out),
+                          "--real-time-factor", "1.0", "--domain-id", str(dom)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=env_for(dom), cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 60
+        for line in p.stderr:
+            if "running" in line or time.monotonic() > deadline:
+                break
+        time.sleep(1.0)
+        p.send_signal(signal.SIGINT)
+        out_text, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, err
+    rec = read_recording(out)
+    assert rec.end["complete"] == "false"
+    assert 200 < len(rec[TOPIC_TRACKING_ERROR].t) < 5000

@@ -1,7 +1,7 @@
 """``hyst-adaptive launch | inject | faults``: the node stack from the command line.
 
 ``inject`` and ``faults`` make the same service calls as ``ros2 param set`` /
-``ros2 service call`` (see docs/nodes.md), for users without ros2cli.
+``ros2 service call`` (see README.md, "Fault injection"), for users without ros2cli.
 """
 from __future__ import annotations
 

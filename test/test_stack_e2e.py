@@ -141,7 +141,7 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
             threads.append(th)
 
     # 500 Hz: at 1 kHz the stack saturates 2 shared cores and a new client needs ~10 s to
-    # discover the injector (see docs/nodes.md)
+    # discover the injector (see README.md, "Fault injection")
     res = launch_stack(config, mode="realtime", out=out, duration=10.0, dt=0.002,
                        on_running=on_running,
                        log_dir=tmp_path / "logs", summary=False)

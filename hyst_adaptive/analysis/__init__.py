@@ -1,7 +1,7 @@
 """Analysis of recordings (issue 4): columnar MCAP reader, control metrics aligned to fault
 events, verdicts (bounded, Theorem 1 check), timing, comparisons, figures and reports.
 
-``hyst-adaptive analyze`` (cli_analysis.py) is the command line; docs/analysis.md the manual.
+``hyst-adaptive analyze`` (cli_analysis.py) is the command line; README.md ("Analysing recordings") the manual.
 Importing this package is cheap: the submodules load numpy / sympy / matplotlib on use.
 """
 

@@ -1,7 +1,7 @@
 """Control analysis of one recording: metrics, fault windows, estimates, verdicts, timing.
 
 Everything is computed from the recording alone (signals, fault events, and the resolved scenario
-in the MCAP metadata). See docs/analysis.md for the JSON schema and the rules used.
+in the MCAP metadata). See README.md ("Analysing recordings") for the JSON schema and the rules used.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from .reader import ColumnarRecording, read_columnar, required_topics
 __all__ = ["SCHEMA_VERSION", "DEFAULT_BAND", "GROWTH_FACTOR", "BOUND_LIMIT", "THEOREM_RTOL",
            "THEOREM_ATOL", "RunData", "load_run", "analyze_run", "analyze_file", "BOUNDED_RULE"]
 
-#: version of the JSON document written by ``analyze --json`` (docs/analysis.md)
+#: version of the JSON document written by ``analyze --json`` (README.md, "JSON schema")
 SCHEMA_VERSION = "1"
 #: default band for recovery times: |z1| <= DEFAULT_BAND
 DEFAULT_BAND = 0.02
@@ -314,7 +314,7 @@ def _send_time(tc):
 
 
 def latency_report(rec: ColumnarRecording, dt: float = 0.0) -> dict:
-    """state -> command -> output latency (docs/analysis.md, "Timing").
+    """state -> command -> output latency (README.md, "Timing").
 
     * ``matched`` (lockstep-style stamps: the command and the outputs of sample k carry the
       state's stamp t_k): per sample, the difference of the publication times (MCAP

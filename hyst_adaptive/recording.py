@@ -127,6 +127,18 @@ def fault_event_values(ev: dict) -> list[tuple[str, str]]:
             for k in keys if k in ev]
 
 
+def fault_event_from_values(kvs: dict) -> dict:
+    """The typed fault event from a status's key/value strings (inverse of fault_event_values)."""
+    ev = dict(kvs)
+    for key in ("actuator", "step"):
+        if key in ev:
+            ev[key] = int(ev[key])
+    for key in ("value", "rho", "u_stuck", "requested_time"):
+        if key in ev:
+            ev[key] = float(ev[key])
+    return ev
+
+
 def fault_event_message(ns: int, ev: dict):
     types = typestore().types
     level = 2 if ev["kind"] == "stuck" else 1   # ERROR for a total failure, WARN for a partial loss
@@ -322,14 +334,8 @@ def read_recording(path) -> Recording:
                                                   tuple(msg.name), tuple(msg.position)))
             elif schema.name == DIAGNOSTIC_ARRAY and topic == TOPIC_FAULT_EVENTS:
                 for st in msg.status:
-                    ev = {kv.key: kv.value for kv in st.values}
+                    ev = fault_event_from_values({kv.key: kv.value for kv in st.values})
                     ev["t"] = _stamp_s(msg.header.stamp)
-                    for key in ("actuator", "step"):
-                        if key in ev:
-                            ev[key] = int(ev[key])
-                    for key in ("value", "rho", "u_stuck", "requested_time"):
-                        if key in ev:
-                            ev[key] = float(ev[key])
                     events.append(ev)
     rec = Recording(metadata=meta, end=end, events=events)
     for topic, rows in raw.items():

@@ -34,7 +34,8 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 
 from ..recording import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE, METADATA_NAME,
                          TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS, TOPIC_STATE,
-                         TOPIC_TRACKING_ERROR, RecordingError, actuator_topic)
+                         TOPIC_TRACKING_ERROR, RecordingError, actuator_topic,
+                         fault_event_from_values)
 
 try:                                           # what the library's decompressors raise
     from zstandard import ZstdError as _ZstdError
@@ -439,17 +440,11 @@ def _parse_events(ch: _Channel) -> list:
     for lg, _pb, data in ch.raw:
         t, statuses = _diagnostic_array(data)
         for level, _name, message, _hw, kvs in statuses:
-            ev = dict(kvs)
+            ev = fault_event_from_values(dict(kvs))
             ev["t"] = t
             ev["log_ns"] = int(lg)
             ev["level"] = int(level)
             ev["message"] = message
-            for key in ("actuator", "step"):
-                if key in ev:
-                    ev[key] = int(ev[key])
-            for key in ("value", "rho", "u_stuck", "requested_time"):
-                if key in ev:
-                    ev[key] = float(ev[key])
             events.append(ev)
     return events
 

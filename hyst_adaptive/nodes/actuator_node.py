@@ -77,7 +77,6 @@ class ActuatorNode(StackNode):
         self._uc = None
         self._uc_rx = None
         self._timer = None
-        self._last_tick = None
         self.ticks = 0
         self.missed = 0
         self.finished = False
@@ -165,14 +164,10 @@ class ActuatorNode(StackNode):
             self._timer = self.create_timer(self.dt, self._tick, clock=self._wall)
 
     def _tick(self) -> None:
-        now = self.run_ns()
-        if now < 0 or self.finished:
+        tick = self.begin_tick()
+        if tick is None:
             return
-        mono = time.monotonic_ns()
-        if self._last_tick is not None and mono - self._last_tick > 1.5 * self.dt_ns:
-            self.missed += int(round((mono - self._last_tick) / self.dt_ns)) - 1
-        self._last_tick = mono
-        self.ticks += 1
+        now, mono = tick
         t = now * 1e-9
         self._apply_faults(None, t)
         if self._uc is None:

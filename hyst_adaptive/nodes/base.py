@@ -144,6 +144,25 @@ class StackNode(Node):
         """Realtime: nanoseconds since the run's t = 0 (negative before it)."""
         return time.time_ns() - (self.epoch_ns or 0)
 
+    def begin_tick(self):
+        """Realtime timer bookkeeping shared by the timer nodes: counts ticks and missed periods
+        (a gap of g nominal periods counts g - 1) and the largest period error. Returns
+        (run_ns, monotonic_ns), or None before t = 0 or after the run."""
+        now = self.run_ns()
+        if now < 0 or self.finished:
+            return None
+        mono = time.monotonic_ns()
+        last = getattr(self, "_last_tick_ns", None)
+        if last is not None:
+            period = mono - last
+            self.max_period_error = max(getattr(self, "max_period_error", 0.0),
+                                        abs(period - self.dt_ns) * 1e-9)
+            if period > 1.5 * self.dt_ns:
+                self.missed += int(round(period / self.dt_ns)) - 1
+        self._last_tick_ns = mono
+        self.ticks += 1
+        return now, mono
+
     def step_of(self, ns: int) -> int:
         """The sample index k of a lockstep stamp t_k = k dt."""
         return int(round(ns / self.dt_ns))

@@ -61,7 +61,6 @@ class ControllerNode(StackNode):
         self._x_rx = None
         self._x_stamp = None
         self._timer = None
-        self._last_tick = None
         self._last_t = None
         self.ticks = 0
         self.missed = 0
@@ -118,14 +117,10 @@ class ControllerNode(StackNode):
             self._timer = self.create_timer(self.dt, self._tick, clock=self._wall)
 
     def _tick(self) -> None:
-        now = self.run_ns()
-        if now < 0 or self.finished:
+        tick = self.begin_tick()
+        if tick is None:
             return
-        mono = time.monotonic_ns()
-        if self._last_tick is not None and mono - self._last_tick > 1.5 * self.dt_ns:
-            self.missed += int(round((mono - self._last_tick) / self.dt_ns)) - 1
-        self._last_tick = mono
-        self.ticks += 1
+        now, mono = tick
         t = now * 1e-9
         if self._x is None:
             self.skipped += 1

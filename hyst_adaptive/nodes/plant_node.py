@@ -272,18 +272,10 @@ class PlantNode(StackNode):
 
     # ------------------------------------------------------------------ realtime
     def _rt_tick(self) -> None:
-        now = self.run_ns()
-        if now < 0 or self.finished:
+        tick = self.begin_tick()
+        if tick is None:
             return
-        mono = time.monotonic_ns()
-        if self._last_tick_ns is not None:
-            period = mono - self._last_tick_ns
-            err = abs(period - self.dt_ns) * 1e-9
-            self.max_period_error = max(self.max_period_error, err)
-            if period > 1.5 * self.dt_ns:
-                self.missed += int(round(period / self.dt_ns)) - 1
-        self._last_tick_ns = mono
-        self.ticks += 1
+        now, mono = tick
         self._check_inputs(mono)
         if self._t_prev_ns is not None:
             h = (now - self._t_prev_ns) * 1e-9

@@ -5,6 +5,8 @@ import itertools
 import os
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "paper_stuck.yaml"
 PYTHON = ROOT / ".venv" / "bin" / "python"
@@ -33,3 +35,17 @@ def env_for(domain: int) -> dict:
     env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     env.pop("ROS_LOCALHOST_ONLY", None)
     return env
+
+
+@pytest.fixture
+def ctx(monkeypatch):
+    """A private, initialised rclpy Context on an isolated domain; always shut down."""
+    import rclpy
+    from rclpy.context import Context
+    isolate(monkeypatch)
+    c = Context()
+    rclpy.init(context=c)
+    try:
+        yield c
+    finally:
+        rclpy.try_shutdown(context=c)

@@ -7,24 +7,12 @@ import time
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
-from rclpy.context import Context  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 from hyst_adaptive.config import ConfigError, load_scenario  # noqa: E402
-from stack_support import CONFIG, isolate  # noqa: E402
+from stack_support import CONFIG, ctx, isolate  # noqa: E402,F401  (ctx: fixture)
 
 pytestmark = pytest.mark.timeout(120)
-
-
-@pytest.fixture
-def ctx(monkeypatch):
-    isolate(monkeypatch)
-    c = Context()
-    rclpy.init(context=c)
-    try:
-        yield c
-    finally:
-        rclpy.try_shutdown(context=c)
 
 
 @pytest.fixture(scope="module")

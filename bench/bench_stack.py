@@ -68,16 +68,10 @@ def latency(t_from, t_to):
 
 
 def robust_variant(config, tmp) -> Path:
-    """The scenario with a boundary layer and robust update laws: in real time the loop sees
-    1-3 ms of latency, under which the shipped law (tanh eps 0.005) chatters and its estimates
-    drift; the timing measurement needs a run that lasts its whole duration."""
-    import yaml
-    d = yaml.safe_load(Path(config).read_text())
-    d["controller"]["sign"] = {"mode": "tanh", "epsilon": 0.1}
-    d["controller"]["robust"] = {"dead_zone": 0.02, "sigma": 0.05}
-    out = Path(tmp) / "realtime_variant.yaml"
-    out.write_text(yaml.safe_dump(d))
-    return out
+    """config/paper_stuck_realtime.yaml: in real time the loop sees 1-3 ms of latency, under which
+    the lockstep default (tanh eps 0.005) chatters and its estimates drift; the timing
+    measurement needs a run that lasts its whole duration."""
+    return Path(__file__).resolve().parents[1] / "config" / "paper_stuck_realtime.yaml"
 
 
 def realtime(config, rate_hz, duration, tmp, composed=False):

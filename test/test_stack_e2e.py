@@ -97,14 +97,10 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
     dom = isolate(monkeypatch)
     out = tmp_path / "realtime.mcap"
     report: dict = {}
-    # The paper's law as it is (tanh, eps 0.02, no robust terms) drifts and diverges under the
-    # 2-4 ms latency of a loaded 2-core machine in real time; dead zone + sigma keep it bounded.
-    import yaml
-    d = yaml.safe_load(CONFIG.read_text())
-    d["controller"]["sign"] = {"mode": "tanh", "epsilon": 0.1}
-    d["controller"]["robust"] = {"dead_zone": 0.02, "sigma": 0.05}
-    config = tmp_path / "paper_stuck_robust.yaml"
-    config.write_text(yaml.safe_dump(d))
+    # The lockstep default (tanh eps 0.005) drifts and diverges under the 2-4 ms latency of a
+    # loaded 2-core machine in real time; the realtime scenario's wider layer, dead zone and sigma
+    # keep it bounded.
+    config = CONFIG.parent / "paper_stuck_realtime.yaml"
 
     def cli_call():
         try:   # the CLI, as a user without ros2cli runs it: its own process, real service calls

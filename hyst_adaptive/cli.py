@@ -85,15 +85,9 @@ def cmd_check(args) -> int:
 
 
 def _check_writable(path: Path) -> None:
-    from .config import ConfigError
-    parent = path.resolve().parent
-    if not parent.is_dir():
-        raise ConfigError(f"--out: directory {parent} does not exist")
-    try:
-        with open(path, "ab"):
-            pass
-    except OSError as exc:
-        raise ConfigError(f"--out: cannot write {path}: {exc.strerror}") from None
+    """Directory exists, is writable (checked by creating a probe file), not a directory."""
+    from .launcher import check_output
+    check_output(path)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -36,7 +36,10 @@ class ConfigError(ValueError):
 def _number(value, where: str, *, positive=False, nonneg=False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ConfigError(f"{where}: must be a number, got {value!r}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:             # an int beyond the float range
+        raise ConfigError(f"{where}: {value!r} is not finite (too large for a float)") from None
     if not math.isfinite(value):
         raise ConfigError(f"{where}: {value!r} is not finite (NaN/inf are not allowed)")
     if positive and value <= 0:
@@ -348,10 +351,14 @@ class ControllerConfig:
             raise ConfigError(f"{w}.b_hat0: {self.b_hat0:g} is outside the projection interval "
                               f"[b_min, b_max] = [{lo:g}, {hi:g}] (b_min = min b_imin^2, "
                               f"b_max = max b_imax^2)")
-        if isinstance(self.sign, dict):
+        if self.sign is None:
+            self.sign = SignConfig()
+        if not isinstance(self.sign, SignConfig):   # a mapping, or _check_keys says what's wrong
             _check_keys(self.sign, {"mode", "epsilon"}, f"{w}.sign")
             self.sign = SignConfig(**self.sign)
-        if isinstance(self.robust, dict):
+        if self.robust is None:
+            self.robust = RobustConfig()
+        if not isinstance(self.robust, RobustConfig):
             _check_keys(self.robust, {"dead_zone", "sigma", "kappa_max"}, f"{w}.robust")
             self.robust = RobustConfig(**self.robust)
         return self

@@ -70,7 +70,11 @@ def parse_expression(text, allowed: Iterable[sp.Symbol], field: str,
     if isinstance(text, bool):
         raise ExpressionError(f"{field}: expected an expression or a number, got {text!r}")
     if isinstance(text, (int, float)):
-        if not math.isfinite(float(text)):
+        try:
+            as_float = float(text)
+        except OverflowError:                     # an int beyond the float range
+            raise ExpressionError(f"{field}: value {text!r} is not finite (too large)") from None
+        if not math.isfinite(as_float):
             raise ExpressionError(f"{field}: value {text!r} is not finite")
         return sp.Float(text) if isinstance(text, float) else sp.Integer(text)
     if not isinstance(text, str) or not text.strip():
@@ -133,7 +137,8 @@ def parse_expression(text, allowed: Iterable[sp.Symbol], field: str,
         expr = walk(tree)
     except ExpressionError:
         raise
-    except (TypeError, ValueError) as exc:  # e.g. wrong number of arguments to a function
+    except (TypeError, ValueError, OverflowError, RecursionError) as exc:
+        # e.g. wrong number of arguments to a function; a literal beyond the float range
         raise ExpressionError(f"{field}: invalid expression {text!r}: {exc}") from None
     expr = sp.sympify(expr)
     if expr.has(sp.zoo, sp.oo, -sp.oo, sp.nan):

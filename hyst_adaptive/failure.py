@@ -39,7 +39,11 @@ class Fault:
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, (int, float)):
                 raise FaultError(f"{where}: {name} must be a number, got {val!r}")
-            if not math.isfinite(val):
+            try:
+                finite = math.isfinite(val)
+            except OverflowError:                 # an int beyond the float range
+                finite = False
+            if not finite:
                 raise FaultError(f"{where}: {name} = {val!r} is not finite")
         if self.time < 0:
             raise FaultError(f"{where}: time = {self.time} must be >= 0")

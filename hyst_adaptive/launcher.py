@@ -9,12 +9,19 @@ timeout) once the recorder has closed the file. If a node dies, the others are s
 and its exit status are named and the status is non-zero; the recorder finalizes the MCAP on
 SIGINT, so the file written so far stays readable.
 
+Before any node starts, ``check_output`` refuses an output that cannot be written (directory
+missing, a path component that is a file, a read-only or otherwise unwritable directory, checked
+by creating a probe file) or a file system with less free space than the estimated recording
+(``estimate_recording_bytes``: (6 + m) messages of 48 B per step; measured 32-41 B), naming the
+path and the reason.
+
 ``composed=True`` creates the same node objects in this process on one executor.
 """
 from __future__ import annotations
 
 import ctypes
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -28,7 +35,15 @@ import yaml
 from .config import ConfigError, Scenario, load_scenario
 
 __all__ = ["NodeSpec", "LaunchResult", "launch_stack", "node_specs", "describe_exit",
-           "summary_from_recording"]
+           "summary_from_recording", "check_output", "estimate_recording_bytes"]
+
+# Recording size, measured on paper_stuck (m = 2) through the stack: lockstep 251-256 B per step
+# for its 8 per-sample messages + /diagnostics (zstd chunks of 256 KiB), i.e. ~32 B per message;
+# realtime (irregular stamps compress worse) ~330 B per step, ~41 B per message. The estimate
+# allows 48 B per message per step and a fixed overhead.
+BYTES_PER_MESSAGE = 48
+RECORDING_OVERHEAD = 1 << 20
+
 
 NODE_MODULES = {
     "plant": "hyst_adaptive.nodes.plant_node",
@@ -92,6 +107,56 @@ def node_specs(scenario: Scenario, out: Path, node_params: dict | None = None) -
         s.params.update(node_params.get(key, {}))
         s.params.update(node_params.get(s.role, {}))
     return specs
+
+
+def estimate_recording_bytes(scenario: Scenario) -> int:
+    """Upper estimate of the stack's MCAP size: (6 + m) messages per step (/clock, reference,
+    state, tracking error, command, estimates, one output per actuator) of 48 B each."""
+    steps = scenario.simulation.steps + 1
+    return steps * (6 + scenario.m) * BYTES_PER_MESSAGE + RECORDING_OVERHEAD
+
+
+def check_output(path, need: int | None = None, option: str = "--out") -> Path:
+    """Check before a run that ``path`` can be written: its directory exists and takes a new
+    file, an existing file can be rewritten, and (with ``need`` bytes) there is room for it.
+    Raises ConfigError naming the path and the reason; creates nothing that stays."""
+    path = Path(path).resolve()
+    parent = path.parent
+    if path.is_dir():
+        raise ConfigError(f"{option}: {path} is a directory, give a file name")
+    if not parent.exists():
+        # a component that is a regular file makes every path under it "not a directory"
+        up = parent
+        while not up.exists() and up != up.parent:
+            up = up.parent
+        if up.exists() and not up.is_dir():
+            raise ConfigError(f"{option}: cannot write {path}: {up} is not a directory")
+        raise ConfigError(f"{option}: directory {parent} does not exist (cannot write {path})")
+    if not parent.is_dir():
+        raise ConfigError(f"{option}: cannot write {path}: {parent} is not a directory")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".hyst_adaptive_probe_", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+        if path.exists():
+            with open(path, "r+b"):
+                pass
+    except OSError as exc:
+        raise ConfigError(f"{option}: cannot write {path}: "
+                          f"{exc.strerror or exc} (in {parent})") from None
+    if need is not None:
+        try:
+            free = shutil.disk_usage(parent).free
+        except OSError as exc:
+            raise ConfigError(f"{option}: cannot check the free space of {parent}: "
+                              f"{exc.strerror or exc}") from None
+        if path.exists():
+            free += path.stat().st_size                    # it will be replaced
+        if free < need:
+            raise ConfigError(f"{option}: not enough free space for {path}: the recording "
+                              f"needs about {need / 1e6:.1f} MB, {parent} has "
+                              f"{free / 1e6:.1f} MB free")
+    return path
 
 
 def describe_exit(code: int) -> str:
@@ -186,9 +251,7 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
         raise ConfigError(f"--mode: must be lockstep or realtime, got {mode!r}")
     if out is None:
         out = Path("bags") / f"{scenario.name}_{mode}.mcap"
-    out = Path(out).resolve()
-    if not out.parent.is_dir():
-        raise ConfigError(f"--out: directory {out.parent} does not exist")
+    out = check_output(out, estimate_recording_bytes(scenario))   # before any node starts
     if domain_id is not None:
         if not 0 <= int(domain_id) <= 232:
             raise ConfigError(f"--domain-id: {domain_id} is outside 0..232")

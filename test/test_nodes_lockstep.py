@@ -36,6 +36,7 @@ def test_actuator_waits_for_the_release_horizon(ctx):
         def command(k, uc2):
             return cmd.fill(act.step_ns(k), [0.0, uc2])
         act._on_plan(M.plan_msg(0, 99, 1, []))
+        act._next_step = 99          # as if commands 0..98 had been handled (steps come in order)
         act._on_command_lockstep(command(99, 1.0))
         assert len(sent) == 1                                    # released: handled at once
         act._on_command_lockstep(command(100, 1.5))

@@ -11,7 +11,6 @@ exactly the sample the injector assigned (the first t_k >= t_f, as in ``simulate
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 
@@ -20,7 +19,7 @@ from sensor_msgs.msg import JointState
 
 from ..actuator import HystereticActuator
 from ..failure import FailureState, Fault
-from ..recording import TOPIC_COMMAND, actuator_topic
+from ..recording import TOPIC_COMMAND, actuator_topic, signal_names
 from . import messages as M
 from .base import ERROR, OK, WARN, StackNode, run_node
 from .params import declare
@@ -55,6 +54,11 @@ class ActuatorNode(StackNode):
         self.input_timeout = declare(
             self, "input_timeout", 0.1, "Realtime: seconds without a command before it is "
             "reported as an ERROR.", lo=0.0, hi=3600.0)
+        self.future_ns = M.declare_future_limit(self)
+        self.rejects = M.RejectCounter(self)
+        self._cmd_check = M.InputCheck(TOPIC_COMMAND, signal_names(sc.n, sc.m, sc.p)[TOPIC_COMMAND])
+        self._next_step = 0                # lockstep: the only command step accepted next
+        self._uc_ns = None                 # realtime: stamp of the newest accepted command
         self.actuator = HystereticActuator(sc.actuators[self.index - 1], self.index)
         self._col = self.index - 1
         self.out_pub = self.create_publisher(JointState, actuator_topic(self.index),
@@ -140,7 +144,12 @@ class ActuatorNode(StackNode):
 
     # ------------------------------------------------------------------ lockstep
     def _on_command_lockstep(self, data: bytes) -> None:
-        ns, uc = M.decode_vector(data)
+        try:
+            ns, uc = M.decode_checked(self._cmd_check, data, expected_step=self._next_step,
+                                      dt_ns=self.dt_ns)
+        except M.RejectedInput as exc:
+            return self.rejects.reject(TOPIC_COMMAND, exc)
+        self._next_step += 1
         if self.step_of(ns) > self.horizon:
             self._pending = (ns, uc)            # released by the next plan
             return
@@ -149,14 +158,19 @@ class ActuatorNode(StackNode):
     def _handle(self, ns: int, ucs) -> None:
         k = self.step_of(ns)
         self._apply_faults(k, k * self.dt)
-        uc = ucs[self._col]
-        u, v = self.actuator.step(uc) if math.isfinite(uc) else (math.nan, math.nan)
+        u, v = self.actuator.step(ucs[self._col])       # validated: finite
         self.out_pub.publish(self._out.fill(ns, (u, v)))
         self.samples += 1
 
     # ------------------------------------------------------------------ realtime
     def _on_command(self, data: bytes) -> None:
-        self._uc = M.decode_vector(data)[1][self._col]
+        try:
+            ns, uc = M.decode_checked(self._cmd_check, data, newest_ns=self._uc_ns,
+                                      now_ns=self.run_ns(), future_ns=self.future_ns)
+        except M.RejectedInput as exc:
+            return self.rejects.reject(TOPIC_COMMAND, exc)
+        self._uc_ns = ns
+        self._uc = uc[self._col]
         self._uc_rx = time.monotonic_ns()
 
     def on_start(self) -> None:
@@ -182,8 +196,7 @@ class ActuatorNode(StackNode):
                              f"{TOPIC_COMMAND} stale ({age * 1e-6:.1f} ms old): holding it")
             elif self.actuator.failure.fault is None and self.level != OK:
                 self._report(OK, "normal")
-            u, v = (self.actuator.step(self._uc) if math.isfinite(self._uc)
-                    else (math.nan, math.nan))
+            u, v = self.actuator.step(self._uc)          # validated: finite
         self.out_pub.publish(self._out.fill(now, (u, v)))
         self.samples += 1
         if t >= self.duration:
@@ -199,6 +212,8 @@ class ActuatorNode(StackNode):
         super().apply_parameter(name, value)
         if name in ("stale_periods", "input_timeout"):
             setattr(self, name, value)
+        elif name == "future_limit":
+            self.future_ns = int(round(value * 1e9))
 
     def extra_values(self) -> dict:
         f = self.actuator.failure
@@ -209,6 +224,7 @@ class ActuatorNode(StackNode):
                      applied_time=repr(self._applied_t))
         if not self.lockstep:
             v.update(ticks=self.ticks, missed_periods=self.missed)
+        v.update(self.rejects.values())
         return v
 
 

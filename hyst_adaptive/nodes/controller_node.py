@@ -27,6 +27,10 @@ from .params import declare
 __all__ = ["ControllerNode", "main"]
 
 
+def _finite(values) -> bool:
+    return all(map(math.isfinite, values))
+
+
 class ControllerNode(StackNode):
     role = "controller"
 
@@ -52,10 +56,15 @@ class ControllerNode(StackNode):
         self.ref_pub = self.create_publisher(JointState, TOPIC_REFERENCE, M.step_qos(self.lockstep))
         self.z_pub = self.create_publisher(JointState, TOPIC_TRACKING_ERROR,
                                            M.step_qos(self.lockstep))
+        self.future_ns = M.declare_future_limit(self)
+        self.rejects = M.RejectCounter(self)
+        self._state_check = M.InputCheck(TOPIC_STATE, names[TOPIC_STATE])
         self.state_sub = self.create_subscription(
             JointState, TOPIC_STATE, self._on_state_lockstep if self.lockstep else self._on_state,
             M.step_qos(self.lockstep) if self.lockstep else M.LATEST_QOS, raw=True)
         self.samples = 0
+        self.blown_up_at = None         # sample time where the law's output was not finite
+        self.blown_up_step = None
         # realtime
         self._x = None
         self._x_rx = None
@@ -88,27 +97,48 @@ class ControllerNode(StackNode):
 
     # ------------------------------------------------------------------ lockstep
     def _on_state_lockstep(self, data: bytes) -> None:
-        ns, x = M.decode_vector(data)
+        try:         # the chain is strict: state k+1 comes only after the answer to state k
+            ns, x = M.decode_checked(self._state_check, data, expected_step=self.samples,
+                                     dt_ns=self.dt_ns)
+        except M.RejectedInput as exc:
+            return self.rejects.reject(TOPIC_STATE, exc)
         t = self.step_of(ns) * self.dt          # t_k exactly as simulate computes it
         r = self.ref(t)
         try:
             s = self.ctrl.step(list(x), r, self.dt)
         except (OverflowError, ZeroDivisionError, ValueError):
             s = self._blown_up(t)
+        else:
+            if not (_finite(s.uc) and _finite(self.ctrl.estimates())):
+                self._report_blow_up(t)     # overflowed to inf/NaN without raising
         self._publish(ns, r, s)
 
     def _blown_up(self, t: float) -> ControlSample:
-        """The law itself overflowed at this sample: publish NaN (the plant then stops the run
-        as diverged, exactly as ``simulate`` records it)."""
+        """The law itself overflowed at this sample: publish NaN (recorded, refused by the
+        receivers) and report the blow-up, on which the plant stops the run as diverged,
+        exactly as ``simulate`` records it."""
         nan = math.nan
-        if self.level != ERROR:
-            self.set_state(self.state, ERROR, f"control law blew up at t = {t:.6g} s")
+        self._report_blow_up(t)
         return ControlSample(uc=[nan] * self.m, z=[nan] * self.scenario.n, alpha=nan,
                              omega=[], tau=[], beta=nan, h_n=nan)
 
+    def _report_blow_up(self, t: float) -> None:
+        """The law's output is not finite at t: the receivers refuse a NaN/inf command (rogue
+        input rule), so the verdict goes on /diagnostics (``blown_up_step``/``blown_up_at``),
+        where the plant stops the run as diverged, as ``simulate`` does at this sample."""
+        if self.blown_up_at is None:
+            self.blown_up_at = t
+            self.blown_up_step = self.samples if self.lockstep else None
+            self.set_state(self.state, ERROR, f"control law blew up at t = {t:.6g} s")
+
     # ------------------------------------------------------------------ realtime
     def _on_state(self, data: bytes) -> None:
-        self._x_stamp, x = M.decode_vector(data)
+        try:
+            ns, x = M.decode_checked(self._state_check, data, newest_ns=self._x_stamp,
+                                     now_ns=self.run_ns(), future_ns=self.future_ns)
+        except M.RejectedInput as exc:
+            return self.rejects.reject(TOPIC_STATE, exc)
+        self._x_stamp = ns
         self._x = list(x)
         self._x_rx = time.monotonic_ns()
 
@@ -165,12 +195,19 @@ class ControllerNode(StackNode):
         super().apply_parameter(name, value)
         if name in ("stale_periods", "input_timeout"):
             setattr(self, name, value)
+        elif name == "future_limit":
+            self.future_ns = int(round(value * 1e9))
 
     def extra_values(self) -> dict:
         v = {"samples": self.samples}
+        if self.blown_up_at is not None:
+            v["blown_up_at"] = repr(self.blown_up_at)
+            if self.blown_up_step is not None:
+                v["blown_up_step"] = self.blown_up_step
         if not self.lockstep:
             v.update(ticks=self.ticks, missed_periods=self.missed, frozen=self.frozen,
                      not_commanded=self.skipped)
+        v.update(self.rejects.values())
         return v
 
 

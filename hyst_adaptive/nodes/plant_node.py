@@ -71,6 +71,15 @@ class PlantNode(StackNode):
         self.state_pub = self.create_publisher(JointState, TOPIC_STATE, M.step_qos(self.lockstep))
         self.start_pub = self.create_publisher(ClockMsg, M.TOPIC_START, M.LATCHED_QOS)
         qos = M.step_qos(self.lockstep) if self.lockstep else M.LATEST_QOS
+        self.future_ns = M.declare_future_limit(self)
+        self.rejects = M.RejectCounter(self)
+        names = signal_names(sc.n, sc.m, sc.p)
+        self._out_checks = [M.InputCheck(actuator_topic(i + 1), names[actuator_topic(i + 1)])
+                            for i in range(self.m)]
+        self._cmd_check = M.InputCheck(TOPIC_COMMAND, names[TOPIC_COMMAND])
+        self._est_check = M.InputCheck(TOPIC_ESTIMATES, names[TOPIC_ESTIMATES])
+        self._have = [False] * (self.m + 2)       # lockstep: inputs of step k arrived (dedup)
+        self._newest = [None] * self.m            # realtime: newest accepted output stamps
         self.u = [a.v0 for a in sc.actuators]       # resting output before the first message
         self._got = [False] * self.m
         self._rx_ns = [None] * self.m
@@ -111,11 +120,33 @@ class PlantNode(StackNode):
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         if self.started:
-            return
+            return self._watch_controller(msg)
         for st in msg.status:
             v = M.values_of(st)
             if v.get("state") in ("ready", "running"):
                 self._ready_roles.add(st.hardware_id)
+
+    def _watch_controller(self, msg: DiagnosticArray) -> None:
+        """During the run: the controller's blow-up verdict (its NaN/inf command is refused
+        like any non-finite input) stops the run as diverged, where ``simulate`` stops."""
+        if self.finished:
+            return
+        for st in msg.status:
+            if st.hardware_id != "controller":
+                continue
+            v = M.values_of(st)
+            if "blown_up_at" not in v:
+                continue
+            try:
+                if self.lockstep:
+                    k = int(v.get("blown_up_step", -1))
+                    if k == self.k:
+                        self._finish(diverged_at=k * self.dt)
+                else:
+                    self._finish(diverged_at=float(v["blown_up_at"]))
+            except ValueError:
+                self.get_logger().warning(f"/diagnostics: bad controller blow-up report {v}")
+            return
 
     def missing(self) -> list[str]:
         miss = []
@@ -176,39 +207,66 @@ class PlantNode(StackNode):
         self.clock_pub.publish(self._clock_msg)
         self.state_pub.publish(self._state_msg.fill(ns, self.x))
         self._n_missing = self.m + 2
+        self._have = [False] * (self.m + 2)
 
     def _output_cb(self, i: int):
-        decode = M.decode_vector
+        check = self._out_checks[i]
+        topic = check.topic
+        reject = self.rejects.reject
 
         def cb(data: bytes) -> None:
-            ns, vals = decode(data)
             if self.lockstep:
-                if self.finished or self.step_of(ns) != self.k:
-                    return self._unexpected(actuator_topic(i + 1), ns)
+                if self.finished:
+                    return
+                try:
+                    ns, vals = M.decode_checked(check, data, expected_step=self.k,
+                                                dt_ns=self.dt_ns)
+                except M.RejectedInput as exc:
+                    return reject(topic, exc)
+                if self._have[i]:
+                    return reject(topic, M.RejectedInput(
+                        "duplicate", f"second sample for step {self.k}"))
+                self._have[i] = True
                 self.u[i] = vals[0]
                 self._arrived()
             else:
+                try:
+                    ns, vals = M.decode_checked(check, data, newest_ns=self._newest[i],
+                                                now_ns=self.run_ns(), future_ns=self.future_ns)
+                except M.RejectedInput as exc:
+                    return reject(topic, exc)
+                self._newest[i] = ns
                 self.u[i] = vals[0]
                 self._got[i] = True
                 self._rx_ns[i] = time.monotonic_ns()
         return cb
 
+    def _checked(self, check, slot: int, data: bytes):
+        """Lockstep command/estimates of step k (watched for divergence, as simulate's bounded
+        check): validated like every input (finite, names, step), duplicates refused."""
+        if self.finished:
+            return None
+        try:
+            ns, vals = M.decode_checked(check, data, expected_step=self.k, dt_ns=self.dt_ns)
+            if self._have[slot]:
+                raise M.RejectedInput("duplicate", f"second sample for step {self.k}")
+        except M.RejectedInput as exc:
+            self.rejects.reject(check.topic, exc)
+            return None
+        self._have[slot] = True
+        return vals
+
     def _on_command(self, data: bytes) -> None:
-        ns, self._uc = M.decode_vector(data)
-        if self.finished or self.step_of(ns) != self.k:
-            return self._unexpected(TOPIC_COMMAND, ns)
-        self._arrived()
+        vals = self._checked(self._cmd_check, self.m, data)
+        if vals is not None:
+            self._uc = vals
+            self._arrived()
 
     def _on_estimates(self, data: bytes) -> None:
-        ns, self._est = M.decode_vector(data)
-        if self.finished or self.step_of(ns) != self.k:
-            return self._unexpected(TOPIC_ESTIMATES, ns)
-        self._arrived()
-
-    def _unexpected(self, topic, ns: int) -> None:
-        if not self.finished:
-            self.get_logger().warning(f"{topic}: sample for step {self.step_of(ns)} "
-                                      f"while at step {self.k}; ignored")
+        vals = self._checked(self._est_check, self.m + 1, data)
+        if vals is not None:
+            self._est = vals
+            self._arrived()
 
     def _arrived(self) -> None:
         self._n_missing -= 1
@@ -225,6 +283,10 @@ class PlantNode(StackNode):
         except (OverflowError, ZeroDivisionError, ValueError):
             return self._finish(diverged_at=t)
         self.k = k + 1
+        if not all(map(math.isfinite, self.x)):
+            # the controller would refuse this state (nonfinite): simulate stops here too
+            self._publish_step()
+            return self._finish(diverged_at=self.k * self.dt)
         if self.real_time_factor > 0:
             self._pending_advance = True
         else:
@@ -269,6 +331,8 @@ class PlantNode(StackNode):
             self.stale_periods = value
         elif name == "input_timeout":
             self.input_timeout = value
+        elif name == "future_limit":
+            self.future_ns = int(round(value * 1e9))
 
     # ------------------------------------------------------------------ realtime
     def _rt_tick(self) -> None:
@@ -330,6 +394,7 @@ class PlantNode(StackNode):
             v.update(ticks=self.ticks, missed_periods=self.missed,
                      max_period_error_ms=f"{self.max_period_error * 1e3:.3f}",
                      stale_events=self.stale_events)
+        v.update(self.rejects.values())
         return v
 
 

@@ -10,13 +10,24 @@ and every fault event of the plan up to K has arrived. It then writes the end re
 (``exit_when_complete``). Realtime: log time = receive time (run time), publish time = the
 sender's stamp; the file is finished ``drain`` seconds after the run's duration. Ctrl-C, SIGTERM
 or an error finalize the file too (end record ``complete: false``).
+
+Data safety: the header and metadata are flushed to the file at once, and the writer thread closes
+the open chunk at least every ``flush_period`` seconds (besides every ``chunk_size`` bytes), so a
+recorder killed with SIGKILL leaves a file that is readable up to at most ``flush_period`` before
+the kill. The callbacks never wait for the disk: they put the message on a queue bounded by
+``queue_limit`` messages; when it is full (slow disk) the message is dropped and counted (WARN on
+/diagnostics; ``dropped_messages`` and ``dropped_by_topic`` in the end record, with
+``received_messages`` = ``messages`` + ``dropped_messages``). ``write_delay`` (test only) sleeps
+that long before each write, to simulate a slow disk.
 """
 from __future__ import annotations
 
+import json
 import os
 import queue
 import sys
 import threading
+import time
 from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -27,7 +38,7 @@ from sensor_msgs.msg import JointState
 from .. import recording as R
 from ..config import ConfigError
 from . import messages as M
-from .base import OK, StackNode, run_node
+from .base import OK, WARN, StackNode, run_node
 from .params import declare
 
 __all__ = ["RecorderNode", "main"]
@@ -51,6 +62,20 @@ class RecorderNode(StackNode):
                                           read_only=True)
         self.chunk_size = declare(self, "chunk_size", 1 << 18, "MCAP chunk size [bytes] "
                                   "(zstd-compressed).", read_only=True, lo=1024, hi=1 << 30)
+        self.flush_period = declare(
+            self, "flush_period", 0.25, "Close the open chunk at least this often [s of wall "
+            "time] (0: only every chunk_size bytes), so that a killed recorder loses at most "
+            "this much.", read_only=True, lo=0.0, hi=3600.0)
+        self.queue_limit = declare(
+            self, "queue_limit", 50000, "Messages buffered for the writer thread at most; more "
+            "are dropped and counted (a slow disk never blocks the callbacks).", read_only=True,
+            lo=1, hi=100_000_000)
+        self.close_timeout = declare(
+            self, "close_timeout", 3.0, "At close, seconds to let the writer write what is "
+            "queued; what is left then is dropped and counted.", read_only=True, lo=0.0, hi=3600.0)
+        self.write_delay = declare(
+            self, "write_delay", 0.0, "Test only: sleep this long before each write "
+            "(simulates a slow disk).", read_only=True, lo=0.0, hi=10.0)
         if not self.output:
             raise ConfigError("parameter output: give the MCAP file, e.g. -p output:=bags/run.mcap")
         out = Path(self.output)
@@ -69,6 +94,11 @@ class RecorderNode(StackNode):
             extra={"dt": self.dt, "mode": self.mode, "executor": self.executor_kind,
                    "scenario_file": self.scenario_path,
                    "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0")})
+        self._flush_file()                     # header + metadata on disk before any message
+        self.received = 0
+        self.dropped = 0
+        self.dropped_by_topic: dict[str, int] = {}
+        self._abort = False
         self.writer_thread = declare(
             self, "writer_thread", True, "Write the MCAP in a background thread, so that chunk "
             "compression (~30 ms per 1 MiB chunk here) never blocks this process's executor "
@@ -77,6 +107,7 @@ class RecorderNode(StackNode):
         self._thread = None
         if self.writer_thread:
             self._q = queue.SimpleQueue()
+            self._qsize = self._q.qsize
             self._thread = threading.Thread(target=self._write_loop, name="mcap_writer",
                                             daemon=True)
             self._thread.start()
@@ -98,17 +129,62 @@ class RecorderNode(StackNode):
         self._plan_entries = []
         self._timer = self.create_timer(0.05, self._check_done, clock=self._wall)
 
+    def _flush_file(self) -> None:
+        try:
+            self.writer._fh.flush()
+        except (AttributeError, ValueError, OSError):
+            pass
+
+    def _flush_chunk(self) -> None:
+        """Close the open chunk and hand it to the OS (it survives a SIGKILL of this process)."""
+        self.writer._w.flush()
+
     def _write_loop(self) -> None:
         get, write = self._q.get, self.writer.write_raw
-        while True:
-            item = get()
+        period, delay = self.flush_period, self.write_delay
+        last_flush = time.monotonic()
+        pending = 0
+        while not self._abort:
+            try:
+                item = get(timeout=period) if period > 0 else get()
+            except queue.Empty:
+                item = False
             if item is None:
                 return
-            write(*item)
+            if item is not False:
+                if delay:
+                    time.sleep(delay)
+                write(*item)
+                pending += 1
+            if period > 0 and pending and time.monotonic() - last_flush >= period:
+                self._flush_chunk()
+                last_flush = time.monotonic()
+                pending = 0
+            elif not pending:
+                last_flush = time.monotonic()
+
+    def _drop(self, topic: str) -> None:
+        self.dropped += 1
+        self.dropped_by_topic[topic] = self.dropped_by_topic.get(topic, 0) + 1
+        if self.dropped == 1:
+            self.get_logger().warning(
+                f"writer queue full ({self.queue_limit} messages; the disk is too slow): "
+                f"dropping messages, counted in the recording's end record")
+        if self.level == OK and not self.complete:
+            self.set_state(self.state, WARN, f"writer queue full ({self.queue_limit} messages): "
+                           "dropping messages (count in 'dropped')")
 
     def _writer_cb(self, topic, datatype, count=False, event=False):
-        write = (self.writer.write_raw if self._q is None
-                 else (lambda *item: self._q.put(item)))
+        if self._q is None:
+            write = self.writer.write_raw
+        else:
+            put, qsize, limit = self._q.put, self._qsize, self.queue_limit
+
+            def write(*item):
+                if qsize() < limit:
+                    put(item)
+                else:
+                    self._drop(item[0])
         counts = self.counts
         lockstep = self.lockstep
 
@@ -116,6 +192,7 @@ class RecorderNode(StackNode):
             if self.complete:
                 return
             stamp = M.cdr_stamp_ns(data)
+            self.received += 1
             if lockstep:
                 write(topic, datatype, data, stamp, stamp)
             else:
@@ -175,19 +252,39 @@ class RecorderNode(StackNode):
         self._drain()
         self.writer.close({"complete": status, "diverged_at": self.diverged_at,
                            "samples": samples, "messages": self.writer.count,
-                           "mode": self.mode})
-        self.set_state("finished", OK, f"recording complete: {self.output} "
-                       f"({self.writer.count} messages)")
+                           "mode": self.mode, **self._drop_record()})
+        if self.dropped:
+            self.set_state("finished", WARN, f"recording complete: {self.output} "
+                           f"({self.writer.count} messages; {self.dropped} dropped: disk too slow)")
+        else:
+            self.set_state("finished", OK, f"recording complete: {self.output} "
+                           f"({self.writer.count} messages)")
         self.get_logger().info(self.detail)
         if self.exit_when_complete and not self.done.done():
             self.done.set_result(0)
 
+    def _drop_record(self) -> dict:
+        return {"received_messages": self.received, "dropped_messages": self.dropped,
+                "dropped_by_topic": json.dumps(self.dropped_by_topic, sort_keys=True),
+                "queue_limit": self.queue_limit}
+
     def _drain(self) -> None:
-        """Let the writer thread write everything queued so far, then stop it."""
+        """Let the writer thread write what is queued (for up to ``close_timeout`` s), then stop
+        it; what it could not write by then is dropped and counted."""
         if self._thread is not None:
             self._q.put(None)
-            self._thread.join()
+            self._thread.join(timeout=self.close_timeout)
+            if self._thread.is_alive():
+                self._abort = True
+                self._thread.join()
             self._thread = None
+            while True:
+                try:
+                    item = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if item:
+                    self._drop(item[0])
 
     def close(self) -> None:
         if not self.complete:
@@ -195,11 +292,15 @@ class RecorderNode(StackNode):
             self._drain()
             self.writer.close({"complete": "false", "reason": "stopped before the end of the run",
                                "samples": min(self.counts.values()),
-                               "messages": self.writer.count, "mode": self.mode})
+                               "messages": self.writer.count, "mode": self.mode,
+                               **self._drop_record()})
 
     def extra_values(self) -> dict:
-        return {"messages": self.writer.count, "samples": min(self.counts.values()),
-                "events": self.events, "output": self.output}
+        v = {"messages": self.writer.count, "samples": min(self.counts.values()),
+             "events": self.events, "output": self.output, "dropped": self.dropped}
+        if self._q is not None:
+            v["queued"] = self._qsize()
+        return v
 
 
 def main(args=None):

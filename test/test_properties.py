@@ -1,0 +1,305 @@
+"""Property-based tests (hypothesis): random inputs never crash with an unexpected exception.
+
+* the config parser: ``Scenario.from_dict`` on random mutations of a valid scenario (random
+  values of random types at random paths, deleted and unknown fields) either accepts the
+  scenario (and then reads its own ``to_dict`` back unchanged) or raises ``ConfigError`` /
+  ``FaultError`` whose message names the field and the rule (``<field>: <rule>``);
+* fault requests: ``Fault`` / ``FaultBook.request`` with random actuator, time, rho, u_stuck,
+  source: accepted, or ``FaultError`` naming the rule, and a refused request changes nothing;
+* message validation (``hyst_adaptive.nodes.messages.InputCheck`` / ``decode_checked``, the one
+  place the nodes check inputs): random bytes, random float vectors and names are accepted
+  exactly when valid, and otherwise raise ``RejectedInput`` with a reason of
+  ``REJECT_REASONS`` and a non-empty detail.
+
+Bounded: at most 200 examples per test, no deadline (the machine is shared).
+"""
+from __future__ import annotations
+
+import copy
+import math
+import struct
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hyst_adaptive.config import ConfigError, Scenario, load_scenario
+from hyst_adaptive.failure import Fault, FaultBook, FaultError
+from stack_support import CONFIG
+
+pytestmark = pytest.mark.timeout(120)
+
+SETTINGS = settings(max_examples=200, deadline=None, derandomize=True,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+BASE = load_scenario(CONFIG).to_dict()
+
+EXPR_LIKE = st.sampled_from([
+    "x1", "sin(t)", "x1**", "1/0", "exp(1000*x1)", "x9", "t t", "", " ", "nan", "oo", "zoo",
+    "inf", "__import__('os')", "lambda: 1", "[1, 2]", "1e999", "1" + "0" * 400, "9**9**9",
+    "x1^2", "abs(x1)", "sqrt(-1)", "log(0)", "sin()", "sin(x1, x1)", "f(x1)", "x1.real",
+    "'text'", "(" * 50 + "1" + ")" * 50, "-" * 200 + "1", "1 if x1 else 2", "x1 < 1",
+    "0" * 400 + "1.5", "1e308*10", "True", "None", "pi", "e**x1",
+])
+NUMBERS = st.one_of(
+    st.integers(min_value=-10, max_value=10),
+    st.integers(),
+    st.integers(min_value=-(2 ** 1100), max_value=2 ** 1100),     # beyond float range
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(min_value=-5, max_value=5),
+)
+SCALARS = st.one_of(st.none(), st.booleans(), NUMBERS, st.text(max_size=12), EXPR_LIKE)
+VALUES = st.one_of(
+    SCALARS,
+    st.lists(SCALARS, max_size=4),
+    st.lists(st.lists(NUMBERS, max_size=4), max_size=4),
+    st.dictionaries(st.one_of(st.text(max_size=6), st.integers()), SCALARS, max_size=3),
+)
+
+
+def _paths(obj, prefix=()):
+    """Every path (tuple of keys / indices) into a nested dict/list, the root excluded."""
+    out = []
+    if isinstance(obj, dict):
+        items = obj.items()
+    elif isinstance(obj, list):
+        items = enumerate(obj)
+    else:
+        return out
+    for k, v in items:
+        out.append(prefix + (k,))
+        out.extend(_paths(v, prefix + (k,)))
+    return out
+
+
+def _get(obj, path):
+    for k in path:
+        obj = obj[k]
+    return obj
+
+
+@st.composite
+def mutated_scenarios(draw):
+    d = copy.deepcopy(BASE)
+    for _ in range(draw(st.integers(min_value=1, max_value=3))):
+        paths = _paths(d)
+        if not paths:
+            break
+        path = draw(st.sampled_from(paths))
+        parent = _get(d, path[:-1])
+        key = path[-1]
+        action = draw(st.sampled_from(["replace", "replace", "replace", "delete", "unknown",
+                                       "append"]))
+        if action == "replace":
+            parent[key] = draw(VALUES)
+        elif action == "delete":
+            del parent[key]
+        elif action == "unknown" and isinstance(parent, dict):
+            parent[draw(st.one_of(st.text(max_size=8), st.integers()))] = draw(VALUES)
+        elif isinstance(parent, list):
+            parent.append(copy.deepcopy(parent[key]) if draw(st.booleans()) else draw(VALUES))
+    return d
+
+
+def _names_a_field(msg: str) -> bool:
+    """ConfigError/FaultError messages are '<dotted field>: <rule>', both parts non-empty."""
+    field, sep, rule = msg.partition(": ")
+    return bool(sep and field.strip() and rule.strip())
+
+
+@SETTINGS
+@given(mutated_scenarios())
+def test_config_parser_never_crashes_on_mutated_scenarios(d):
+    try:
+        sc = Scenario.from_dict(d)
+    except (ConfigError, FaultError) as exc:
+        assert _names_a_field(str(exc)), f"rejection does not name its field/rule: {exc!r}"
+        return
+    again = sc.to_dict()
+    assert Scenario.from_dict(again).to_dict() == again       # self-describing recordings
+
+
+@SETTINGS
+@given(st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5),
+                 st.lists(st.integers(), max_size=2)))
+def test_config_parser_rejects_non_mapping_sections(value):
+    for section in ("plant", "controller", "actuators", "simulation", "faults"):
+        d = copy.deepcopy(BASE)
+        d[section] = value
+        try:
+            Scenario.from_dict(d)
+        except (ConfigError, FaultError) as exc:
+            assert _names_a_field(str(exc)), repr(exc)
+
+
+ACTUATORS = st.one_of(st.integers(min_value=-2, max_value=5), st.integers(), st.booleans(),
+                      st.floats(), st.text(max_size=3), st.none())
+FAULT_NUMBERS = st.one_of(NUMBERS, st.booleans(), st.text(max_size=3), st.none(),
+                          st.sampled_from([0.0, 0.5, 1.0, 4.5, -0.0, 1e-300]))
+SOURCES = st.one_of(st.sampled_from(["schedule", "service"]), st.text(max_size=8), st.none(),
+                    st.integers())
+RULE_WORDS = ("actuator", "time", "rho", "u_stuck", "source", "Remark 2", "Assumption 1",
+              "eq. 4")
+
+
+@st.composite
+def fault_args(draw):
+    return dict(actuator=draw(ACTUATORS), time=draw(FAULT_NUMBERS), rho=draw(FAULT_NUMBERS),
+                u_stuck=draw(FAULT_NUMBERS), source=draw(SOURCES))
+
+
+@SETTINGS
+@given(st.integers(min_value=1, max_value=4), st.lists(fault_args(), min_size=1, max_size=5),
+       st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True)))
+def test_fault_requests_are_accepted_or_refused_with_the_rule(m, requests, now):
+    book = FaultBook(m)
+    for args in requests:
+        try:
+            fault = Fault(**args)
+        except FaultError as exc:
+            msg = str(exc)
+            assert _names_a_field(msg) and any(w in msg for w in RULE_WORDS), repr(exc)
+            continue
+        before = list(book.accepted)
+        try:
+            got = book.request(fault, now=now)
+        except FaultError as exc:
+            msg = str(exc)
+            assert _names_a_field(msg) and any(w in msg for w in RULE_WORDS), repr(exc)
+            assert book.accepted == before                      # a refusal changes nothing
+            continue
+        assert book.accepted == before + [got]
+        assert 1 <= got.actuator <= m and 0.0 <= got.rho < 1.0 and got.rho * got.u_stuck == 0
+        assert math.isfinite(got.time) and got.time >= 0
+    totals = sum(f.total for f in book.accepted)
+    assert totals <= m - 1                                       # Assumption 1 always holds
+    assert len({f.actuator for f in book.accepted}) == len(book.accepted)   # Remark 2
+
+
+# ----------------------------------------------------------------------------- messages
+rclpy = pytest.importorskip("rclpy")
+from hyst_adaptive.nodes import messages as M  # noqa: E402
+from hyst_adaptive.recording import JointStateEncoder  # noqa: E402
+
+NAMES = ["theta_hat_1", "kappa_hat_1", "kappa_hat_2_1", "kappa_hat_2_2", "D_hat", "b_hat"]
+CHECK = M.InputCheck("/controller/estimates", NAMES)
+GOOD = JointStateEncoder(NAMES).encode(1_500_000_000, [0.5] * len(NAMES))
+FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+def _reject_ok(exc):
+    assert isinstance(exc, M.RejectedInput)
+    assert exc.reason in M.REJECT_REASONS and exc.detail.strip(), repr(exc)
+    assert str(exc).startswith(exc.reason + ": ")
+
+
+@SETTINGS
+@given(st.binary(max_size=300))
+def test_random_bytes_are_rejected_with_a_reason(data):
+    for blob in (data, b"\x00\x01\x00\x00" + data, GOOD[:12] + data):
+        try:
+            ns, vals = CHECK.decode(blob)
+        except M.RejectedInput as exc:
+            _reject_ok(exc)
+        else:          # it happened to be a valid JointState with exactly these names
+            assert len(vals) == len(NAMES) and all(math.isfinite(v) for v in vals)
+
+
+@SETTINGS
+@given(st.data())
+def test_corrupted_valid_messages_never_crash(data):
+    blob = bytearray(GOOD)
+    for _ in range(data.draw(st.integers(min_value=1, max_value=4))):
+        how = data.draw(st.sampled_from(["flip", "truncate", "extend"]))
+        if how == "flip" and blob:
+            i = data.draw(st.integers(min_value=0, max_value=len(blob) - 1))
+            blob[i] = data.draw(st.integers(min_value=0, max_value=255))
+        elif how == "truncate":
+            del blob[data.draw(st.integers(min_value=0, max_value=len(blob))):]
+        else:
+            blob += data.draw(st.binary(max_size=16))
+    try:
+        ns, vals = CHECK.decode(bytes(blob))
+    except M.RejectedInput as exc:
+        _reject_ok(exc)
+    else:
+        assert len(vals) == len(NAMES) and all(math.isfinite(v) for v in vals)
+
+
+@SETTINGS
+@given(st.lists(FLOATS, min_size=len(NAMES), max_size=len(NAMES)),
+       st.integers(min_value=0, max_value=2 ** 31 - 1),
+       st.integers(min_value=0, max_value=10 ** 9 - 1))
+def test_vectors_are_accepted_iff_finite(values, sec, nsec):
+    ns = sec * 10 ** 9 + nsec
+    fast = JointStateEncoder(NAMES).encode(ns, values)
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    msg = JointState()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
+    msg.header.frame_id = "other"
+    msg.name, msg.position = NAMES, values
+    slow = serialize_message(msg)             # rclpy's bytes: another layout, the general path
+    for blob in (fast, slow):
+        try:
+            got_ns, got = CHECK.decode(blob)
+        except M.RejectedInput as exc:
+            _reject_ok(exc)
+            assert exc.reason == "nonfinite"
+            assert not all(math.isfinite(v) for v in values)
+            bad = next(n for n, v in zip(NAMES, values) if not math.isfinite(v))
+            assert exc.detail.startswith(bad + " = ")            # names the offending value
+        else:
+            assert all(math.isfinite(v) for v in values)
+            assert got_ns == ns
+            assert struct.pack(f"<{len(got)}d", *got) == struct.pack(f"<{len(values)}d", *values)
+
+
+NAME_POOL = st.sampled_from(NAMES + ["x1", "u", "v", "", "theta_hat_2", "b_hat "])
+
+
+@SETTINGS
+@given(st.lists(NAME_POOL, max_size=8), st.data())
+def test_names_are_accepted_iff_exactly_the_expected_ones(names, data):
+    values = data.draw(st.lists(st.floats(min_value=-1e6, max_value=1e6), min_size=len(names),
+                                max_size=len(names)))
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    msg = JointState()
+    msg.name, msg.position = names, values
+    blobs = [serialize_message(msg)]
+    if all(names):
+        blobs.append(JointStateEncoder(names).encode(0, values))
+    for blob in blobs:
+        try:
+            CHECK.decode(blob)
+        except M.RejectedInput as exc:
+            _reject_ok(exc)
+            assert names != NAMES
+            assert exc.reason == ("length" if len(names) != len(NAMES) else "names")
+        else:
+            assert names == NAMES
+
+
+@SETTINGS
+@given(st.integers(min_value=0, max_value=10 ** 12), st.one_of(st.none(), st.integers(
+    min_value=0, max_value=10 ** 12)), st.integers(min_value=0, max_value=10 ** 12),
+    st.integers(min_value=0, max_value=10 ** 10), st.integers(min_value=0, max_value=1000))
+def test_stamp_rules(ns, newest, now, future, step):
+    blob = JointStateEncoder(NAMES).encode(ns, [0.0] * len(NAMES))
+    try:
+        got, _ = M.decode_checked(CHECK, blob, newest_ns=newest, now_ns=now, future_ns=future)
+    except M.RejectedInput as exc:
+        _reject_ok(exc)
+        assert (exc.reason == "past" and ns < newest) or (exc.reason == "future"
+                                                           and ns > now + future)
+    else:
+        assert got == ns and (newest is None or ns >= newest) and ns <= now + future
+    dt_ns = 1_000_000
+    try:
+        M.decode_checked(CHECK, blob, expected_step=step, dt_ns=dt_ns)
+    except M.RejectedInput as exc:
+        _reject_ok(exc)
+        assert exc.reason == "step" and round(ns / dt_ns) != step
+    else:
+        assert round(ns / dt_ns) == step

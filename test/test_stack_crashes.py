@@ -1,0 +1,225 @@
+"""Dying nodes and data safety, with real processes (issue 5).
+
+* SIGKILL of each node type in turn, mid-run, lockstep and realtime: the launcher stops the rest,
+  names the dead node, exits non-zero, and the recording is readable up to the crash (the recorder
+  itself dying leaves a file that ``analyze`` reads as truncated).
+* An unwritable or full output location is refused before any node starts.
+* A slow disk never blocks the loop: the recorder buffers up to ``queue_limit``, drops and counts
+  the rest, and the end record says so.
+
+Each run uses its own ROS_DOMAIN_ID (1..100) with localhost discovery; the only processes killed
+are the PIDs the launcher reports it started, and every one is checked to be gone afterwards.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from collections import namedtuple
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from hyst_adaptive.analysis.core import analyze_file  # noqa: E402
+from hyst_adaptive.analysis.reader import read_columnar  # noqa: E402
+from hyst_adaptive.config import ConfigError  # noqa: E402
+from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_STATE,  # noqa: E402
+                                     TOPIC_TRACKING_ERROR, actuator_topic)
+from stack_support import CONFIG, isolate  # noqa: E402
+
+REALTIME_CONFIG = CONFIG.parent / "paper_stuck_realtime.yaml"
+KILL_AFTER = 1.0          # s after the launcher saw the run start
+RUN = 3.0                 # s of scenario
+
+# the topic the killed node publishes each period (None: publishes no per-sample topic)
+OWN_TOPIC = {"plant": TOPIC_STATE, "controller": TOPIC_COMMAND,
+             "actuator_1": actuator_topic(1), "fault_injector": None, "recorder": None}
+
+Crash = namedtuple("Crash", "res out killed_at")
+
+
+def _launch_and_kill(tmp_path, mode, role):
+    from hyst_adaptive.launcher import launch_stack
+    out = tmp_path / f"{mode}_{role}.mcap"
+    killed: dict = {}
+
+    def on_running(res):
+        def kill():
+            time.sleep(KILL_AFTER)
+            pid = res.pids[role]                     # a PID the launcher started
+            os.kill(pid, signal.SIGKILL)
+            killed["at"] = time.time()
+        threading.Thread(target=kill, daemon=True).start()
+
+    kw = dict(out=out, on_running=on_running, log_dir=tmp_path / "logs", summary=False,
+              stream=sys.stderr,
+              duration=RUN, startup_timeout=30.0, timeout=90.0)
+    if mode == "lockstep":
+        res = launch_stack(CONFIG, real_time_factor=1.0, **kw)
+    else:
+        res = launch_stack(REALTIME_CONFIG, mode="realtime", dt=0.002, **kw)
+    for pid in res.pids.values():                  # nothing left running
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert "at" in killed, f"the run never started: {res.message}"
+    return Crash(res, out, killed["at"])
+
+
+CASES = ([("lockstep", r) for r in OWN_TOPIC]
+         + [("realtime", r) for r in ("plant", "controller", "actuator_1", "fault_injector",
+                                      "recorder")])
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("mode,role", CASES, ids=[f"{m}-{r}" for m, r in CASES])
+def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
+    isolate(monkeypatch)
+    c = _launch_and_kill(tmp_path, mode, role)
+    res = c.res
+    assert res.status == 1, res.message
+    assert f"node {role} (pid {res.pids[role]}) died: killed by signal SIGKILL" in res.message
+    # the launcher noticed within a second or two, and stopped the rest soon after
+    assert res.wall_time < 60
+    rec = read_columnar(c.out)
+    r = analyze_file(c.out)
+    assert r["samples"] > 50, r
+    z = rec[TOPIC_TRACKING_ERROR]
+    if role == "recorder":
+        # no end record, no footer: read as truncated up to at most flush_period before the kill
+        assert rec.truncated and rec.end is None, rec.truncation
+        assert r["truncated"] and not r["complete"] and not r["clean_finish"]
+        assert 0.1 <= r["t_end"] <= KILL_AFTER + 2.0, r["t_end"]
+        # the last chunk reached the file shortly before the kill (flush_period 0.25 s + load)
+        lag = c.killed_at - c.out.stat().st_mtime
+        assert -0.05 <= lag <= 1.0, lag
+        from hyst_adaptive.cli import main
+        capsys.readouterr()
+        assert main(["analyze", str(c.out), "--quiet"]) == 0
+        cap = capsys.readouterr()
+        assert "TRUNCATED at byte" in cap.out and "truncated" in cap.err
+        return
+    # any other node: the recorder finalized the file on the launcher's SIGINT
+    assert not rec.truncated, rec.truncation
+    assert rec.end["complete"] == "false" and r["complete"] is False
+    assert int(rec.end["messages"]) == rec.message_count
+    assert int(rec.end["dropped_messages"]) == 0
+    own = OWN_TOPIC[role]
+    t_crash = (rec[own].stamp_ns[-1] if own else z.stamp_ns[-1]) * 1e-9
+    # data up to the crash: ~KILL_AFTER s of run time (realtime) or less (paced lockstep, which
+    # falls behind real time on a loaded machine); never after it
+    assert 0.1 <= t_crash <= KILL_AFTER + 2.0, t_crash
+    if mode == "lockstep":
+        # every sample from 0 up to the crash, none missing
+        k = rec[TOPIC_STATE].stamp_ns
+        assert (k == np.arange(k.size) * 1_000_000).all()
+        # the chain stops at the dead node: nothing after the crash but at most the release
+        # horizon (fault_lead_steps = 200 samples) when the fault injector died
+        assert r["t_end"] <= t_crash + 0.25
+        assert z.count >= rec[TOPIC_STATE].count - 2 or role == "plant"
+    else:
+        # the others ran on until stopped, and everything up to the crash is there
+        assert z.stamp_ns[-1] * 1e-9 >= t_crash - 0.05 or role == "plant"
+        if own:
+            st = rec[own].stamp_ns * 1e-9
+            assert len(st) > 0.5 * t_crash / 0.002        # no big holes before the crash
+
+
+def test_unwritable_output_is_refused_before_any_node_starts(tmp_path, monkeypatch):
+    from hyst_adaptive import launcher
+    isolate(monkeypatch)
+
+    def no_start(*a, **k):
+        raise AssertionError("a node was started")
+    monkeypatch.setattr(launcher, "_launch_processes", no_start)
+    monkeypatch.setattr(launcher, "_launch_composed", no_start)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    cases = [
+        (blocker / "run.mcap", "is not a directory"),
+        (tmp_path / "missing" / "run.mcap", "does not exist"),
+        (tmp_path, "is a directory"),
+        (Path("/proc/hyst_adaptive_test.mcap"), "cannot write"),   # root cannot write /proc
+    ]
+    for out, why in cases:
+        with pytest.raises(ConfigError) as ei:
+            launcher.launch_stack(CONFIG, out=out, duration=1.0)
+        msg = str(ei.value)
+        assert why in msg and str(out.resolve()) in msg, msg
+    assert not (Path("/proc") / "hyst_adaptive_test.mcap").exists()
+
+
+def test_full_disk_is_refused_before_any_node_starts(tmp_path, monkeypatch):
+    from hyst_adaptive import launcher
+    isolate(monkeypatch)
+    monkeypatch.setattr(launcher, "_launch_processes",
+                        lambda *a, **k: pytest.fail("a node was started"))
+    real = shutil.disk_usage
+    usage = real(tmp_path)
+    monkeypatch.setattr(launcher.shutil, "disk_usage",
+                        lambda p: usage._replace(free=3_000_000))
+    out = tmp_path / "run.mcap"
+    sc_need = launcher.estimate_recording_bytes(launcher.load_scenario(CONFIG))
+    assert sc_need > 3_000_000                     # 20 s at 1 kHz: ~6.4 MB estimated
+    with pytest.raises(ConfigError, match=r"not enough free space .*run\.mcap.*needs about "
+                                          r"[0-9.]+ MB.* 3\.0 MB free"):
+        launcher.launch_stack(CONFIG, out=out)
+    assert not out.exists()
+    # a shorter run fits: the check is against the estimate for this run
+    assert launcher.estimate_recording_bytes(
+        launcher.load_scenario(CONFIG).replace(duration=2.0)) < 3_000_000
+
+
+def test_full_tmpfs_is_refused(tmp_path, monkeypatch):
+    """A real tiny file system (root: tmpfs of 256 KiB), skipped where mounting is not allowed."""
+    import subprocess
+    from hyst_adaptive import launcher
+    isolate(monkeypatch)
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)],
+                       capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {p.stderr.strip() or p.returncode}")
+    try:
+        monkeypatch.setattr(launcher, "_launch_processes",
+                            lambda *a, **k: pytest.fail("a node was started"))
+        with pytest.raises(ConfigError, match="not enough free space"):
+            launcher.launch_stack(CONFIG, out=mnt / "run.mcap", duration=2.0)
+        subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
+        with pytest.raises(ConfigError, match="cannot write .*Read-only file system"):
+            launcher.launch_stack(CONFIG, out=mnt / "run.mcap", duration=0.01)
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+@pytest.mark.timeout(150)
+def test_slow_disk_drops_and_counts_without_blocking(tmp_path, monkeypatch):
+    from hyst_adaptive.launcher import launch_stack
+    isolate(monkeypatch)
+    out = tmp_path / "slow.mcap"
+    delay, limit, duration = 0.005, 500, 1.0
+    res = launch_stack(CONFIG, out=out, duration=duration, log_dir=tmp_path / "logs",
+                       summary=False, timeout=120.0, stream=sys.stderr,
+                       node_params={"recorder": {"write_delay": delay, "queue_limit": limit}})
+    assert res.status in (0, 3), res.message
+    rec = read_columnar(out)
+    end = rec.end
+    steps = int(round(duration / 0.001))
+    # writing every message at 5 ms each would take > 40 s; the loop did not wait for it
+    assert res.run_time < 20.0
+    dropped = int(end["dropped_messages"])
+    by_topic = json.loads(end["dropped_by_topic"])
+    assert dropped > 0 and sum(by_topic.values()) == dropped
+    assert int(end["messages"]) == rec.message_count
+    assert int(end["received_messages"]) == rec.message_count + dropped
+    assert end["complete"] == "true"                  # every sample arrived; some not written
+    for topic in (TOPIC_STATE, TOPIC_TRACKING_ERROR, TOPIC_COMMAND, actuator_topic(1)):
+        present = rec[topic].count if topic in rec.topics else 0
+        assert present + by_topic.get(topic, 0) == steps + 1, topic

@@ -144,11 +144,10 @@ class ActuatorNode(StackNode):
 
     # ------------------------------------------------------------------ lockstep
     def _on_command_lockstep(self, data: bytes) -> None:
-        try:
-            ns, uc = M.decode_checked(self._cmd_check, data, expected_step=self._next_step,
-                                      dt_ns=self.dt_ns)
-        except M.RejectedInput as exc:
-            return self.rejects.reject(TOPIC_COMMAND, exc)
+        got = self.accept(self._cmd_check, TOPIC_COMMAND, data, expected_step=self._next_step)
+        if got is None:
+            return
+        ns, uc = got
         self._next_step += 1
         if self.step_of(ns) > self.horizon:
             self._pending = (ns, uc)            # released by the next plan
@@ -164,18 +163,13 @@ class ActuatorNode(StackNode):
 
     # ------------------------------------------------------------------ realtime
     def _on_command(self, data: bytes) -> None:
-        try:
-            ns, uc = M.decode_checked(self._cmd_check, data, newest_ns=self._uc_ns,
-                                      now_ns=self.run_ns(), future_ns=self.future_ns)
-        except M.RejectedInput as exc:
-            return self.rejects.reject(TOPIC_COMMAND, exc)
+        got = self.accept(self._cmd_check, TOPIC_COMMAND, data, newest_ns=self._uc_ns)
+        if got is None:
+            return
+        ns, uc = got
         self._uc_ns = ns
         self._uc = uc[self._col]
         self._uc_rx = time.monotonic_ns()
-
-    def on_start(self) -> None:
-        if not self.lockstep:
-            self._timer = self.create_timer(self.dt, self._tick, clock=self._wall)
 
     def _tick(self) -> None:
         tick = self.begin_tick()

@@ -189,7 +189,25 @@ class StackNode(Node):
         self.on_start()
 
     def on_start(self) -> None:
-        """Called once when the run starts (lockstep and realtime)."""
+        """Called once when the run starts: in realtime, arms the node's wall timer (``_tick``)."""
+        tick = getattr(self, "_tick", None)
+        if not self.lockstep and tick is not None:
+            self._timer = self.create_timer(self.dt, tick, clock=self._wall)
+
+    def accept(self, check, topic: str, data: bytes, *, expected_step: int | None = None,
+               newest_ns: int | None = None):
+        """Decode and validate one input (messages.decode_checked): lockstep checks the step,
+        realtime the stamp against ``newest_ns`` and the future limit. A rejected message is
+        counted (RejectCounter) and None is returned; otherwise (ns, values)."""
+        try:
+            if self.lockstep:
+                return M.decode_checked(check, data, expected_step=expected_step,
+                                        dt_ns=self.dt_ns)
+            return M.decode_checked(check, data, newest_ns=newest_ns, now_ns=self.run_ns(),
+                                    future_ns=self.future_ns)
+        except M.RejectedInput as exc:
+            self.rejects.reject(topic, exc)
+            return None
 
     def set_state(self, state: str, level: int = OK, detail: str = "") -> None:
         changed = (state, level, detail) != (self.state, self.level, self.detail)

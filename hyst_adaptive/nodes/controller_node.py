@@ -97,11 +97,11 @@ class ControllerNode(StackNode):
 
     # ------------------------------------------------------------------ lockstep
     def _on_state_lockstep(self, data: bytes) -> None:
-        try:         # the chain is strict: state k+1 comes only after the answer to state k
-            ns, x = M.decode_checked(self._state_check, data, expected_step=self.samples,
-                                     dt_ns=self.dt_ns)
-        except M.RejectedInput as exc:
-            return self.rejects.reject(TOPIC_STATE, exc)
+        # the chain is strict: state k+1 comes only after the answer to state k
+        got = self.accept(self._state_check, TOPIC_STATE, data, expected_step=self.samples)
+        if got is None:
+            return
+        ns, x = got
         t = self.step_of(ns) * self.dt          # t_k exactly as simulate computes it
         r = self.ref(t)
         try:
@@ -133,18 +133,13 @@ class ControllerNode(StackNode):
 
     # ------------------------------------------------------------------ realtime
     def _on_state(self, data: bytes) -> None:
-        try:
-            ns, x = M.decode_checked(self._state_check, data, newest_ns=self._x_stamp,
-                                     now_ns=self.run_ns(), future_ns=self.future_ns)
-        except M.RejectedInput as exc:
-            return self.rejects.reject(TOPIC_STATE, exc)
+        got = self.accept(self._state_check, TOPIC_STATE, data, newest_ns=self._x_stamp)
+        if got is None:
+            return
+        ns, x = got
         self._x_stamp = ns
         self._x = list(x)
         self._x_rx = time.monotonic_ns()
-
-    def on_start(self) -> None:
-        if not self.lockstep:
-            self._timer = self.create_timer(self.dt, self._tick, clock=self._wall)
 
     def _tick(self) -> None:
         tick = self.begin_tick()

@@ -218,11 +218,10 @@ class PlantNode(StackNode):
             if self.lockstep:
                 if self.finished:
                     return
-                try:
-                    ns, vals = M.decode_checked(check, data, expected_step=self.k,
-                                                dt_ns=self.dt_ns)
-                except M.RejectedInput as exc:
-                    return reject(topic, exc)
+                got = self.accept(check, topic, data, expected_step=self.k)
+                if got is None:
+                    return
+                ns, vals = got
                 if self._have[i]:
                     return reject(topic, M.RejectedInput(
                         "duplicate", f"second sample for step {self.k}"))
@@ -230,11 +229,10 @@ class PlantNode(StackNode):
                 self.u[i] = vals[0]
                 self._arrived()
             else:
-                try:
-                    ns, vals = M.decode_checked(check, data, newest_ns=self._newest[i],
-                                                now_ns=self.run_ns(), future_ns=self.future_ns)
-                except M.RejectedInput as exc:
-                    return reject(topic, exc)
+                got = self.accept(check, topic, data, newest_ns=self._newest[i])
+                if got is None:
+                    return
+                ns, vals = got
                 self._newest[i] = ns
                 self.u[i] = vals[0]
                 self._got[i] = True

@@ -58,6 +58,9 @@ def cmd_simulate(args) -> int:
     res = simulate(sc, progress=_progress() if not args.quiet else None)
     summ = summarize(res.t, res.z[:, 0], res.uc, res.estimates, res.estimate_names, res.events,
                      res.diverged_at, sc.simulation.duration)
+    if res.link_events:
+        from .links import link_summary
+        summ["links"] = link_summary(res.link_events, float(res.t[0]), float(res.t[-1]))
     summ["wall_time_s"] = res.wall_time
     summ["steps_per_s"] = (res.samples - 1) / res.wall_time if res.wall_time > 0 else None
     print(format_summary(summ, f"{sc.name} ({res.samples - 1} steps in {res.wall_time:.2f} s, "

@@ -107,6 +107,9 @@ def cmd_analyze(args) -> int:
             print(f"hyst-adaptive: warning: {bag} has recording format version "
                   f"{r['format_version']!r}; this tool reads version {FORMAT_VERSION!r}",
                   file=sys.stderr)
+        if r["drops"]["any"]:
+            from .analysis.report import drops_label
+            print(f"hyst-adaptive: warning: {bag}: {drops_label(r)}", file=sys.stderr)
         if r["truncated"]:
             print(f"hyst-adaptive: warning: {bag} is truncated "
                   f"({r['truncation']['reason']} at byte {r['truncation']['offset']}); "

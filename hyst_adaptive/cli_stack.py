@@ -170,6 +170,28 @@ class InjectorClient:
         resp = self._call(cli, req, resend)
         return bool(resp.result.successful), resp.result.reason
 
+    def inject_link(self, link: str, drop: float, delay: float, duration=None,
+                    at=None) -> tuple[bool, str]:
+        """A link fault request (drop = delay = 0 clears the link): (accepted, reason)."""
+        from rcl_interfaces.msg import SetParametersResult
+        from rcl_interfaces.srv import SetParametersAtomically
+        req = SetParametersAtomically.Request()
+        req.parameters = link_parameters(link, drop, delay, duration, at)
+        cli = self._client(SetParametersAtomically, "set_parameters_atomically")
+
+        def resend():
+            rows = [r for r in self.list_faults().get("links", []) if r["link"] == link]
+            if drop == 0 and delay == 0:
+                done = not any(r["in_effect"] for r in rows)
+            else:
+                done = any(r["source"] == "service" and r.get("drop", 1.0 if r.get("outage")
+                                                            else 0.0) == drop
+                           and r.get("delay", 0.0) == delay for r in rows)
+            return (SetParametersAtomically.Response(result=SetParametersResult(successful=True))
+                    if done else None)
+        resp = self._call(cli, req, resend)
+        return bool(resp.result.successful), resp.result.reason
+
     def list_faults(self) -> dict:
         from std_srvs.srv import Trigger
         return json.loads(self.call(Trigger, "list_faults", Trigger.Request()).message)
@@ -202,6 +224,21 @@ def fault_parameters(actuator: int, stuck=None, loss=None, at=None, repair=False
     return params
 
 
+def link_parameters(link: str, drop: float, delay: float, duration=None, at=None) -> list:
+    """The injector parameters of one link request (see FaultInjectorNode)."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+
+    def dbl(name, v):
+        return Parameter(name=f"{link}.{name}", value=ParameterValue(
+            type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
+    params = [dbl("drop", drop), dbl("delay", delay)]
+    if duration is not None:
+        params.append(dbl("duration", duration))
+    if at is not None:
+        params.append(dbl("at", at))
+    return params
+
+
 def inject(actuator: int, stuck=None, loss=None, at=None, repair=False, timeout=10.0,
            node=INJECTOR) -> tuple[bool, str]:
     with InjectorClient(node, timeout) as c:
@@ -224,11 +261,26 @@ def _format_health(h: dict) -> str:
             what += (f" from t = {r['time']:g} s ({r['source']})"
                      + ("" if r.get("in_effect") else "  [pending]"))
         lines.append(f"  actuator {r['actuator']}: {what}")
+    for r in h.get("links", []):
+        what = ("outage" if r.get("outage") else
+                ", ".join(x for x in ((f"drop {r['drop']:g}" if r.get("drop") else ""),
+                                      (f"delay {r['delay'] * 1e3:g} ms" if r.get("delay")
+                                       else "")) if x))
+        span = (f"for {r['duration']:g} s" if "duration" in r else "to the end")
+        lines.append(f"  link {r['link']}: {what} from t = {r['time']:g} s {span} "
+                     f"({r['source']})" + ("  [in effect]" if r.get("in_effect") else ""))
     return "\n".join(lines)
 
 
 def cmd_inject(args) -> int:
     _domain(args)
+    if args.link is not None:
+        return _inject_link(args)
+    if args.actuator is None or not (args.stuck is not None or args.loss is not None
+                                     or args.repair):
+        print("hyst-adaptive inject: give --actuator I with --stuck, --loss or --repair, or "
+              "--link NAME with --drop/--delay/--outage/--clear", file=sys.stderr)
+        return 2
     try:
         with InjectorClient(args.node, args.timeout) as client:
             m = len(client.list_faults()["actuators"])
@@ -247,6 +299,57 @@ def cmd_inject(args) -> int:
         return 4
     print(f"accepted: actuator {args.actuator} -> {row['state']}"
           + (f" from t = {row['time']:g} s" if row["time"] is not None else ""))
+    return 0
+
+
+def _inject_link(args) -> int:
+    if args.actuator is not None or args.stuck is not None or args.loss is not None \
+            or args.repair:
+        print("hyst-adaptive inject: --link takes --drop/--delay/--outage/--clear, not actuator "
+              "options", file=sys.stderr)
+        return 2
+    if args.clear:
+        if args.drop or args.delay or args.outage is not None:
+            print("hyst-adaptive inject: --clear takes no --drop/--delay/--outage",
+                  file=sys.stderr)
+            return 2
+        drop, delay, duration = 0.0, 0.0, None
+    elif args.outage is not None:
+        if args.drop or args.delay or args.duration is not None:
+            print("hyst-adaptive inject: --outage S is a burst of S seconds: no --drop/--delay/"
+                  "--duration with it", file=sys.stderr)
+            return 2
+        drop, delay, duration = 1.0, 0.0, args.outage
+    else:
+        drop, delay, duration = args.drop or 0.0, args.delay or 0.0, args.duration
+        if drop == 0.0 and delay == 0.0:
+            print("hyst-adaptive inject: --link needs --drop P, --delay S, --outage S or "
+                  "--clear", file=sys.stderr)
+            return 2
+    try:
+        with InjectorClient(args.node, args.timeout) as client:
+            from .links import LinkError, link_index
+            try:
+                link_index(args.link, len(client.list_faults()["actuators"]))
+            except LinkError as exc:
+                print(f"refused: {exc}", file=sys.stderr)
+                return 1
+            accepted, reason = client.inject_link(args.link, drop, delay, duration, args.at)
+            if not accepted:
+                print(f"refused: {reason}", file=sys.stderr)
+                return 1
+            rows = [r for r in client.list_faults().get("links", []) if r["link"] == args.link]
+    except TimeoutError as exc:
+        print(f"hyst-adaptive inject: {exc}", file=sys.stderr)
+        return 4
+    if args.clear:
+        print(f"accepted: link {args.link} cleared")
+    else:
+        r = rows[-1]
+        print(f"accepted: link {args.link} -> "
+              + ("outage" if r.get("outage") else f"drop {r.get('drop', 0):g}, delay "
+                 f"{r.get('delay', 0) * 1e3:g} ms") + f" from t = {r['time']:g} s"
+              + (f" for {r['duration']:g} s" if "duration" in r else " to the end"))
     return 0
 
 
@@ -288,9 +391,9 @@ def register(sub) -> None:
                     "from the recording")
     la.set_defaults(func=cmd_launch)
 
-    inj = sub.add_parser("inject", help="inject an actuator fault into a running stack")
-    inj.add_argument("--actuator", type=int, required=True, help="actuator index (from 1)")
-    g = inj.add_mutually_exclusive_group(required=True)
+    inj = sub.add_parser("inject", help="inject an actuator or link fault into a running stack")
+    inj.add_argument("--actuator", type=int, help="actuator index (from 1)")
+    g = inj.add_mutually_exclusive_group()
     g.add_argument("--stuck", type=float, metavar="VALUE", help="total failure: stuck at VALUE")
     g.add_argument("--loss", type=float, metavar="RHO",
                    help="partial loss of effectiveness: u = rho v (0 <= rho < 1)")
@@ -298,6 +401,15 @@ def register(sub) -> None:
                    help="test rig only: repair (needs fault_injector allow_repair:=true)")
     inj.add_argument("--at", type=float, metavar="T", help="take effect at time T [s] "
                      "(default: at once)")
+    inj.add_argument("--link", metavar="NAME", help="degrade a link instead: "
+                     "plant_to_controller or controller_to_actuator_<i>")
+    inj.add_argument("--drop", type=float, metavar="P", help="link: loss probability (0..1)")
+    inj.add_argument("--delay", type=float, metavar="S", help="link: added delay [s]")
+    inj.add_argument("--duration", type=float, metavar="S",
+                     help="link: fault lasts S seconds (default: to the end of the run)")
+    inj.add_argument("--outage", type=float, metavar="S", help="link: burst outage, every "
+                     "message lost for S seconds")
+    inj.add_argument("--clear", action="store_true", help="link: end its fault now")
     inj.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
     inj.add_argument("--node", default=INJECTOR, help="fault injector node (default %(default)s)")
     inj.add_argument("--timeout", type=float, default=10.0)

@@ -19,6 +19,7 @@ import yaml
 
 from .expressions import T, ExpressionError, parse_expression, state_symbols
 from .failure import Fault, FaultError, check_faults
+from .links import CommConfig, LinkError
 
 __all__ = [
     "ConfigError", "PlantConfig", "ActuatorConfig", "ControllerConfig", "SignConfig",
@@ -26,6 +27,10 @@ __all__ = [
 ]
 
 SIGN_MODES = ("sign", "tanh", "sat")
+
+
+#: highest plant order accepted (the design for n = 5 already takes a minute to derive)
+MAX_ORDER = 10
 
 
 class ConfigError(ValueError):
@@ -123,6 +128,10 @@ class PlantConfig:
         w = "plant"
         if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
             raise ConfigError(f"{w}.n: plant order must be an integer >= 1, got {self.n!r}")
+        if self.n > MAX_ORDER:
+            # the symbolic design grows explosively with n (README: n <= 4 is practical)
+            raise ConfigError(f"{w}.n: plant order {self.n} is above the supported maximum "
+                              f"{MAX_ORDER}")
         n = self.n
         xs = state_symbols(n)
         self.theta = _vector(self.theta, f"{w}.theta")
@@ -454,6 +463,8 @@ class Scenario:
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     name: str = "scenario"
     description: str = ""
+    #: links, their faults and the stale-input policy as written (``comm``: resolved)
+    communication: CommConfig = field(default_factory=CommConfig)
 
     def __post_init__(self):
         m = self.plant.m
@@ -465,6 +476,10 @@ class Scenario:
         try:
             check_faults(self.faults, m)
         except FaultError as exc:
+            raise ConfigError(str(exc)) from None
+        try:
+            self.comm = self.communication.bind(m, self.simulation.dt)
+        except LinkError as exc:
             raise ConfigError(str(exc)) from None
 
     @property
@@ -483,7 +498,7 @@ class Scenario:
     def from_dict(cls, data: dict) -> "Scenario":
         data = copy.deepcopy(data)
         _check_keys(data, {"name", "description", "plant", "actuators", "controller",
-                           "reference", "faults", "simulation"}, "scenario",
+                           "reference", "faults", "simulation", "communication"}, "scenario",
                     {"plant", "actuators", "controller"})
         plant = PlantConfig.from_dict(data["plant"])
         acts = data["actuators"]
@@ -499,12 +514,16 @@ class Scenario:
         if not isinstance(faults, list):
             raise ConfigError("faults: must be a list")
         faults = [_fault_from_dict(f, k) for k, f in enumerate(faults)]
+        try:
+            comm = CommConfig.from_dict(data.get("communication"))
+        except LinkError as exc:
+            raise ConfigError(str(exc)) from None
         sim = data.get("simulation") or {}
         _check_keys(sim, {"dt", "duration", "integrator", "substeps"}, "simulation")
         return cls(plant=plant, actuators=actuators, controller=controller,
                    reference=data.get("reference", "0"), faults=faults,
                    simulation=SimulationConfig(**sim), name=str(data.get("name", "scenario")),
-                   description=str(data.get("description", "")))
+                   description=str(data.get("description", "")), communication=comm)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "description": self.description,
@@ -513,7 +532,8 @@ class Scenario:
                 "controller": self.controller.to_dict(),
                 "reference": _expr_text(self.reference),
                 "faults": [_fault_to_dict(f) for f in self.faults],
-                "simulation": self.simulation.to_dict()}
+                "simulation": self.simulation.to_dict(),
+                "communication": self.communication.to_dict()}
 
     def replace(self, **changes) -> "Scenario":
         """A validated copy with top-level sections or simulation fields changed.

@@ -7,7 +7,9 @@ watches /diagnostics until every node is connected (the plant's start barrier, w
 follows the run, and stops everything with SIGINT (then SIGTERM, then SIGKILL, each after a
 timeout) once the recorder has closed the file. If a node dies, the others are stopped, the node
 and its exit status are named and the status is non-zero; the recorder finalizes the MCAP on
-SIGINT, so the file written so far stays readable.
+SIGINT, so the file written so far stays readable. If the recorder cannot write (disk full, I/O
+error: its ERROR report on /diagnostics, or its exit status 4), the run is stopped with status
+``WRITE_FAILED`` (4) and the recorder's message (file, errno text, records lost).
 
 Before any node starts, ``check_output`` refuses an output that cannot be written (directory
 missing, a path component that is a file, a read-only or otherwise unwritable directory, checked
@@ -33,6 +35,10 @@ from pathlib import Path
 import yaml
 
 from .config import ConfigError, Scenario, load_scenario
+
+# exit status of a run whose recording failed mid-run (the recorder's own exit status too;
+# nodes/recorder_node.py, which imports rclpy, so the number is repeated here)
+WRITE_FAILED = 4
 
 __all__ = ["NodeSpec", "LaunchResult", "launch_stack", "node_specs", "describe_exit",
            "summary_from_recording", "check_output", "estimate_recording_bytes"]
@@ -224,6 +230,19 @@ def _log(stream, text):
         stream.flush()
 
 
+def _last_line(path: Path, text: str) -> str:
+    """The last line of a node's log containing ``text``, from ``text``'s sentence on."""
+    try:
+        data = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    for ln in reversed(data):
+        if text in ln:
+            i = ln.find("recording ")
+            return ln[i:].strip() if i >= 0 else ln.strip()
+    return ""
+
+
 def _tail(path: Path, lines: int = 12) -> str:
     try:
         data = path.read_text(errors="replace").strip().splitlines()
@@ -350,6 +369,20 @@ def _launch_processes(scenario, out, common, node_params, timeout, stream, log_d
             if rec_done:
                 res.run_time = time.perf_counter() - (started or t0)
                 res.status = 0
+                break
+            # the recorder could not write (disk full, I/O error): it says so on /diagnostics
+            # (state "failed", ERROR) and then exits with WRITE_FAILED; either ends the run
+            recorder = monitor.states.get("recorder", {})
+            if recorder.get("state") == "failed" or ("recorder", WRITE_FAILED) in dead:
+                why = (recorder.get("_message") if recorder.get("state") == "failed"
+                       else _last_line(errs["recorder"], "write failed")
+                       or f"recorder (pid {procs['recorder'].pid}) exited with "
+                          f"{describe_exit(WRITE_FAILED)}: writing the recording failed "
+                          f"(see {errs['recorder']})")
+                res.message = f"launch: {why}"
+                _log(stream, res.message)
+                res.status = WRITE_FAILED
+                res.run_time = time.perf_counter() - (started or t0)
                 break
             if dead:
                 role, code = dead[0]
@@ -521,7 +554,10 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
         res.run_time = time.perf_counter() - started
         if stop.done() and stop.result()[0] == "interrupt":
             raise KeyboardInterrupt
-        if stop.done() and stop.result()[0] == "recorder":
+        if stop.done() and stop.result() == ("recorder", WRITE_FAILED):
+            res.message = f"launch: {recorder.failure or recorder.detail}"
+            res.status = WRITE_FAILED
+        elif stop.done() and stop.result()[0] == "recorder":
             res.status = 0
         elif stop.done():
             res.message = f"launch: start barrier failed: {plant.detail}"

@@ -21,6 +21,7 @@ as MCAP metadata ``hyst_adaptive`` (key ``scenario``, JSON); a metadata record
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import json
 import os
 import struct
@@ -31,15 +32,18 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer as McapWriter
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer, Metadata
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer as McapWriter
 
 from . import __version__
 
 __all__ = [
     "FORMAT_VERSION", "TOPIC_CLOCK", "TOPIC_REFERENCE", "TOPIC_STATE", "TOPIC_TRACKING_ERROR",
-    "TOPIC_COMMAND", "TOPIC_ESTIMATES", "TOPIC_FAULT_EVENTS", "actuator_topic", "JOINT_STATE",
+    "TOPIC_COMMAND", "TOPIC_ESTIMATES", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "actuator_topic", "JOINT_STATE",
     "CLOCK", "DIAGNOSTIC_ARRAY", "RecordingWriter", "write_simulation", "read_recording",
-    "Recording", "RecordingError", "signal_names", "fault_event_values",
+    "Recording", "RecordingError", "signal_names", "fault_event_values", "link_event_values",
+    "link_event_message", "link_event_from_values", "link_event_text",
 ]
 
 FORMAT_VERSION = "1"
@@ -53,6 +57,8 @@ TOPIC_TRACKING_ERROR = "/controller/tracking_error"
 TOPIC_COMMAND = "/controller/command"
 TOPIC_ESTIMATES = "/controller/estimates"
 TOPIC_FAULT_EVENTS = "/faults/events"
+#: link-state transitions of the receivers (fresh / held / safe, see links.py)
+TOPIC_LINK_EVENTS = "/links/events"
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 CLOCK = "rosgraph_msgs/msg/Clock"
@@ -152,6 +158,48 @@ def fault_event_message(ns: int, ev: dict):
     return types[DIAGNOSTIC_ARRAY](header=_header(ns), status=[status])
 
 
+#: key order of a /links/events status; "event" is "fault" (injector) or "state" (receiver)
+_LINK_EVENT_KEYS = ("event", "link", "phase", "kind", "drop", "delay", "duration", "source",
+                    "requested_time", "state", "age", "receiver")
+_LINK_EVENT_FLOATS = ("drop", "delay", "duration", "requested_time", "age")
+
+
+def link_event_values(ev: dict) -> list[tuple[str, str]]:
+    """The key/value pairs of one /links/events status (see README, recording format)."""
+    return [(k, repr(float(ev[k])) if k in _LINK_EVENT_FLOATS else str(ev[k]))
+            for k in _LINK_EVENT_KEYS if k in ev]
+
+
+def link_event_from_values(kvs: dict) -> dict:
+    ev = dict(kvs)
+    for key in _LINK_EVENT_FLOATS:
+        if key in ev:
+            ev[key] = float(ev[key])
+    return ev
+
+
+def link_event_text(ev: dict) -> tuple[int, str, str, str]:
+    """(level, name, hardware_id, message) of a link event's status."""
+    if ev["event"] == "fault":
+        what = ("outage" if ev["kind"] == "outage" else
+                f"drop {ev['drop']:g}, delay {ev['delay'] * 1e3:g} ms")
+        return (1 if ev["phase"] == "start" else 0, ev["link"], "fault_injector",
+                f"link fault {ev['phase']}: {what} ({ev['source']})")
+    level = {"fresh": 0, "held": 1, "safe": 2}.get(ev["state"], 1)
+    return (level, ev["link"], ev["receiver"],
+            f"{ev['state']} (input {ev['age'] * 1e3:.1f} ms old)")
+
+
+def link_event_message(ns: int, ev: dict):
+    types = typestore().types
+    level, name, hw, text = link_event_text(ev)
+    kv = types["diagnostic_msgs/msg/KeyValue"]
+    status = types["diagnostic_msgs/msg/DiagnosticStatus"](
+        level=level, name=name, message=text, hardware_id=hw,
+        values=[kv(key=k, value=v) for k, v in link_event_values(ev)])
+    return types[DIAGNOSTIC_ARRAY](header=_header(ns), status=[status])
+
+
 class JointStateEncoder:
     """CDR bytes of JointState messages with fixed names, from a template made by rosbags.
 
@@ -206,6 +254,11 @@ class RecordingWriter:
         meta.update({k: str(v) for k, v in (extra or {}).items()})
         self._w.add_metadata(METADATA_NAME, meta)
         self._closed = False
+        # what sync() last handed to the OS, on a record boundary: a failed write is cut back to it
+        self.synced_bytes = 0
+        self.synced_count = 0
+        self.finished = False           # close() completed: the file has its footer
+        self._salvaged = False
 
     def channel(self, topic: str, datatype: str) -> int:
         ch = self._channels.get(topic)
@@ -237,6 +290,59 @@ class RecordingWriter:
         self._w.add_metadata(END_METADATA_NAME, {k: str(v) for k, v in (end or {}).items()})
         self._w.finish()
         self._fh.close()
+        self.finished = True
+
+    def sync(self) -> None:
+        """Close the open chunk and hand everything to the OS (it then survives a SIGKILL of this
+        process); remembers the file size and message count there for ``salvage``. Raises
+        OSError (disk full, I/O error) like any write."""
+        self._w.flush()
+        self.synced_bytes = self._fh.tell()
+        self.synced_count = self.count
+
+    def salvage(self, end: dict | None = None) -> bool:
+        """After a write failed (OSError, e.g. ENOSPC): drop what was not synced, so that the file
+        ends on a record boundary, then try to append the end record and a footer (no summary).
+        Returns whether they fitted; if not, the file ends at the last synced chunk and readers
+        see it as truncated. Nothing more is written through this writer."""
+        if self.finished or self._salvaged:
+            return False
+        self._closed = self._salvaged = True
+        # The buffered file still holds bytes that did not reach the disk; closing its raw file
+        # first makes the buffer's close a no-op, so they are never appended after the cut.
+        try:
+            self._fh.raw.close()
+        except OSError:
+            pass
+        self._fh.close()
+        b = RecordBuilder()
+        Metadata(name=END_METADATA_NAME, metadata={k: str(v) for k, v in (end or {}).items()}
+                 ).write(b)
+        DataEnd(data_section_crc=0).write(b)
+        Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+        tail = b.end() + MCAP0_MAGIC
+        if not self.synced_bytes:                  # not even the header was synced: leave it
+            return False
+        try:
+            fd = os.open(self.path, os.O_WRONLY)
+        except OSError:
+            return False
+        try:
+            os.ftruncate(fd, self.synced_bytes)
+            try:
+                done = 0
+                while done < len(tail):
+                    n = os.pwrite(fd, tail[done:], self.synced_bytes + done)
+                    if n <= 0:
+                        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                    done += n
+                os.fsync(fd)
+                return True
+            except OSError:
+                os.ftruncate(fd, self.synced_bytes)   # no room: a clean cut, not half an ending
+                return False
+        finally:
+            os.close(fd)
 
 
 def write_simulation(result, path, source: str = "simulate") -> Path:
@@ -250,6 +356,8 @@ def write_simulation(result, path, source: str = "simulate") -> Path:
     for ev in result.events:
         ev_by_step.setdefault(ev["step"], []).append(ev)
     enc = {topic: JointStateEncoder(nm) for topic, nm in names.items()}
+    link_events = sorted(((time_ns(ev["t"]), ev) for ev in getattr(result, "link_events", ())),
+                         key=lambda p: p[0], reverse=True)     # popped from the end, in order
     clock = typestore().serialize_cdr(clock_message(0), CLOCK).tobytes()
     vector_topics = [(TOPIC_REFERENCE, result.r), (TOPIC_STATE, result.x),
                      (TOPIC_TRACKING_ERROR, result.z), (TOPIC_COMMAND, result.uc)]
@@ -265,6 +373,9 @@ def write_simulation(result, path, source: str = "simulate") -> Path:
                 w.write_raw(topic, JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
             for ev in ev_by_step.get(k, ()):
                 w.write(TOPIC_FAULT_EVENTS, DIAGNOSTIC_ARRAY, fault_event_message(ns, ev), ns)
+            while link_events and link_events[-1][0] <= ns:
+                lns, lev = link_events.pop()
+                w.write(TOPIC_LINK_EVENTS, DIAGNOSTIC_ARRAY, link_event_message(lns, lev), lns)
             for topic, arr in act:
                 w.write_raw(topic, JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
             w.write_raw(TOPIC_ESTIMATES, JOINT_STATE,
@@ -290,6 +401,7 @@ class Recording:
     end: dict | None
     topics: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
+    link_events: list = field(default_factory=list)
 
     @property
     def scenario_dict(self) -> dict:
@@ -323,7 +435,7 @@ def read_recording(path) -> Recording:
             raise RecordingError(f"{path}: not a hyst_adaptive recording (no '{METADATA_NAME}' "
                                  f"metadata)")
         raw: dict[str, list] = {}
-        events = []
+        events, link_events = [], []
         for schema, channel, message in reader.iter_messages(log_time_order=False):
             topic = channel.topic
             msg = deser(message.data, schema.name)
@@ -332,12 +444,18 @@ def read_recording(path) -> Recording:
             elif schema.name == JOINT_STATE:
                 raw.setdefault(topic, []).append((_stamp_s(msg.header.stamp), message.log_time,
                                                   tuple(msg.name), tuple(msg.position)))
+            elif schema.name == DIAGNOSTIC_ARRAY and topic == TOPIC_LINK_EVENTS:
+                for st in msg.status:
+                    ev = link_event_from_values({kv.key: kv.value for kv in st.values})
+                    ev["t"] = _stamp_s(msg.header.stamp)
+                    link_events.append(ev)
             elif schema.name == DIAGNOSTIC_ARRAY and topic == TOPIC_FAULT_EVENTS:
                 for st in msg.status:
                     ev = fault_event_from_values({kv.key: kv.value for kv in st.values})
                     ev["t"] = _stamp_s(msg.header.stamp)
                     events.append(ev)
-    rec = Recording(metadata=meta, end=end, events=events)
+    rec = Recording(metadata=meta, end=end, events=events,
+                    link_events=sorted(link_events, key=lambda e: e["t"]))
     for topic, rows in raw.items():
         rows.sort(key=lambda r: r[1])
         names = list(rows[0][2]) if rows[0][2] is not None else []

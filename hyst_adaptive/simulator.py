@@ -22,7 +22,9 @@ from .actuator import HystereticActuator
 from .config import Scenario
 from .controller import AdaptiveController
 from .failure import FaultBook
+from .links import LinkSet, actuator_input, controller_response
 from .plant import StrictFeedbackPlant
+from .recording import time_ns
 from .reference import Reference
 
 __all__ = ["ClosedLoop", "SimResult", "simulate", "DIVERGENCE_LIMIT", "step_time"]
@@ -51,6 +53,8 @@ class SimResult:
     projection: np.ndarray  # (N+1,) bool: b_hat projection active
     estimate_names: list
     events: list = field(default_factory=list)
+    #: link fault start/end and receiver state changes (links.link_*_event), by time
+    link_events: list = field(default_factory=list)
     diverged_at: float | None = None
     wall_time: float = 0.0
 
@@ -106,11 +110,22 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
     wall0 = _time.perf_counter()
     next_report = wall0 + progress_every
     last = N
+    comm = scenario.comm
+    # links only where the scenario degrades one: a healthy link delivers every sample at once
+    links = LinkSet(comm, m, x, [a.uc0 for a in scenario.actuators]) if comm.faults else None
+    uc_sent = None
     for k in range(N + 1):
         t = step_time(k, dt)
         r = ref(t)
         try:
-            s = ctrl.step(x, r, dt)
+            if links is None:
+                s = ctrl.step(x, r, dt)
+            else:
+                ns = time_ns(t)
+                links.faults_at(t)
+                links.state_rx.offer(ns, x, ns)
+                xv, st, _ = links.state_rx.poll(ns)
+                s, uc_sent = controller_response(ctrl, xv, st, r, dt, comm.safe_command)
         except (OverflowError, ZeroDivisionError, ValueError):  # the law itself blew up here
             T[k], X[k], R[k] = t, x, r
             Z[k] = UC[k] = U[k] = V[k] = ALPHA[k] = math.nan
@@ -127,13 +142,23 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
         X[k] = x
         R[k] = r
         Z[k] = s.z
-        UC[k] = s.uc
         ALPHA[k] = s.alpha
-        for i, a in enumerate(acts):
-            U[k, i], V[k, i] = a.step(s.uc[i]) if math.isfinite(s.uc[i]) else (math.nan, math.nan)
+        if links is None:
+            UC[k] = s.uc
+            for i, a in enumerate(acts):
+                U[k, i], V[k, i] = (a.step(s.uc[i]) if math.isfinite(s.uc[i])
+                                    else (math.nan, math.nan))
+        else:
+            UC[k] = uc_sent
+            for i, a in enumerate(acts):
+                rx = links.command_rx[i]
+                rx.offer(ns, (uc_sent[i],), ns)
+                (uv,), st, _ = rx.poll(ns)
+                uv = actuator_input(uv, st, comm.safe_command[i])
+                U[k, i], V[k, i] = a.step(uv) if math.isfinite(uv) else (math.nan, math.nan)
         EST[k] = ctrl.estimates()
         PROJ[k] = ctrl.projection_active
-        if not _bounded(x, s.uc, ctrl):
+        if not _bounded(x, UC[k], ctrl):
             diverged = t
             last = k
             break
@@ -154,5 +179,8 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
     sl = slice(0, last + 1)
     return SimResult(scenario=scenario, t=T[sl], x=X[sl], r=R[sl], z=Z[sl], uc=UC[sl], u=U[sl],
                      v=V[sl], estimates=EST[sl], alpha=ALPHA[sl], projection=PROJ[sl],
-                     estimate_names=ctrl.estimate_names(), events=events, diverged_at=diverged,
+                     estimate_names=ctrl.estimate_names(), events=events,
+                     link_events=[] if links is None else sorted(
+                         links.events + links.state_events(), key=lambda e: e["t"]),
+                     diverged_at=diverged,
                      wall_time=_time.perf_counter() - wall0)

@@ -67,6 +67,9 @@ def format_summary(s: dict, title: str = "") -> str:
         mz = "n/a" if f["max_abs_z1_after"] is None else f"{f['max_abs_z1_after']:.3e}"
         lines.append(f"  fault t={f['t']:<7.4g}: actuator {f['actuator']} {what} ({f['source']});"
                      f" max |z1| after: {mz}")
+    for link, row in (s.get("links") or {}).items():
+        lines.append(f"  link           : {link}: {row['faults']} fault(s); input held "
+                     f"{row['held_s']:.4g} s, safe command {row['safe_s']:.4g} s")
     est = "  ".join(f"{k} {v:.4g}" for k, v in s["final_estimates"].items())
     lines.append(f"  final estimates: {est}")
     return "\n".join(lines)

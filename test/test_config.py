@@ -152,6 +152,7 @@ def test_auto_h_n_is_eq_22():
 RULES = [
     # plant order and actuator count
     (BASE1, "plant.n", 0, r"^plant\.n: plant order must be an integer >= 1"),
+    (BASE1, "plant.n", 10 ** 9, r"^plant\.n: plant order 1000000000 is above the supported maximum"),
     (BASE1, "plant.n", -1, r"^plant\.n: "),
     (BASE1, "plant.n", 1.0, r"^plant\.n: "),
     (BASE1, "plant.n", True, r"^plant\.n: "),

@@ -388,8 +388,8 @@ def test_realtime_link_delay_shows_in_latency(netns_ok, tmp_path):
     logs = tmp_path / "logs"
     # dt 2 ms; a 5 ms link makes every state ~3 periods old: raise the stale limit so the
     # controller keeps adapting (staleness itself is not what this test measures)
-    params = {"controller": {"stale_periods": 20}, "plant": {"stale_periods": 20},
-              "actuator": {"stale_periods": 20}}
+    params = {"controller": {"stale_after": 0.02}, "plant": {"stale_periods": 20},
+              "actuator": {"stale_after": 0.02}}
     delay_proc = None
     try:
         hosts.up()

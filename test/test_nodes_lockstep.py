@@ -11,7 +11,7 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 
 from hyst_adaptive.config import load_scenario  # noqa: E402
-from stack_support import CONFIG, ctx, isolate  # noqa: E402,F401  (ctx: fixture)
+from stack_support import CONFIG, composed_lockstep, ctx, isolate, spin_composed  # noqa: E402,F401
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -54,30 +54,12 @@ def test_actuator_waits_for_the_release_horizon(ctx):
 
 def test_composed_lockstep_equals_simulate(ctx):
     """All nodes on one executor on a private Context; the recording equals simulate exactly."""
-    from hyst_adaptive.launcher import build_composed
-    from hyst_adaptive.nodes.base import make_executor
     from hyst_adaptive.recording import (TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR, actuator_topic,
                                          read_recording)
     from hyst_adaptive.simulator import simulate
     sc = _scenario()
     out = Path(tempfile.mkdtemp()) / "composed.mcap"
-    common = {"scenario": str(CONFIG), "mode": "lockstep", "executor": "events",
-              "dt": sc.simulation.dt, "duration": sc.simulation.duration,
-              "startup_timeout": 20.0}
-    nodes = build_composed(sc, CONFIG, out, common, {}, ctx)
-    ex = make_executor("events", ctx)
-    for n in nodes:
-        ex.add_node(n)
-    recorder = nodes[-1]
-    try:
-        ex.spin_until_future_complete(recorder.done, timeout_sec=60)
-        assert recorder.done.done(), [f"{n.role}: {n.state} {n.detail}" for n in nodes]
-    finally:
-        for n in nodes:
-            n.close()
-        ex.shutdown()
-        for n in nodes:
-            n.destroy_node()
+    composed_lockstep(ctx, sc, out)
     ref = simulate(sc)
     rec = read_recording(out)
     z = rec[TOPIC_TRACKING_ERROR].values
@@ -94,7 +76,6 @@ def test_composed_lockstep_equals_simulate(ctx):
 def test_composed_diverging_run_stops_where_simulate_does(ctx):
     """A run that blows up ends at the same sample as simulate, marked diverged."""
     from hyst_adaptive.launcher import build_composed
-    from hyst_adaptive.nodes.base import make_executor
     from hyst_adaptive.recording import TOPIC_TRACKING_ERROR, read_recording
     from hyst_adaptive.simulator import simulate
     d = load_scenario(CONFIG).to_dict()
@@ -110,19 +91,8 @@ def test_composed_diverging_run_stops_where_simulate_does(ctx):
     common = {"scenario": str(CONFIG), "mode": "lockstep", "executor": "events",
               "dt": 0.01, "duration": 10.0, "startup_timeout": 20.0}
     nodes = build_composed(sc, CONFIG, out, common, {}, ctx)
-    ex = make_executor("events", ctx)
-    for n in nodes:
-        ex.add_node(n)
-    try:
-        ex.spin_until_future_complete(nodes[-1].done, timeout_sec=60)
-        assert nodes[-1].done.done()
-        assert nodes[0].diverged_at == ref.diverged_at
-    finally:
-        for n in nodes:
-            n.close()
-        ex.shutdown()
-        for n in nodes:
-            n.destroy_node()
+    assert spin_composed(ctx, nodes)
+    assert nodes[0].diverged_at == ref.diverged_at
     rec = read_recording(out)
     assert rec.end["complete"] == "diverged"
     assert float(rec.end["diverged_at"]) == ref.diverged_at

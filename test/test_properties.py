@@ -78,9 +78,18 @@ def _get(obj, path):
     return obj
 
 
+#: with a communication section whose link faults the mutations can reach
+BASE_LINKS = load_scenario(CONFIG).replace(communication={
+    "stale_after": 0.004, "hold_for": 0.05, "safe_command": [0.0, 0.5], "seed": 3,
+    "faults": [{"link": "plant_to_controller", "time": 1.0, "duration": 0.5, "drop": 0.3},
+               {"link": "controller_to_actuator_2", "time": 2.0, "delay": 0.005},
+               {"link": "plant_to_controller", "time": 3.0, "duration": 0.2, "outage": True}]
+}).to_dict()
+
+
 @st.composite
-def mutated_scenarios(draw):
-    d = copy.deepcopy(BASE)
+def mutated_scenarios(draw, base=BASE):
+    d = copy.deepcopy(base)
     for _ in range(draw(st.integers(min_value=1, max_value=3))):
         paths = _paths(d)
         if not paths:
@@ -107,9 +116,7 @@ def _names_a_field(msg: str) -> bool:
     return bool(sep and field.strip() and rule.strip())
 
 
-@SETTINGS
-@given(mutated_scenarios())
-def test_config_parser_never_crashes_on_mutated_scenarios(d):
+def _parses_or_names_the_field(d) -> None:
     try:
         sc = Scenario.from_dict(d)
     except (ConfigError, FaultError) as exc:
@@ -120,10 +127,50 @@ def test_config_parser_never_crashes_on_mutated_scenarios(d):
 
 
 @SETTINGS
+@given(mutated_scenarios())
+def test_config_parser_never_crashes_on_mutated_scenarios(d):
+    _parses_or_names_the_field(d)
+
+
+@SETTINGS
+@given(mutated_scenarios(BASE_LINKS))
+def test_config_parser_never_crashes_on_mutated_link_faults(d):
+    _parses_or_names_the_field(d)
+
+
+LINKS = st.one_of(st.sampled_from(["plant_to_controller", "controller_to_actuator_1",
+                                   "controller_to_actuator_2", "controller_to_actuator_3",
+                                   "controller_to_actuator_0", ""]), st.text(max_size=8),
+                  st.integers(), st.none())
+
+
+@SETTINGS
+@given(st.lists(st.fixed_dictionaries({
+    "link": LINKS, "time": NUMBERS, "duration": st.one_of(
+        st.none(), NUMBERS), "drop": st.one_of(NUMBERS, st.booleans()),
+    "delay": st.one_of(NUMBERS, st.text(max_size=2))}), min_size=1, max_size=5),
+    st.floats(min_value=0, max_value=10))
+def test_link_requests_are_accepted_or_refused_with_the_reason(requests, now):
+    from hyst_adaptive.links import LinkBook, LinkError, LinkFault
+    book = LinkBook(2)
+    for args in requests:
+        before = list(book.faults)
+        try:
+            book.request(LinkFault(**args, source="service"), now)
+        except LinkError as exc:
+            assert str(exc).strip() and ":" in str(exc), repr(exc)
+            assert book.faults == before                    # a refusal changes nothing
+        else:
+            f = book.faults[-1]
+            assert f.time >= now and 0 <= f.drop <= 1 and f.delay >= 0
+
+
+@SETTINGS
 @given(st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5),
                  st.lists(st.integers(), max_size=2)))
 def test_config_parser_rejects_non_mapping_sections(value):
-    for section in ("plant", "controller", "actuators", "simulation", "faults"):
+    for section in ("plant", "controller", "actuators", "simulation", "faults",
+                    "communication"):
         d = copy.deepcopy(BASE)
         d[section] = value
         try:

@@ -21,7 +21,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from hyst_adaptive.config import load_scenario  # noqa: E402
 from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_STATE, actuator_topic,  # noqa: E402
                                      signal_names)
-from stack_support import CONFIG, ctx, isolate  # noqa: E402,F401  (ctx: fixture)
+from stack_support import CONFIG, ctx, isolate, spin_composed  # noqa: E402,F401
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -163,6 +163,8 @@ def test_controller_rejects_rogue_states_lockstep(ctx):
     ctl = ControllerNode(scenario=sc, context=ctx, parameter_overrides=_overrides())
     rogue = Rogue(ctx, ctl)
     try:
+        from hyst_adaptive.nodes import messages as M
+        ctl.port.on_plan(M.plan_msg(0, 10**6, 1, []))          # everything released
         names = signal_names(sc.n, sc.m, sc.p)[TOPIC_STATE]
         good = [0.5] + [0.0] * (sc.n - 1)
         est0 = list(ctl.ctrl.estimates())
@@ -256,21 +258,23 @@ def test_realtime_old_and_far_future_stamps_are_rejected(ctx):
         xs, cs = names[TOPIC_STATE], names[TOPIC_COMMAND]
         now = ctl.run_ns()
         rogue.send(TOPIC_STATE, _raw(now, xs, [0.1] * sc.n))
-        rogue.spin_until(lambda: ctl._x is not None, what="valid state")
-        x1 = list(ctl._x)
+        rogue.spin_until(lambda: ctl.port.rx.offered == 1, what="valid state")
+        x1 = ctl.port.rx.poll(now)[0]
         rogue.expect_reject(TOPIC_STATE, _raw(now - 10**6, xs, [9.0] * sc.n), "past", True)
         rogue.expect_reject(TOPIC_STATE, _raw(now + 10 * 10**9, xs, [9.0] * sc.n), "future",
                             True)
         rogue.expect_reject(TOPIC_STATE, _raw(now + 10**7, xs, [NAN] * sc.n), "nonfinite", True)
-        assert ctl._x == x1 and ctl._x_stamp == now
+        assert ctl.port.rx.poll(now)[0] == x1 and ctl._x_stamp == now
+        assert ctl.port.rx.offered == 1          # the rejected ones never reached the link
         # the actuator: same rules on /controller/command
         rogue.target = act
         rogue.send(TOPIC_COMMAND, _raw(now, cs, [0.2] * sc.m))
-        rogue.spin_until(lambda: act._uc == 0.2, what="valid command")
+        rogue.spin_until(lambda: act.port.rx.offered == 1, what="valid command")
+        assert act.port.rx.poll(now)[0] == (0.2,)
         rogue.expect_reject(TOPIC_COMMAND, _raw(now - 1, cs, [7.0] * sc.m), "past", True)
         rogue.expect_reject(TOPIC_COMMAND, _raw(now + 3600 * 10**9, cs, [7.0] * sc.m),
                             "future", True)
-        assert act._uc == 0.2
+        assert act.port.rx.poll(now)[0] == (0.2,) and act.port.rx.offered == 1
         rogue.wait_diag(f"rejected:{TOPIC_COMMAND}:future", act.rejects.counts[
             (TOPIC_COMMAND, "future")])
     finally:
@@ -289,7 +293,6 @@ def test_composed_run_with_rogue_traffic_equals_simulate_and_records_rejections(
 
     from hyst_adaptive.launcher import build_composed
     from hyst_adaptive.nodes import messages as M
-    from hyst_adaptive.nodes.base import make_executor
     from hyst_adaptive.recording import TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR
     from hyst_adaptive.simulator import simulate
     sc = load_scenario(CONFIG).replace(duration=0.3)
@@ -320,19 +323,8 @@ def test_composed_run_with_rogue_traffic_equals_simulate_and_records_rejections(
                 data = _raw(ns_old, good + ["extra"], [0.0] * (len(good) + 1))
             pubs[t].publish(data)
     rogue.create_timer(0.005, flood)
-    ex = make_executor("events", ctx)
-    for n in nodes + [rogue]:
-        ex.add_node(n)
-    try:
-        ex.spin_until_future_complete(nodes[-1].done, timeout_sec=60)
-        assert nodes[-1].done.done(), [f"{n.role}: {n.state} {n.detail} {getattr(n, 'k', '')} {getattr(n, 'samples', '')}" for n in nodes]
-    finally:
-        for n in nodes:
-            n.close()
-        ex.shutdown()
-        for n in nodes:
-            n.destroy_node()
-        rogue.destroy_node()
+    assert spin_composed(ctx, nodes, extra=[rogue]), [f"{n.role}: {n.state} {n.detail}"
+                                                      for n in nodes]
     assert sent["n"] > 3
     ref = simulate(sc)
     # (the recorder records every message on its topics, the rogue ones too, so the topics the

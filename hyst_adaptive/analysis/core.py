@@ -5,6 +5,8 @@ in the MCAP metadata). See README.md ("Analysing recordings") for the JSON schem
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import time
 from typing import Callable
@@ -38,6 +40,11 @@ BOUNDED_RULE = (f"bounded = every recorded sample of x, z, u_c, u, v and the est
 #: part only round-off on the large constant terms (D_tilde^2 / (2 eta_d) dominates V here)
 THEOREM_RTOL = 1e-6
 THEOREM_ATOL = 1e-3
+#: a step of a topic's stamps longer than GAP_FACTOR x dt is a gap (samples missing: recorder
+#: drops, missed ticks); realtime jitter stays well below half a period
+GAP_FACTOR = 1.5
+#: gaps listed one by one in the JSON, the largest (the counts cover all of them)
+GAPS_LISTED = 20
 
 
 class RunData:
@@ -74,17 +81,36 @@ class RunData:
         self.stamp_ns = common
         self.t = common * 1e-9
         self.values = {}
+        #: per topic: its own samples, each stamp once, sorted: (t [s], values). Metrics of one
+        #: signal use these, so a drop on another topic does not cost it samples
+        self.own = {topic: (st * 1e-9, rec[topic].values[idx]) for topic, (st, idx)
+                    in grids.items()}
         #: per topic: 'exact' (every grid stamp present) or 'zoh' (latest sample at or before
         #: the grid time, as in a realtime stack where each node stamps its own tick)
         self.alignment = {}
+        #: per held topic: grid samples without a sample of that stamp, the oldest value used
+        #: (age in s) and grid samples before the topic's first sample (its first value used)
+        self.hold = {}
         for topic, (st, idx) in grids.items():
             pos = np.searchsorted(st, common)
             exact = bool(np.all(pos < st.size) and np.array_equal(st[np.minimum(
                 pos, st.size - 1)], common))
             if not exact:
-                pos = np.clip(np.searchsorted(st, common, side="right") - 1, 0, st.size - 1)
+                raw = np.searchsorted(st, common, side="right") - 1
+                pos = np.clip(raw, 0, st.size - 1)
+                age = (common - st[pos]) * 1e-9
+                self.hold[topic] = {
+                    "held": int(np.sum(st[pos] != common)),
+                    "max_age_s": float(age[raw >= 0].max()) if np.any(raw >= 0) else None,
+                    "before_first": int(np.sum(raw < 0))}
             self.alignment[topic] = "exact" if exact else "zoh"
             self.values[topic] = rec[topic].values[idx[pos]]
+        #: gaps of the grid: step i (t[i] -> t[i+1]) longer than GAP_FACTOR * dt
+        self.gap_steps = gap_steps(self.t, self.dt)
+        #: the latest sample of any controller topic (a run whose last grid samples were
+        #: dropped on one topic still reached the end)
+        self.t_last_controller = max(float(grids[tp][0][-1]) * 1e-9 for tp in series[:3])
+        self.t_first_controller = min(float(grids[tp][0][0]) * 1e-9 for tp in series[:3])
         self.names = {topic: rec[topic].names for topic in series}
         self.z = self.values[TOPIC_TRACKING_ERROR]
         self.x = self.values[TOPIC_STATE]
@@ -102,6 +128,21 @@ class RunData:
         self.v = np.column_stack(v_cols)
         self.z1 = self.z[:, 0]
         self.events = sorted(rec.events, key=lambda e: e["t"])
+
+
+def gap_steps(t: np.ndarray, dt: float) -> np.ndarray:
+    """Indices i of the steps t[i] -> t[i+1] longer than GAP_FACTOR * dt (samples missing)."""
+    if t.size < 2 or not dt > 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.nonzero(np.diff(t) > GAP_FACTOR * dt)[0]
+
+
+def missing_in_gaps(t: np.ndarray, steps: np.ndarray, dt: float) -> int:
+    """Samples missing in the gaps ``steps`` of ``t``: a gap of g periods (rounded) lacks g - 1."""
+    if steps.size == 0:
+        return 0
+    g = np.rint((t[steps + 1] - t[steps]) / dt).astype(np.int64)
+    return int(np.sum(np.clip(g - 1, 1, None)))
 
 
 def load_run(path, progress: Callable[[int, int], None] | None = None) -> RunData:
@@ -146,7 +187,10 @@ def fault_report(t, z1, events, band: float, window: float | None) -> list[dict]
 
 
 def estimate_report(d: RunData) -> dict:
-    t, est, names = d.t, d.est, d.estimate_names
+    # the estimates' own samples (not the grid): a z or u_c message dropped by the recorder
+    # does not move the final value or hide a sample of b_hat
+    t, est = d.own[TOPIC_ESTIMATES]
+    names = d.estimate_names
     ctrl = d.scenario.controller
     lo, hi = ctrl.b_bounds
     out = {"final_estimates": dict(zip(names, [_f(v) for v in est[-1]]))}
@@ -157,9 +201,11 @@ def estimate_report(d: RunData) -> dict:
         out["b_hat_within_bounds"] = bool(np.all((b >= lo - tol) & (b <= hi + tol)))
         out["b_hat_range"] = [_f(np.nanmin(b)), _f(np.nanmax(b))]
         # b_hat' = Gamma_b |z_n| beta(x) >= 0, so only the upper bound can clip; inside the dead
-        # zone the law does not adapt and the projection is not active
+        # zone the law does not adapt and the projection is not active. Needs b_hat and z_n of
+        # one sample: on the grid
+        bg = d.est[:, names.index("b_hat")]
         zn = np.abs(d.z[:, -1])
-        active = (b >= hi - tol) & (zn > ctrl.robust.dead_zone)
+        active = (bg >= hi - tol) & (zn > ctrl.robust.dead_zone)
         out["projection_active_share"] = _f(active.mean())
     last = M.last_fraction(t)
     t_last = t[last]
@@ -175,6 +221,101 @@ def estimate_report(d: RunData) -> dict:
     out["kappa_hat_growth_rate_last25"] = rate
     out["kappa_hat_norm_final"] = _f(np.linalg.norm(
         [est[-1, j] for j, nm in enumerate(names) if nm.startswith("kappa_hat")]))
+    return out
+
+
+def _recorded_signals(d: RunData) -> dict:
+    """Every recorded sample of x, z, u_c, u, v and the estimates, by signal name (the same
+    names as the grid signals of bounded_verdict)."""
+    out = {}
+    for topic, prefix in ((TOPIC_STATE, "x"), (TOPIC_TRACKING_ERROR, "z"),
+                          (TOPIC_COMMAND, "uc")):
+        vals = d.rec[topic].values
+        for i in range(vals.shape[1]):
+            out[f"{prefix}{i + 1}"] = vals[:, i]
+    for i in range(1, d.m + 1):
+        tc = d.rec[actuator_topic(i)]
+        for nm in ("u", "v"):
+            out[f"{nm}{i}"] = tc.column(nm) if nm in tc.names else np.full(1, np.nan)
+    vals = d.rec[TOPIC_ESTIMATES].values
+    for j, nm in enumerate(d.estimate_names):
+        out[nm] = vals[:, j]
+    return out
+
+
+def _tv_per_s(y, t, dt: float) -> float:
+    """Total variation per second over the consecutive samples only: a step across a gap
+    (dropped samples) neither counts its jump nor its time, so drops do not lower the rate."""
+    steps = gap_steps(t, dt)
+    if steps.size == 0:
+        return M.total_variation_per_s(y, t)      # exactly simulate's summary
+    ok = np.ones(t.size - 1, dtype=bool)
+    ok[steps] = False
+    span = float(np.sum(np.diff(t)[ok]))
+    return float(np.sum(np.abs(np.diff(y))[ok]) / span) if span > 0 else 0.0
+
+
+def _end_int(end, key):
+    try:
+        return int((end or {}).get(key))
+    except (TypeError, ValueError):
+        return None
+
+
+def drop_report_counts(d: RunData) -> dict | None:
+    """{topic: dropped} from the end record, None if it has none (or not a JSON object)."""
+    raw = (d.rec.end or {}).get("dropped_by_topic")
+    if raw in (None, ""):
+        return None
+    try:
+        return {str(k): int(v) for k, v in json.loads(raw).items()}
+    except (ValueError, TypeError, AttributeError):
+        return None
+
+
+def drop_report(d: RunData) -> dict:
+    """What is missing: the recorder's drop counts (end record) and the gaps of the grid."""
+    end = d.rec.end
+    t, dt = d.t, d.dt
+    out = {"end_record": end is not None,
+           "recorder_dropped": _end_int(end, "dropped_messages"),
+           "recorder_received": _end_int(end, "received_messages"),
+           "dropped_by_topic": None}
+    problems = []
+    raw = (end or {}).get("dropped_by_topic")
+    out["dropped_by_topic"] = drop_report_counts(d)
+    if raw not in (None, "") and out["dropped_by_topic"] is None:
+        problems.append(f"end record: dropped_by_topic is not a JSON object of counts "
+                        f"({raw!r})")
+    if end is None:
+        problems.append("no end record: the recorder's drop counts are unknown")
+    steps = d.gap_steps
+    gaps = [{"t_before": float(t[i]), "t_after": float(t[i + 1]),
+             "missing": missing_in_gaps(t, np.array([i]), dt)} for i in steps.tolist()]
+    # grid samples missing before the first / after the last common stamp (present on some
+    # controller topic only)
+    edge = []
+    if dt > 0:
+        lead = int(round((t[0] - d.t_first_controller) / dt))
+        trail = int(round((d.t_last_controller - t[-1]) / dt))
+        if lead > 0:
+            edge.append({"t_before": d.t_first_controller, "t_after": float(t[0]),
+                         "missing": lead, "at": "start"})
+        if trail > 0:
+            edge.append({"t_before": float(t[-1]), "t_after": d.t_last_controller,
+                         "missing": trail, "at": "end"})
+    every = gaps + edge
+    out["grid_gaps"] = int(sum(g["missing"] for g in every))
+    out["grid_gap_count"] = len(every)
+    out["largest_gap_s"] = _f(max((g["t_after"] - g["t_before"] for g in every), default=0.0))
+    # the largest ones, in time order (every-k-th drops make thousands of 1-sample gaps)
+    out["gaps"] = sorted(sorted(every, key=lambda g: g["t_before"] - g["t_after"])[:GAPS_LISTED],
+                         key=lambda g: g["t_before"])
+    out["held"] = d.hold
+    fe = (out["dropped_by_topic"] or {}).get(TOPIC_FAULT_EVENTS, 0)
+    out["fault_events_dropped"] = fe if out["dropped_by_topic"] is not None else None
+    out["any"] = bool((out["recorder_dropped"] or 0) > 0 or every)
+    out["problems"] = problems
     return out
 
 
@@ -195,11 +336,13 @@ def bounded_verdict(d: RunData) -> dict:
     growth_checked, ratios, growing = g["checked"], {k: _f(v) for k, v in g["ratios"].items()}, \
         {k: _f(v) for k, v in g["growing"].items()}
     nonfinite, over = [], []
-    for nm, s in signals.items():
+    # rule 1 on every recorded sample, not only the grid: a sample whose partner on another
+    # topic was dropped is off the grid but still recorded
+    for nm, s in _recorded_signals(d).items():
         if not np.all(np.isfinite(s)):
             nonfinite.append(nm)
             continue
-        if np.abs(s).max() >= BOUND_LIMIT:
+        if s.size and np.abs(s).max() >= BOUND_LIMIT:
             over.append(nm)
     end = d.rec.end or {}
     diverged = end.get("complete") == "diverged" or end.get("diverged_at") not in (None, "None",
@@ -221,22 +364,55 @@ def theorem_check(d: RunData, rtol: float = THEOREM_RTOL, atol: float = THEOREM_
     evs = [e for e in d.events if "rho" in e and "u_stuck" in e and "actuator" in e]
     if len(evs) != len(d.events):
         return {"checked": False, "reason": "fault events lack rho/u_stuck", "holds": None}, None
+    lost = (drop_report_counts(d) or {}).get(TOPIC_FAULT_EVENTS, 0)
+    if lost:
+        # the failure times and kappa, S of (32) come from the events: V would be wrong
+        return {"checked": False, "holds": None,
+                "reason": f"the recorder dropped {lost} message(s) of {TOPIC_FAULT_EVENTS} "
+                          f"(end record): failure times and ideal kappa unknown"}, None
     tr = lyapunov_trace(sc, d.t, d.z, d.est, evs)
+    steps = d.gap_steps
+    skipped = np.zeros(0)
+    if steps.size:
+        # do not integrate sum K z^2 across a gap (its samples are missing): W then holds
+        # V + the integral over the gap-free steps only. Theorem 1 makes the true W and this
+        # one non-increasing alike (the left-out part is >= 0), so a rise of it is a rise; a
+        # true rise can be hidden by at most the left-out integral (listed per interval)
+        K = np.array(sc.controller.K)
+        q = np.sum(K * d.z * d.z, axis=1)
+        inc = 0.5 * (q[1:] + q[:-1]) * np.diff(d.t)
+        skipped = np.zeros_like(inc)
+        skipped[steps] = inc[steps]               # trapezoid estimate of what is left out
+        inc[steps] = 0.0
+        tr = dataclasses.replace(tr, W=tr.V + np.concatenate([[0.0], np.cumsum(inc)]))
     sign = sc.controller.sign
     intervals, violations = [], []
-    for j, (t0, t1, rise) in enumerate(tr.intervals):
+    for j, (t0, t1, _rise) in enumerate(tr.intervals):
         # the samples of interval j as lyapunov_trace took them: t in [T_j, T_j+1)
         last_iv = j == len(tr.intervals) - 1
         sel = (tr.t >= t0 - 1e-12) & ((tr.t <= t1 + 1e-12) if last_iv else (tr.t < t1 - 1e-12))
         w = tr.W[sel]
         w0 = float(w[0]) if w.size else float("nan")
         tol = atol + rtol * abs(w0)
-        t_rise = None
-        if w.size and np.all(np.isfinite(w)):
-            k = int(np.argmax(w - np.minimum.accumulate(w)))
-            t_rise = float(tr.t[sel][k])
+        t_rise, rise = None, float("nan")
+        if w.size:
+            up = w - np.minimum.accumulate(w)
+            rise = float(np.max(up))
+            if np.all(np.isfinite(w)):
+                t_rise = float(tr.t[sel][int(np.argmax(up))])
         row = {"t_start": t0, "t_end": t1, "W_start": _f(w0), "max_increase": _f(rise),
                "t_of_max_increase": t_rise, "tolerance": _f(tol), "within": bool(rise <= tol)}
+        if steps.size:
+            idx = np.nonzero(sel)[0]
+            # gap steps with both ends in this interval (a gap over a failure time is the
+            # jump between two intervals and is not checked at all)
+            inside = steps[(steps >= idx[0]) & (steps + 1 <= idx[-1])] if idx.size else steps[:0]
+            row["spans_gap"] = bool(inside.size)
+            row["gaps"] = int(inside.size)
+            row["missing_samples"] = missing_in_gaps(d.t, inside, d.dt)
+            row["largest_gap_s"] = _f(np.max(d.t[inside + 1] - d.t[inside])
+                                      if inside.size else 0.0)
+            row["integral_not_integrated"] = _f(np.sum(skipped[inside]))
         intervals.append(row)
         if not rise <= tol:
             violations.append(row)
@@ -249,7 +425,20 @@ def theorem_check(d: RunData, rtol: float = THEOREM_RTOL, atol: float = THEOREM_
                f"this run uses a {sign.mode} boundary layer (epsilon = {sign.epsilon:g}), for "
                "which the monotone decrease holds only up to O(epsilon): a rise is reported, "
                "not treated as a failure."))
+    out_gaps = None
+    if steps.size:
+        out_gaps = {"count": int(steps.size),
+                    "missing_samples": missing_in_gaps(d.t, steps, d.dt),
+                    "intervals_spanning_gaps": sum(1 for r in intervals if r.get("spans_gap")),
+                    "rule": "sum K z^2 is not integrated across a gap (its samples are "
+                            "missing): W = V + the integral over the gap-free steps, which "
+                            "Theorem 1 makes non-increasing as well, so across a gap only the "
+                            "change of V counts; a rise of the true W of up to "
+                            "integral_not_integrated (trapezoid estimate) can be hidden"}
+        note += (f" The grid has {steps.size} gap(s) ({out_gaps['missing_samples']} samples "
+                 f"missing): the integral is not taken across them (see 'gaps').")
     return {"checked": True, "holds": not violations, "rtol": rtol, "atol": atol,
+            "gaps": out_gaps,
             "tolerance_rule": f"max rise of W = V + int sum K z^2 above its running minimum "
                               f"within an interval between failures <= {atol:g} + {rtol:g} * "
                               f"|W(T_j)|",
@@ -300,7 +489,8 @@ def timing_report(rec: ColumnarRecording, dt: float) -> dict:
     return {"dt_nominal": dt, "topics": topics, "latency": latency_report(rec, dt)}
 
 
-EVENT_TOPICS = {TOPIC_FAULT_EVENTS, "/diagnostics", "/faults/plan", "/stack/start"}
+EVENT_TOPICS = {TOPIC_FAULT_EVENTS, "/diagnostics", "/faults/plan", "/stack/start",
+                "/links/events"}
 
 
 def _send_time(tc):
@@ -417,12 +607,18 @@ def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = N
                 theorem_rtol: float = THEOREM_RTOL, theorem_atol: float = THEOREM_ATOL,
                 keep_trace: bool = False) -> dict:
     rec, sc = d.rec, d.scenario
-    t, z1, uc, u = d.t, d.z1, d.uc, d.u
-    last = M.last_fraction(t)
+    t = d.t
+    # each signal's metrics on its own topic's samples (by stamp): a message dropped on
+    # another topic does not remove a sample from them
+    tz, zz = d.own[TOPIC_TRACKING_ERROR]
+    z1 = zz[:, 0]
+    tu, uc = d.own[TOPIC_COMMAND]
+    last = M.last_fraction(tz)
+    last_u = M.last_fraction(tu)
     end = rec.end
     duration = sc.simulation.duration
     complete = bool(end is not None and end.get("complete", "true") == "true"
-                    and not rec.truncated and t[-1] >= duration - 1e-9)
+                    and not rec.truncated and d.t_last_controller >= duration - 1e-9)
     r = {
         "file": str(rec.path), "name": sc.name, "source": d.meta.get("source"),
         "mode": d.meta.get("mode"), "format_version": d.meta.get("format_version"),
@@ -434,20 +630,23 @@ def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = N
         "messages": rec.message_count, "file_size": rec.file_size,
         "samples": int(t.size), "t_start": float(t[0]), "t_end": float(t[-1]),
         "alignment": d.alignment,
-        "rms_z1": _f(M.rms(z1, t)), "iae_z1": _f(M.iae(z1, t)), "ise_z1": _f(M.ise(z1, t)),
-        "max_abs_z1": _f(M.max_abs(z1)),
-        "rms_z1_last25": _f(M.rms(z1[last], t[last])), "iae_z1_last25": _f(M.iae(z1[last],
-                                                                                   t[last])),
-        "ise_z1_last25": _f(M.ise(z1[last], t[last])),
+        "rms_z1": _f(M.rms(z1, tz)), "iae_z1": _f(M.iae(z1, tz)),
+        "ise_z1": _f(M.ise(z1, tz)), "max_abs_z1": _f(M.max_abs(z1)),
+        "rms_z1_last25": _f(M.rms(z1[last], tz[last])),
+        "iae_z1_last25": _f(M.iae(z1[last], tz[last])),
+        "ise_z1_last25": _f(M.ise(z1[last], tz[last])),
         "max_abs_z1_last25": _f(M.max_abs(z1[last])),
         "band": band, "window": window,
-        "faults": fault_report(t, z1, d.events, band, window),
-        "tv_uc_per_s": [_f(M.total_variation_per_s(uc[:, i], t)) for i in range(d.m)],
-        "tv_uc_per_s_last25": [_f(M.total_variation_per_s(uc[last, i], t[last]))
+        "faults": fault_report(tz, z1, d.events, band, window),
+        "tv_uc_per_s": [_f(_tv_per_s(uc[:, i], tu, d.dt)) for i in range(d.m)],
+        "tv_uc_per_s_last25": [_f(_tv_per_s(uc[last_u, i], tu[last_u], d.dt))
                                for i in range(d.m)],
-        "effort_uc": [_f(M.effort(uc[:, i], t)) for i in range(d.m)],
+        "effort_uc": [_f(M.effort(uc[:, i], tu)) for i in range(d.m)],
         "max_abs_uc": [_f(M.max_abs(uc[:, i])) for i in range(d.m)],
-        "max_abs_u": [_f(M.max_abs(u[:, i])) for i in range(d.m)],
+        "max_abs_u": [_f(M.max_abs(d.own[actuator_topic(i + 1)][1][
+            :, d.names[actuator_topic(i + 1)].index("u")])) if "u" in d.names[
+                actuator_topic(i + 1)] else None for i in range(d.m)],
+        "drops": drop_report(d),
     }
     r.update(estimate_report(d))
     bv = bounded_verdict(d)
@@ -456,6 +655,8 @@ def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = N
     r["theorem_holds"] = th.get("holds")
     r["verdicts"] = {"bounded": bv, "theorem": th}
     r["timing"] = timing_report(rec, d.dt)
+    from .links import link_report
+    r["links"] = link_report(d)
     if keep_trace:
         r["_trace"] = trace
     return r

@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -38,15 +39,27 @@ def _all_events(runs):
     return out
 
 
-def plot_lyapunov(out_dir, t, trace, events=(), title="") -> Path:
+def _broken(t, y, steps):
+    """(t, y) with a NaN after each gap step, so the line is not drawn across missing samples."""
+    if len(steps) == 0:
+        return t, y
+    return (np.insert(np.asarray(t, float), np.asarray(steps) + 1, np.nan),
+            np.insert(np.asarray(y, float), np.asarray(steps) + 1, np.nan))
+
+
+def plot_lyapunov(out_dir, t, trace, events=(), title="", gap_steps=()) -> Path:
+    """V and W; ``gap_steps`` (indices i of t[i] -> t[i+1] gaps) are shaded, lines broken."""
     out = Path(out_dir)
     fig, axes = plt.subplots(2, 1, figsize=(7, 4.6), sharex=True)
-    axes[0].plot(t, trace.V, lw=1, label="V (29)")
+    axes[0].plot(*_broken(t, trace.V, gap_steps), lw=1, label="V (29)")
     axes[0].set_ylabel("V")
-    axes[1].plot(t, trace.W - trace.W[0], lw=1, color="tab:green",
-                 label="W - W(0), W = V + int sum K z^2")
+    axes[1].plot(*_broken(t, trace.W - trace.W[0], gap_steps), lw=1, color="tab:green",
+                 label="W - W(0), W = V + int sum K z^2"
+                 + (" (not integrated over gaps)" if len(gap_steps) else ""))
     axes[1].set_ylabel("W - W(0)")
     for ax in axes:
+        for i in gap_steps:
+            ax.axvspan(t[i], t[i + 1], color="0.85", lw=0)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
         _mark_faults(ax, events)
@@ -67,7 +80,8 @@ def plot_recording(out_dir, d, trace=None, title="") -> list[tuple[Path, str]]:
     files = plot_run(out, d.t, d.z1, d.uc, d.u, d.v, evs, title=title, estimates=d.est,
                      estimate_names=d.estimate_names)
     if trace is not None:
-        files.append(plot_lyapunov(out, d.t, trace, evs, title))
+        files.append(plot_lyapunov(out, d.t, trace, evs, title,
+                                   getattr(d, "gap_steps", ())))
     return [(f, _CAPTIONS.get(f.name, f.name)) for f in files]
 
 
@@ -133,7 +147,7 @@ def plot_overlays(out_dir, runs, labels, traces=None) -> list[tuple[Path, str]]:
         fig, ax = plt.subplots(figsize=(7, 3.4))
         for d, lab, tr in zip(runs, labels, traces):
             if tr is not None:
-                ax.plot(d.t, tr.V, lw=0.9, label=lab)
+                ax.plot(*_broken(d.t, tr.V, getattr(d, "gap_steps", ())), lw=0.9, label=lab)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("V (29)")
         ax.grid(alpha=0.3)

@@ -33,9 +33,10 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Sch
 from mcap.stream_reader import CRCValidationError, StreamReader
 
 from ..recording import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE, METADATA_NAME,
-                         TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS, TOPIC_STATE,
+                         TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS,
+                         TOPIC_STATE,
                          TOPIC_TRACKING_ERROR, RecordingError, actuator_topic,
-                         fault_event_from_values)
+                         fault_event_from_values, link_event_from_values)
 
 try:                                           # what the library's decompressors raise
     from zstandard import ZstdError as _ZstdError
@@ -101,6 +102,7 @@ class ColumnarRecording:
     end: dict | None                   # 'hyst_adaptive.end' (None: no clean finish)
     topics: dict                       # topic -> TopicColumns
     events: list                       # fault events (dicts), in file order
+    link_events: list = field(default_factory=list)   # /links/events (dicts), by time
     truncated: bool = False
     truncation: dict | None = None     # {offset, file_size, reason, last_log_time_s}
     other_metadata: dict = field(default_factory=dict)
@@ -435,12 +437,12 @@ def _diagnostic_array(buf: bytes):
     return sec + nsec * 1e-9, out
 
 
-def _parse_events(ch: _Channel) -> list:
+def _parse_events(ch: _Channel, from_values=fault_event_from_values) -> list:
     events = []
     for lg, _pb, data in ch.raw:
         t, statuses = _diagnostic_array(data)
         for level, _name, message, _hw, kvs in statuses:
-            ev = fault_event_from_values(dict(kvs))
+            ev = from_values(dict(kvs))
             ev["t"] = t
             ev["log_ns"] = int(lg)
             ev["level"] = int(level)
@@ -470,11 +472,13 @@ def read_columnar(path, progress: Callable[[int, int], None] | None = None,
                 else f"metadata records: {', '.join(sorted(sc.metadata))}")
         raise RecordingError(f"{path}: not a hyst_adaptive recording (no '{METADATA_NAME}' "
                              f"metadata record; {what})")
-    topics, events = {}, []
+    topics, events, link_events = {}, [], []
     try:
         for c in sc.channels.values():
             if c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_FAULT_EVENTS:
                 events = _parse_events(c)
+            elif c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_LINK_EVENTS:
+                link_events = _parse_events(c, link_event_from_values)
             topics[c.topic] = c.finish()
     except (struct.error, UnicodeDecodeError, IndexError) as exc:
         raise RecordingError(f"{path}: malformed message ({exc})") from None
@@ -486,6 +490,7 @@ def read_columnar(path, progress: Callable[[int, int], None] | None = None,
     return ColumnarRecording(
         path=path, file_size=size, metadata=dict(meta or {}),
         end=sc.metadata.get(END_METADATA_NAME), topics=topics, events=events,
+        link_events=sorted(link_events, key=lambda e: e["t"]),
         truncated=trunc is not None, truncation=trunc,
         other_metadata={k: v for k, v in sc.metadata.items()
                         if k not in (METADATA_NAME, END_METADATA_NAME)},

@@ -7,7 +7,8 @@ import html
 import os
 from pathlib import Path
 
-__all__ = ["comparison_rows", "format_run", "format_comparison", "write_report", "fmt"]
+__all__ = ["comparison_rows", "drops_label", "format_run", "format_comparison",
+           "write_report", "fmt"]
 
 
 def fmt(v, digits: int = 4) -> str:
@@ -38,7 +39,8 @@ def _status(r) -> str:
     return "complete" if r["complete"] else f"stopped at t = {r['t_end']:.6g} s"
 
 
-_EVENT_TOPICS = {"/faults/events", "/diagnostics", "/faults/plan", "/stack/start"}
+_EVENT_TOPICS = {"/faults/events", "/diagnostics", "/faults/plan", "/stack/start",
+                 "/links/events"}
 
 
 def _timing_worst(r):
@@ -53,6 +55,24 @@ def _timing_worst(r):
     return missed, dup, p99, lat99
 
 
+def drops_label(r) -> str:
+    """One line on what the recording lacks: recorder drops (end record) and grid gaps."""
+    dr = r.get("drops")
+    if dr is None:                             # a document written before drops were reported
+        return "n/a"
+    if dr["recorder_dropped"] is None:
+        rec = "recorder drops unknown" + ("" if dr["end_record"] else " (no end record)")
+    else:
+        rec = f"recorder dropped {dr['recorder_dropped']}"
+        by = {k: v for k, v in (dr.get("dropped_by_topic") or {}).items() if v}
+        if by:
+            rec += " (" + ", ".join(f"{k} {v}" for k, v in sorted(by.items())) + ")"
+    if not dr["grid_gap_count"]:
+        return rec + "; no gaps on the sample grid"
+    return (rec + f"; {dr['grid_gaps']} controller sample(s) missing in "
+                  f"{dr['grid_gap_count']} gap(s), largest {fmt(dr['largest_gap_s'])} s")
+
+
 def comparison_rows(runs: list) -> list[tuple[str, list]]:
     """(label, [value per run]) rows of the side-by-side table."""
     m = max(r["m"] for r in runs)
@@ -65,6 +85,7 @@ def comparison_rows(runs: list) -> list[tuple[str, list]]:
         ("dt [s]", [r["dt"] for r in runs]),
         ("status", [_status(r) for r in runs]),
         ("samples", [r["samples"] for r in runs]),
+        ("dropped / gaps", [drops_label(r) for r in runs]),
         ("rms_z1", [r["rms_z1"] for r in runs]),
         ("max_abs_z1", [r["max_abs_z1"] for r in runs]),
         ("iae_z1", [r["iae_z1"] for r in runs]),
@@ -145,6 +166,7 @@ def format_run(r) -> str:
     lines = [f"{r['file']}: {r['name']} ({r['source']}/{r['mode']}, sign -> {r['sign']['mode']}"
              + ("" if r["sign"]["mode"] == "sign" else f" eps {r['sign']['epsilon']:g}") + ")",
              f"  status         : {_status(r)}; {r['samples']} samples, {r['messages']} messages",
+             f"  drops          : {drops_label(r)}",
              f"  |z1|           : rms {fmt(r['rms_z1'])}  max {fmt(r['max_abs_z1'])}  "
              f"IAE {fmt(r['iae_z1'])}  ISE {fmt(r['ise_z1'])}",
              f"  |z1| last 25%  : rms {fmt(r['rms_z1_last25'])}  max {fmt(r['max_abs_z1_last25'])}"]
@@ -178,11 +200,16 @@ def format_run(r) -> str:
                                                               if extra else ""))
     lines.append(f"  theorem check  : {_theorem_label(r)}")
     th = r["verdicts"]["theorem"]
+    if th.get("gaps"):
+        lines.append(f"    {th['gaps']['intervals_spanning_gaps']} interval(s) span gaps "
+                     f"({th['gaps']['missing_samples']} samples missing): W not integrated "
+                     f"across them")
     for iv in th.get("violations", []):
         lines.append(f"    interval [{iv['t_start']:g}, {iv['t_end']:g}] s: W rose by "
                      f"{fmt(iv['max_increase'])} > tolerance {fmt(iv['tolerance'])}"
                      + (f" (largest rise reached at t = {iv['t_of_max_increase']:.6g} s)"
                         if iv.get("t_of_max_increase") is not None else ""))
+    lines += _link_lines(r)
     missed, dup, p99, lat99 = _timing_worst(r)
     lat = r["timing"]["latency"]
     lines.append(f"  timing         : missed steps {missed}, duplicated {dup}, log period p99 "
@@ -192,6 +219,45 @@ def format_run(r) -> str:
                     f" s, state->output p99 {fmt(lat99)} s ({lat['basis']})"
                     if lat.get("available") else f"n/a ({lat['reason']})"))
     return "\n".join(lines)
+
+
+def _link_fault_label(f) -> str:
+    what = ("outage" if f["kind"] == "outage" else
+            ", ".join(x for x in ((f"drop {f['drop']:g}" if f.get("drop") else ""),
+                                  (f"delay {f['delay'] * 1e3:g} ms" if f.get("delay") else ""))
+                      if x))
+    end = "end" if f["end"] is None else f"{f['end']:g}"
+    return f"{what} [{f['start']:g}, {end}] s ({f['source']})"
+
+
+def _link_rows(r) -> list:
+    rows = []
+    for name, L in (r.get("links") or {}).get("links", {}).items():
+        if not (L["faults"] or L["state_changes"]):
+            continue
+        rows.append([name, "; ".join(_link_fault_label(f) for f in L["faults"]) or "none",
+                     fmt(L["time_held_s"]), fmt(L["time_safe_s"]), fmt(L["stale_fraction"]),
+                     L["stale_episodes"], fmt(L["longest_stale_s"])])
+    return rows
+
+
+_LINK_HEAD = ["link", "faults", "held [s]", "safe [s]", "stale share", "episodes",
+              "longest [s]"]
+
+
+def _link_lines(r) -> list[str]:
+    links = r.get("links") or {}
+    rows = _link_rows(r)
+    out = []
+    for row in rows:
+        out.append(f"  link           : {row[0]}: {row[1]}; stale {row[2]} s held + {row[3]} s "
+                   f"safe ({row[5]} episode(s), longest {row[6]} s)")
+    tt = links.get("true_tracking")
+    if rows and tt:
+        out.append(f"  x1 - y_r       : rms {fmt(tt['rms'])} (last 25% {fmt(tt['rms_last_quarter'])})"
+                   f", during link faults {fmt(tt['rms_during_link_faults'])}, outside "
+                   f"{fmt(tt['rms_outside_link_faults'])}")
+    return out
 
 
 def format_comparison(runs) -> str:
@@ -240,6 +306,10 @@ def _blocks(runs, figures):
          ("p", f"Generated {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} "
                f"by `hyst-adaptive analyze` from {len(runs)} recording(s). Numbers are computed "
                "from the recordings alone (signals, fault events, scenario in the MCAP metadata).")]
+    for r in runs:
+        if (r.get("drops") or {}).get("any"):
+            b.append(("p", f"**Warning**: {Path(r['file']).name} lacks records: "
+                           f"{drops_label(r)}. Metrics use the samples present (by stamp)."))
     if any(r["truncated"] for r in runs):
         for r in runs:
             if r["truncated"]:
@@ -272,14 +342,32 @@ def _blocks(runs, figures):
             b.append(("p", f"**Theorem 1 check: {_theorem_label(r)}.** Tolerance: "
                            f"{th['tolerance_rule']}. D bound used: {fmt(th['D_bound'])}. "
                            f"{th['note']}"))
+            gaps = th.get("gaps")
+            if gaps:
+                b.append(("p", f"Gaps: {gaps['count']} gap(s), {gaps['missing_samples']} "
+                               f"samples missing, {gaps['intervals_spanning_gaps']} interval(s) "
+                               f"span a gap; {gaps['rule']}."))
             b.append(("table", ["interval [s]", "W at start", "max rise", "reached at [s]",
-                                "tolerance", "within"],
+                                "tolerance", "within"] + (["gaps", "not integrated"]
+                                                          if gaps else []),
                       [[f"[{iv['t_start']:g}, {iv['t_end']:g}]", fmt(iv["W_start"]),
                         fmt(iv["max_increase"]), fmt(iv.get("t_of_max_increase")),
                         fmt(iv["tolerance"]), fmt(iv["within"])]
+                       + ([iv.get("gaps", 0), fmt(iv.get("integral_not_integrated"))]
+                          if gaps else [])
                        for iv in th["intervals"]]))
         else:
             b.append(("p", f"Theorem check not done: {th.get('reason')}"))
+        link_rows = _link_rows(r)
+        if link_rows:
+            b.append(("h", 3, "Communication links"))
+            tt = (r.get("links") or {}).get("true_tracking") or {}
+            b.append(("p", "Time each receiver spent with a stale input (held: last value, no "
+                           "adaptation; safe: the configured safe command), from /links/events. "
+                           f"True tracking error x1 - y_r: rms {fmt(tt.get('rms'))}, during link "
+                           f"faults {fmt(tt.get('rms_during_link_faults'))}, outside "
+                           f"{fmt(tt.get('rms_outside_link_faults'))}."))
+            b.append(("table", _LINK_HEAD, link_rows))
         b.append(("h", 3, "Timing"))
         b.append(("table", _TIMING_HEAD, _timing_rows(r)))
         lat = r["timing"]["latency"]

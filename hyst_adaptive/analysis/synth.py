@@ -11,7 +11,7 @@ from ..recording import (CLOCK, DIAGNOSTIC_ARRAY, JOINT_STATE, TOPIC_CLOCK, TOPI
                          TOPIC_TRACKING_ERROR, RecordingWriter, actuator_topic, clock_message,
                          fault_event_message, joint_state, signal_names, time_ns, typestore)
 
-__all__ = ["short_scenario", "simulate_to", "write_stamped"]
+__all__ = ["short_scenario", "simulate_to", "write_stamped", "drop_messages"]
 
 
 def short_scenario(config="config/paper_stuck.yaml", duration=4.0, dt=0.002, faults=None,
@@ -105,3 +105,51 @@ def write_stamped(path, result, state_lat=1e-4, cmd_lat=3e-4, out_lat=5e-4, recv
     finally:
         w.close({"complete": "true", "diverged_at": None, "samples": result.samples})
     return Path(path)
+
+
+def drop_messages(src, dst, drop: dict, close_dropped: dict | None = None):
+    """Copy the recording ``src`` to ``dst`` without some messages, as the node stack's recorder
+    leaves a file when its queue overflows (slow disk): ``drop`` = {topic: per-topic message
+    indices (0-based, file order) or a predicate ``f(k) -> bool``}. The end record keeps the
+    original keys and counts the drops like the recorder (``dropped_messages``,
+    ``dropped_by_topic`` as JSON, ``received_messages`` = written + dropped); ``close_dropped``
+    adds drops that left no gap (counted only, as at the recorder's close). Returns ``dst``."""
+    import json
+
+    from mcap.writer import CompressionType, Writer as McapWriter
+
+    from ..recording import END_METADATA_NAME, METADATA_NAME, msgdef
+    from .reader import read_columnar, read_raw_messages
+    raw = read_raw_messages(src)
+    end = dict(read_columnar(src).end or {})
+    sel = {t: (d if callable(d) else set(d).__contains__) for t, d in drop.items()}
+    unknown = [t for t in sel if t not in raw.types]
+    if unknown:
+        raise ValueError(f"drop_messages: {src} has no topic(s) {', '.join(unknown)}")
+    dropped = {t: int(v) for t, v in (close_dropped or {}).items()}
+    written = 0
+    with open(dst, "wb") as fh:
+        w = McapWriter(fh, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start(profile="ros2", library="hyst_adaptive synth.drop_messages")
+        w.add_metadata(METADATA_NAME, raw.metadata)
+        sch, chans, seen = {}, {}, {}
+        for lg, pb, topic, data in raw.messages:
+            k = seen[topic] = seen.get(topic, -1) + 1
+            if topic in sel and sel[topic](k):
+                dropped[topic] = dropped.get(topic, 0) + 1
+                continue
+            dt = raw.types[topic]
+            if dt not in sch:
+                sch[dt] = w.register_schema(dt, "ros2msg", msgdef(dt).encode())
+            if topic not in chans:
+                chans[topic] = w.register_channel(topic, "cdr", sch[dt])
+            w.add_message(chans[topic], log_time=lg, publish_time=pb, data=data,
+                          sequence=written)
+            written += 1
+        total = sum(dropped.values())
+        end.update({"dropped_messages": str(total),
+                    "dropped_by_topic": json.dumps(dropped, sort_keys=True),
+                    "received_messages": str(written + total)})
+        w.add_metadata(END_METADATA_NAME, end)
+        w.finish()
+    return Path(dst)

@@ -5,6 +5,11 @@ Run one process per actuator, each in its own namespace with its ``index``:
 It takes its element u_ci of /controller/command, moves the core's ``HystereticActuator`` and
 publishes /actuator_<i>/output (u, v); its health goes to /diagnostics.
 
+The command arrives through the link ``controller_to_actuator_<i>`` (links.LinkReceiver, via
+``link_io.LinkPort``): the injector's link faults apply there, and so does the stale-input policy
+(``communication``): a stale command is held; past ``stale_after + hold_for`` the actuator moves
+to its element of ``safe_command``. Link state changes go to /links/events.
+
 Faults come only from the fault injector's /faults/plan. In lockstep the actuator handles the
 command of sample k only once the plan's release horizon covers k, so a fault takes effect at
 exactly the sample the injector assigned (the first t_k >= t_f, as in ``simulate``).
@@ -19,9 +24,11 @@ from sensor_msgs.msg import JointState
 
 from ..actuator import HystereticActuator
 from ..failure import FailureState, Fault
+from ..links import actuator_input
 from ..recording import TOPIC_COMMAND, actuator_topic, signal_names
 from . import messages as M
 from .base import ERROR, OK, WARN, StackNode, run_node
+from .link_io import LinkPort
 from .params import declare
 
 __all__ = ["ActuatorNode", "main"]
@@ -48,12 +55,6 @@ class ActuatorNode(StackNode):
         ns = self.get_namespace()
         if ns not in ("/", f"/actuator_{self.index}"):
             self.get_logger().warning(f"namespace {ns}: expected /actuator_{self.index}")
-        self.stale_periods = declare(
-            self, "stale_periods", 3, "Realtime: a command older than this many periods is stale "
-            "(reported; the actuator holds it).", lo=1, hi=100000)
-        self.input_timeout = declare(
-            self, "input_timeout", 0.1, "Realtime: seconds without a command before it is "
-            "reported as an ERROR.", lo=0.0, hi=3600.0)
         self.future_ns = M.declare_future_limit(self)
         self.rejects = M.RejectCounter(self)
         self._cmd_check = M.InputCheck(TOPIC_COMMAND, signal_names(sc.n, sc.m, sc.p)[TOPIC_COMMAND])
@@ -61,6 +62,9 @@ class ActuatorNode(StackNode):
         self._uc_ns = None                 # realtime: stamp of the newest accepted command
         self.actuator = HystereticActuator(sc.actuators[self.index - 1], self.index)
         self._col = self.index - 1
+        self.port = LinkPort(self, f"controller_to_actuator_{self.index}",
+                             (self.actuator.hysteresis.uc,), plan_subscription=False)
+        self._safe = self.port.comm.safe_command[self._col]
         self.out_pub = self.create_publisher(JointState, actuator_topic(self.index),
                                              M.step_qos(self.lockstep))
         self._out = M.VectorMsg(("u", "v"))
@@ -78,8 +82,6 @@ class ActuatorNode(StackNode):
         self._applied_t = None             # sample/run time the entry in force took effect
         self.samples = 0
         # realtime
-        self._uc = None
-        self._uc_rx = None
         self._timer = None
         self.ticks = 0
         self.missed = 0
@@ -97,6 +99,7 @@ class ActuatorNode(StackNode):
 
     # ------------------------------------------------------------------ faults
     def _on_plan(self, msg: DiagnosticArray) -> None:
+        self.port.on_plan(msg)              # the link's faults first: a release may use them
         horizon, _gen, entries = M.parse_plan(msg)
         self._entries = [e for e in entries if e["actuator"] == self.index]
         self.horizon = horizon
@@ -157,7 +160,9 @@ class ActuatorNode(StackNode):
     def _handle(self, ns: int, ucs) -> None:
         k = self.step_of(ns)
         self._apply_faults(k, k * self.dt)
-        u, v = self.actuator.step(ucs[self._col])       # validated: finite
+        self.port.rx.offer(ns, (ucs[self._col],), ns)
+        (uc,), state, _age = self.port.poll(ns)
+        u, v = self.actuator.step(actuator_input(uc, state, self._safe))   # validated: finite
         self.out_pub.publish(self._out.fill(ns, (u, v)))
         self.samples += 1
 
@@ -168,29 +173,17 @@ class ActuatorNode(StackNode):
             return
         ns, uc = got
         self._uc_ns = ns
-        self._uc = uc[self._col]
-        self._uc_rx = time.monotonic_ns()
+        self.port.rx.offer(ns, (uc[self._col],), self.run_ns())
 
     def _tick(self) -> None:
         tick = self.begin_tick()
         if tick is None:
             return
-        now, mono = tick
+        now, _mono = tick
         t = now * 1e-9
         self._apply_faults(None, t)
-        if self._uc is None:
-            if self.actuator.failure.fault is None:
-                self._report(ERROR if t > self.input_timeout else WARN,
-                             f"no {TOPIC_COMMAND} yet: holding u_c = {self.actuator.hysteresis.uc:g}")
-            u, v = self.actuator.output
-        else:
-            age = mono - self._uc_rx
-            if age > self.stale_periods * self.dt_ns and self.actuator.failure.fault is None:
-                self._report(ERROR if age > self.input_timeout * 1e9 else WARN,
-                             f"{TOPIC_COMMAND} stale ({age * 1e-6:.1f} ms old): holding it")
-            elif self.actuator.failure.fault is None and self.level != OK:
-                self._report(OK, "normal")
-            u, v = self.actuator.step(self._uc)          # validated: finite
+        (uc,), state, _age = self.port.poll(now)
+        u, v = self.actuator.step(actuator_input(uc, state, self._safe))  # validated: finite
         self.out_pub.publish(self._out.fill(now, (u, v)))
         self.samples += 1
         if t >= self.duration:
@@ -202,11 +195,13 @@ class ActuatorNode(StackNode):
         if level != self.level or detail.split(" (")[0] != self.detail.split(" (")[0]:
             self.set_state(self.state, level, detail)
 
+    def report_link(self, level: int, detail: str) -> None:
+        if self.actuator.failure.fault is None:   # a failed actuator reports its failure
+            self._report(level, detail)
+
     def apply_parameter(self, name, value) -> None:
         super().apply_parameter(name, value)
-        if name in ("stale_periods", "input_timeout"):
-            setattr(self, name, value)
-        elif name == "future_limit":
+        if name == "future_limit":
             self.future_ns = int(round(value * 1e9))
 
     def extra_values(self) -> dict:
@@ -218,6 +213,7 @@ class ActuatorNode(StackNode):
                      applied_time=repr(self._applied_t))
         if not self.lockstep:
             v.update(ticks=self.ticks, missed_periods=self.missed)
+        v.update(self.port.values())
         v.update(self.rejects.values())
         return v
 

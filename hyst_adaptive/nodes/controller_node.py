@@ -1,12 +1,16 @@
 """controller_node: reference, adaptive control law (27) and update laws (28).
 
-Lockstep: on /plant/state of sample k it evaluates the core's ``AdaptiveController.step`` at
+Lockstep: on /plant/state of sample k it evaluates the core's ``AdaptiveController`` at
 t_k = k dt with the reference r_k and publishes /controller/command, /controller/estimates,
 /reference and /controller/tracking_error, all stamped t_k.
 
-Realtime: a wall timer at 1/dt uses the newest state. A state older than ``stale_periods``
-periods is reported and adaptation is frozen (the law still runs on it); after
-``input_timeout`` seconds without a state it stops commanding and reports an ERROR.
+Realtime: a wall timer at 1/dt uses the newest state.
+
+In both modes the state arrives through the link ``plant_to_controller`` (links.LinkReceiver):
+the faults the injector puts on it (drop, delay, outage) apply there, and so does the stale-input
+policy of the scenario's ``communication`` section: a fresh state is used and adapted on; a held
+one (older than ``stale_after``) still drives the law, adaptation frozen; past ``stale_after +
+hold_for`` the controller commands ``safe_command``. Changes of link state go to /links/events.
 """
 from __future__ import annotations
 
@@ -17,12 +21,13 @@ import time
 from sensor_msgs.msg import JointState
 
 from ..controller import AdaptiveController, ControlSample
+from ..links import controller_response
 from ..recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_REFERENCE, TOPIC_STATE,
                          TOPIC_TRACKING_ERROR, signal_names)
 from ..reference import Reference
 from . import messages as M
 from .base import ERROR, OK, WARN, StackNode, run_node
-from .params import declare
+from .link_io import LinkPort
 
 __all__ = ["ControllerNode", "main"]
 
@@ -37,12 +42,6 @@ class ControllerNode(StackNode):
     def __init__(self, **kw):
         super().__init__("controller", **kw)
         sc = self.scenario
-        self.stale_periods = declare(
-            self, "stale_periods", 3, "Realtime: a state older than this many periods is stale "
-            "(reported; adaptation frozen while stale).", lo=1, hi=100000)
-        self.input_timeout = declare(
-            self, "input_timeout", 0.1, "Realtime: seconds without a state before the controller "
-            "stops commanding (ERROR on /diagnostics).", lo=0.0, hi=3600.0)
         self.ctrl = AdaptiveController(sc)
         self.ref = Reference(sc.reference_expr, sc.n)
         self.m = sc.m
@@ -62,19 +61,17 @@ class ControllerNode(StackNode):
         self.state_sub = self.create_subscription(
             JointState, TOPIC_STATE, self._on_state_lockstep if self.lockstep else self._on_state,
             M.step_qos(self.lockstep) if self.lockstep else M.LATEST_QOS, raw=True)
+        self.port = LinkPort(self, "plant_to_controller", sc.plant.x0)
+        self._pending = None            # lockstep: a state beyond the plan's horizon
         self.samples = 0
         self.blown_up_at = None         # sample time where the law's output was not finite
         self.blown_up_step = None
         # realtime
-        self._x = None
-        self._x_rx = None
         self._x_stamp = None
         self._timer = None
         self._last_t = None
         self.ticks = 0
         self.missed = 0
-        self.frozen = 0
-        self.skipped = 0
         self.finished = False
 
     def missing(self) -> list[str]:
@@ -86,10 +83,15 @@ class ControllerNode(StackNode):
             miss.append(f"{need} subscribers of {TOPIC_COMMAND}")
         if self.lockstep and self.est_pub.get_subscription_count() < 1:
             miss.append(f"subscriber of {TOPIC_ESTIMATES}")
-        return miss
+        return miss + self.port.missing()
 
-    def _publish(self, ns: int, r, s) -> None:
-        self.cmd_pub.publish(self._cmd.fill(ns, s.uc))
+    def on_plan(self) -> None:
+        if self._pending is not None and self.step_of(self._pending[0]) <= self.port.horizon:
+            pending, self._pending = self._pending, None
+            self._handle_lockstep(*pending)
+
+    def _publish(self, ns: int, r, s, uc=None) -> None:
+        self.cmd_pub.publish(self._cmd.fill(ns, s.uc if uc is None else uc))
         self.est_pub.publish(self._est.fill(ns, self.ctrl.estimates()))
         self.ref_pub.publish(self._ref.fill(ns, r))
         self.z_pub.publish(self._z.fill(ns, s.z))
@@ -102,16 +104,27 @@ class ControllerNode(StackNode):
         if got is None:
             return
         ns, x = got
-        t = self.step_of(ns) * self.dt          # t_k exactly as simulate computes it
+        if self.step_of(ns) > self.port.horizon:
+            self._pending = (ns, x)         # a link fault may still land here: wait for the plan
+            return
+        self._handle_lockstep(ns, x)
+
+    def _handle_lockstep(self, ns: int, x) -> None:
+        k = self.step_of(ns)
+        t = k * self.dt                     # t_k exactly as simulate computes it
         r = self.ref(t)
+        self.port.rx.offer(ns, x, ns)
+        xv, state, age = self.port.poll(ns)
         try:
-            s = self.ctrl.step(list(x), r, self.dt)
+            s, uc = controller_response(self.ctrl, xv, state, r, self.dt,
+                                        self.port.comm.safe_command)
         except (OverflowError, ZeroDivisionError, ValueError):
             s = self._blown_up(t)
+            uc = s.uc
         else:
-            if not (_finite(s.uc) and _finite(self.ctrl.estimates())):
+            if not (_finite(uc) and _finite(self.ctrl.estimates())):
                 self._report_blow_up(t)     # overflowed to inf/NaN without raising
-        self._publish(ns, r, s)
+        self._publish(ns, r, s, uc)
 
     def _blown_up(self, t: float) -> ControlSample:
         """The law itself overflowed at this sample: publish NaN (recorded, refused by the
@@ -138,44 +151,25 @@ class ControllerNode(StackNode):
             return
         ns, x = got
         self._x_stamp = ns
-        self._x = list(x)
-        self._x_rx = time.monotonic_ns()
+        self.port.rx.offer(ns, x, self.run_ns())
 
     def _tick(self) -> None:
         tick = self.begin_tick()
         if tick is None:
             return
-        now, mono = tick
+        now, _mono = tick
         t = now * 1e-9
-        if self._x is None:
-            self.skipped += 1
-            lvl = ERROR if t > self.input_timeout else WARN
-            self._report(lvl, f"no {TOPIC_STATE} yet: not commanding")
-        else:
-            age = mono - self._x_rx
-            if age > self.input_timeout * 1e9:
-                self.skipped += 1
-                self._report(ERROR, f"{TOPIC_STATE} lost ({age * 1e-6:.0f} ms old): "
-                             f"not commanding")
-            else:
-                stale = age > self.stale_periods * self.dt_ns
-                h = self.dt if self._last_t is None else min(t - self._last_t, 10 * self.dt)
-                r = self.ref(t)
-                try:
-                    s = self.ctrl.compute(self._x, r)
-                except (OverflowError, ZeroDivisionError, ValueError):
-                    self._publish(now, r, self._blown_up(t))
-                    self.finished = True
-                    self._timer.cancel()
-                    return
-                if stale:
-                    self.frozen += 1
-                    self._report(WARN, f"{TOPIC_STATE} stale ({age * 1e-6:.1f} ms old): "
-                                 f"adaptation frozen")
-                else:
-                    self.ctrl.update(s, h)
-                    self._report(OK, "running")
-                self._publish(now, r, s)
+        xv, state, age = self.port.poll(now)
+        h = self.dt if self._last_t is None else min(t - self._last_t, 10 * self.dt)
+        r = self.ref(t)
+        try:
+            s, uc = controller_response(self.ctrl, xv, state, r, h, self.port.comm.safe_command)
+        except (OverflowError, ZeroDivisionError, ValueError):
+            self._publish(now, r, self._blown_up(t))
+            self.finished = True
+            self._timer.cancel()
+            return
+        self._publish(now, r, s, uc)
         self._last_t = t
         if t >= self.duration:
             self.finished = True
@@ -186,11 +180,13 @@ class ControllerNode(StackNode):
         if level != self.level or detail.split(" (")[0] != self.detail.split(" (")[0]:
             self.set_state("running", level, detail)
 
+    def report_link(self, level: int, detail: str) -> None:
+        if self.blown_up_at is None:
+            self._report(level, detail)
+
     def apply_parameter(self, name, value) -> None:
         super().apply_parameter(name, value)
-        if name in ("stale_periods", "input_timeout"):
-            setattr(self, name, value)
-        elif name == "future_limit":
+        if name == "future_limit":
             self.future_ns = int(round(value * 1e9))
 
     def extra_values(self) -> dict:
@@ -200,8 +196,8 @@ class ControllerNode(StackNode):
             if self.blown_up_step is not None:
                 v["blown_up_step"] = self.blown_up_step
         if not self.lockstep:
-            v.update(ticks=self.ticks, missed_periods=self.missed, frozen=self.frozen,
-                     not_commanded=self.skipped)
+            v.update(ticks=self.ticks, missed_periods=self.missed)
+        v.update(self.port.values())
         v.update(self.rejects.values())
         return v
 

@@ -16,6 +16,17 @@ returns ``successful: false`` with the reason and changes nothing. ``~/list_faul
 /faults/events (recording format) when they take effect, and as the cumulative plan on
 /faults/plan that the actuators follow.
 
+Link faults (links.py) are parameters too, one group per link (``plant_to_controller``,
+``controller_to_actuator_<i>``):
+
+* ``<link>.drop`` (probability in [0, 1]; 1 = outage), ``<link>.delay`` (s added to every
+  message that gets through), ``<link>.duration`` (s; -1 = to the end of the run) and
+  ``<link>.at`` (start time [s]; -1 = now). Setting drop or delay requests a link fault from
+  ``at`` (it takes over from a fault in force then); drop = 0 and delay = 0 clears the link now.
+
+They join the scenario's ``communication.faults`` in the plan on /faults/plan, which the link's
+receiver applies; their start and end go to /links/events.
+
 Lockstep: the injector releases samples to the actuators in blocks (``fault_lead_steps``, the
 plan's horizon); a fault requested for "now" takes effect at the first sample not yet released,
 so it lands on one deterministic sample in every actuator and in the recording.
@@ -33,7 +44,8 @@ from std_srvs.srv import Trigger
 
 from ..config import ConfigError
 from ..failure import Fault, FaultBook, FaultError, check_faults
-from ..recording import TOPIC_FAULT_EVENTS
+from ..links import MAX_DELAY, LinkBook, LinkError, LinkFault, link_fault_event, link_names
+from ..recording import TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS
 from ..simulator import step_time
 from . import messages as M
 from .base import ERROR, OK, WARN, StackNode, run_node
@@ -43,6 +55,7 @@ __all__ = ["FaultInjectorNode", "main", "effective_step"]
 
 _EPS = 1e-9
 _FIELDS = ("stuck", "rho", "at")
+_LINK_FIELDS = ("drop", "delay", "duration", "at")
 
 
 def effective_step(t: float, dt: float) -> int:
@@ -85,6 +98,21 @@ class FaultInjectorNode(StackNode):
                     f"Time [s] at which actuator {i}'s fault takes effect; -1 = at once. Set it "
                     f"together with stuck or rho (set_parameters_atomically).",
                     lo=-1.0, hi=1e7)
+        self.link_names = link_names(self.m)
+        for name in self.link_names:
+            declare(self, f"{name}.drop", 0.0, f"Link {name}: probability that a message is "
+                    f"lost (1 = outage). Setting it requests a link fault.", lo=0.0, hi=1.0)
+            declare(self, f"{name}.delay", 0.0, f"Link {name}: seconds added to every message "
+                    f"that gets through. Setting it requests a link fault.", lo=0.0, hi=MAX_DELAY)
+            declare(self, f"{name}.duration", -1.0, f"Link {name}: how long [s] the requested "
+                    f"fault lasts; -1 = to the end of the run.", lo=-1.0, hi=1e7)
+            declare(self, f"{name}.at", -1.0, f"Link {name}: when [s] the requested fault "
+                    f"starts; -1 = now.", lo=-1.0, hi=1e7)
+        self.links = LinkBook(self.m, sc.comm.faults)
+        self._link_announced: set = set()
+        self.link_events_pub = self.create_publisher(DiagnosticArray, TOPIC_LINK_EVENTS,
+                                                     M.EVENTS_QOS)
+        self._link_timer = None
         self.book = FaultBook(self.m)
         self.entries: list[dict] = []
         self.generation = 0
@@ -165,16 +193,23 @@ class FaultInjectorNode(StackNode):
         if self._internal:
             return ok()
         groups: dict[int, dict] = {}
+        link_groups: dict[str, dict] = {}
         others = []
         for p in params:
             head, _, tail = p.name.partition(".")
             if head.startswith("actuator_") and tail in _FIELDS:
                 groups.setdefault(int(head.split("_")[1]), {})[tail] = p.value
+            elif head in self.link_names and tail in _LINK_FIELDS:
+                link_groups.setdefault(head, {})[tail] = p.value
             else:
                 others.append(p)
         result = super()._on_set_parameters(others)
-        if not result.successful or not groups:
+        if not result.successful or not (groups or link_groups):
             return result
+        if link_groups:
+            result = self._link_request(link_groups)
+            if not result.successful or not groups:
+                return result
         try:
             plan = [self._request_of(i, g) for i, g in sorted(groups.items())]
             faults = [f for kind, f, _ in plan if kind == "fault"]
@@ -234,6 +269,66 @@ class FaultInjectorNode(StackNode):
         fault = Fault(i, float(max(t, now)), float(rho), float(stuck), "service")
         return ("fault", fault, float(t if at >= 0 else now))
 
+    def _link_request(self, link_groups: dict):
+        """Apply link fault requests (all or nothing) to the LinkBook; refuse with the reason."""
+        book = LinkBook(self.m, self.links.faults)
+        now = self.now_s()
+        done = []
+        try:
+            if self.lockstep and self.k_now >= self.steps:
+                raise LinkError("the run has finished")
+            for link, g in sorted(link_groups.items()):
+                if set(g) <= {"at", "duration"}:
+                    raise LinkError(f"{link}.at / {link}.duration alone change nothing: set them "
+                                    f"together with {link}.drop or {link}.delay in one "
+                                    f"set_parameters_atomically request")
+                drop, delay = g.get("drop", 0.0), g.get("delay", 0.0)
+                at, dur = g.get("at", -1.0), g.get("duration", -1.0)
+                if drop == 0.0 and delay == 0.0:
+                    cleared = book.clear(link, now)
+                    done.append(("cleared", link, cleared))
+                    continue
+                t = now if at < 0 else at
+                if t > self.duration + _EPS:
+                    raise LinkError(f"{link}: t = {t:g} s is after the end of the run "
+                                    f"({self.duration:g} s)")
+                f = book.request(LinkFault(link, max(t, now), None if dur < 0 else dur,
+                                           drop, delay, "service"), now)
+                done.append(("fault", link, f))
+        except LinkError as exc:
+            self.refused += 1
+            self.get_logger().warning(f"refused: {exc}")
+            return refuse(str(exc))
+        self.links = book
+        self.generation += 1
+        for kind, link, f in done:
+            if kind == "fault":
+                self.get_logger().info(f"accepted: {f.describe()}")
+            else:
+                self.get_logger().info(f"link {link} cleared at t = {now:g} s"
+                                       + ("" if f is not None else " (it had no fault)"))
+        self._publish_plan()
+        return ok()
+
+    def _announce_links(self, t: float) -> None:
+        """Start/end events of the link faults, at the first sample t_k >= t_f (lockstep) or
+        as run time passes (realtime), stamped with that sample / the planned time."""
+        for f in self.links.faults:
+            for phase, when in (("start", f.time), ("end", f.end)):
+                key = (f.link, f.time, phase, when)
+                if key in self._link_announced or when == math.inf:
+                    continue
+                if self.lockstep:
+                    ts = step_time(effective_step(when, self.dt), self.dt)
+                else:
+                    ts = when
+                if ts > t + _EPS:
+                    continue
+                self._link_announced.add(key)
+                from ..recording import time_ns
+                ev = link_fault_event(f, ts, phase, f.time if phase == "start" else None)
+                self.link_events_pub.publish(M.link_event_msg(time_ns(ts), ev))
+
     def _after_set(self, params) -> None:
         if self._internal:
             return
@@ -274,7 +369,8 @@ class FaultInjectorNode(StackNode):
     # ------------------------------------------------------------------ plan and events
     def _publish_plan(self) -> None:
         ns = self.get_clock().now().nanoseconds
-        self.plan_pub.publish(M.plan_msg(ns, self.horizon, self.generation, self.entries))
+        self.plan_pub.publish(M.plan_msg(ns, self.horizon, self.generation, self.entries,
+                                         self.links.faults))
 
     def _on_clock(self, data: bytes) -> None:
         k = self.step_of(M.cdr_stamp_ns(data))
@@ -282,6 +378,8 @@ class FaultInjectorNode(StackNode):
         for idx, e in enumerate(self.entries):
             if idx not in self._announced and e["step"] <= k:
                 self._announce(idx)
+        if self.links.faults:
+            self._announce_links(step_time(k, self.dt))
         if self.horizon < self.steps and self.horizon - k < self.lead // 2:
             self.horizon = min(self.steps, k + self.lead)
             self._publish_plan()
@@ -318,6 +416,8 @@ class FaultInjectorNode(StackNode):
         if not self.lockstep:
             for idx in range(len(self.entries)):
                 self._arm_event_timer(idx)
+            self._link_timer = self.create_timer(
+                0.005, lambda: self._announce_links(self.run_ns() * 1e-9), clock=self._wall)
 
     def _arm_event_timer(self, idx: int) -> None:
         """Realtime fallback: announce at the planned time + 1 s if no actuator confirmed."""
@@ -352,6 +452,8 @@ class FaultInjectorNode(StackNode):
         return {"t": (self.k_now * self.dt if self.lockstep else t), "mode": self.mode,
                 "actuators": rows, "refused_requests": self.refused,
                 "repairs_allowed": self.allow_repair,
+                "links": [dict(f.to_dict(), source=f.source, kind=f.kind,
+                               in_effect=f.active(t)) for f in self.links.faults],
                 "events": [{k: v for k, v in e.items() if k != "fault"} for e in self.entries]}
 
     def _on_list(self, request, response):
@@ -370,7 +472,7 @@ class FaultInjectorNode(StackNode):
 
     def extra_values(self) -> dict:
         return {"accepted": len(self.book.accepted), "refused": self.refused,
-                "horizon_step": self.horizon}
+                "horizon_step": self.horizon, "link_faults": len(self.links.faults)}
 
 
 def main(args=None):

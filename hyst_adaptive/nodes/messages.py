@@ -21,7 +21,8 @@ __all__ = [
     "DIAG_QOS", "TOPIC_PLAN", "TOPIC_START", "TOPIC_DIAGNOSTICS", "VectorMsg", "decode_vector",
     "stamp_ns", "set_time", "cdr_stamp_ns", "RejectedInput", "REJECT_REASONS", "InputCheck",
     "parse_joint_state", "decode_checked", "RejectCounter", "declare_future_limit",
-    "status", "values_of", "fault_event_msg", "plan_msg", "parse_plan",
+    "status", "values_of", "fault_event_msg", "plan_msg", "parse_plan", "link_event_msg",
+    "parse_plan_links",
 ]
 
 #: Step-by-step data: reliable and deep, so neither the lockstep chain nor the recorder loses
@@ -374,7 +375,44 @@ _FAULT_KEYS = ("actuator", "kind", "rho", "u_stuck", "source", "requested_time",
                "repaired_step", "repaired_time")
 
 
-def plan_msg(ns: int, horizon: int, generation: int, entries: list) -> DiagnosticArray:
+def link_event_msg(ns: int, ev: dict) -> DiagnosticArray:
+    """One /links/events message (recording format, links.link_*_event)."""
+    arr = DiagnosticArray()
+    set_time(arr.header.stamp, ns)
+    level, name, hw, text = rec.link_event_text(ev)
+    st = status(name, hw, level, text, {})
+    st.values = [KeyValue(key=k, value=v) for k, v in rec.link_event_values(ev)]
+    arr.status = [st]
+    return arr
+
+
+_LINK_PLAN = "link:"
+
+
+def _link_plan_status(f) -> DiagnosticStatus:
+    return status(_LINK_PLAN + f.link, "fault_injector", 0, f.kind,
+                  {"link": f.link, "time": repr(float(f.time)),
+                   "duration": repr(-1.0 if f.duration is None else float(f.duration)),
+                   "drop": repr(float(f.drop)), "delay": repr(float(f.delay)),
+                   "source": f.source})
+
+
+def parse_plan_links(msg: DiagnosticArray) -> list:
+    """The link faults of a plan (links.LinkFault), in plan order."""
+    from ..links import LinkFault
+    out = []
+    for st in msg.status[1:]:
+        if not st.name.startswith(_LINK_PLAN):
+            continue
+        v = values_of(st)
+        dur = float(v["duration"])
+        out.append(LinkFault(v["link"], float(v["time"]), None if dur < 0 else dur,
+                             float(v["drop"]), float(v["delay"]), v["source"]))
+    return out
+
+
+def plan_msg(ns: int, horizon: int, generation: int, entries: list,
+             link_faults=()) -> DiagnosticArray:
     """Cumulative plan: status[0] carries the horizon, then one status per accepted fault.
 
     Each message holds everything, so a latched depth-1 topic is enough and a late joiner is
@@ -388,7 +426,7 @@ def plan_msg(ns: int, horizon: int, generation: int, entries: list) -> Diagnosti
         status(f"actuator_{e['actuator']}", f"actuator_{e['actuator']}", 0, e["kind"],
                {k: (repr(float(e[k])) if isinstance(e[k], float) else e[k])
                 for k in _FAULT_KEYS if e.get(k) is not None})
-        for e in entries]
+        for e in entries] + [_link_plan_status(f) for f in link_faults]
     return arr
 
 
@@ -396,6 +434,8 @@ def parse_plan(msg: DiagnosticArray) -> tuple[int, int, list]:
     head = values_of(msg.status[0])
     entries = []
     for st in msg.status[1:]:
+        if st.name.startswith(_LINK_PLAN):
+            continue
         v = values_of(st)
         e = {"actuator": int(v["actuator"]), "kind": v["kind"], "rho": float(v["rho"]),
              "u_stuck": float(v["u_stuck"]), "source": v["source"],

@@ -19,9 +19,17 @@ the kill. The callbacks never wait for the disk: they put the message on a queue
 /diagnostics; ``dropped_messages`` and ``dropped_by_topic`` in the end record, with
 ``received_messages`` = ``messages`` + ``dropped_messages``). ``write_delay`` (test only) sleeps
 that long before each write, to simulate a slow disk.
+
+A write that fails (OSError: disk full, I/O error) stops the recording, not just a message: the
+file is cut back to the last synced chunk (``RecordingWriter.salvage``, which appends the end
+record ``complete: false`` with the reason if it still fits), the records received but not on
+disk are counted (``lost_messages``), the failure is reported at ERROR on /diagnostics (state
+``failed``, naming the file and the errno text) and the node exits with ``WRITE_FAILED`` (4), on
+which the launcher stops the run. A run that cannot be recorded is not worth continuing.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import queue
@@ -38,10 +46,13 @@ from sensor_msgs.msg import JointState
 from .. import recording as R
 from ..config import ConfigError
 from . import messages as M
-from .base import OK, WARN, StackNode, run_node
+from .base import ERROR, OK, WARN, StackNode, run_node
 from .params import declare
 
-__all__ = ["RecorderNode", "main"]
+__all__ = ["RecorderNode", "main", "WRITE_FAILED"]
+
+#: exit status of the recorder (and of ``launch``) when writing the recording failed mid-run
+WRITE_FAILED = 4
 
 
 class RecorderNode(StackNode):
@@ -94,11 +105,18 @@ class RecorderNode(StackNode):
             extra={"dt": self.dt, "mode": self.mode, "executor": self.executor_kind,
                    "scenario_file": self.scenario_path,
                    "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0")})
-        self._flush_file()                     # header + metadata on disk before any message
         self.received = 0
         self.dropped = 0
         self.dropped_by_topic: dict[str, int] = {}
         self._abort = False
+        # (OSError, log time [ns]) of the first failed write, set by whichever thread wrote;
+        # the executor's thread reports it (_write_failed), since only it may end the node
+        self._write_error: tuple[OSError, int] | None = None
+        self.failure: str | None = None            # the report, once handled
+        self.lost = 0
+        self._last_ns = 0                          # log time of the last message written
+        self._synced_ns = 0                        # ... and of the last one synced to the file
+        self._flush_file()                     # header + metadata on disk before any message
         self.writer_thread = declare(
             self, "writer_thread", True, "Write the MCAP in a background thread, so that chunk "
             "compression (~30 ms per 1 MiB chunk here) never blocks this process's executor "
@@ -121,6 +139,9 @@ class RecorderNode(StackNode):
         self.subs.append(self.create_subscription(
             DiagnosticArray, R.TOPIC_FAULT_EVENTS, self._writer_cb(
                 R.TOPIC_FAULT_EVENTS, R.DIAGNOSTIC_ARRAY, event=True), M.EVENTS_QOS, raw=True))
+        self.subs.append(self.create_subscription(
+            DiagnosticArray, R.TOPIC_LINK_EVENTS, self._writer_cb(
+                R.TOPIC_LINK_EVENTS, R.DIAGNOSTIC_ARRAY, event=True), M.EVENTS_QOS, raw=True))
         self._diag_write = self._writer_cb(M.TOPIC_DIAGNOSTICS, R.DIAGNOSTIC_ARRAY)
         self.diag_sub = self.create_subscription(DiagnosticArray, M.TOPIC_DIAGNOSTICS,
                                                  self._on_diagnostics, M.DIAG_QOS, raw=True)
@@ -131,13 +152,14 @@ class RecorderNode(StackNode):
 
     def _flush_file(self) -> None:
         try:
-            self.writer._fh.flush()
-        except (AttributeError, ValueError, OSError):
-            pass
+            self.writer.sync()
+        except OSError as exc:
+            self._write_error = self._write_error or (exc, 0)
 
     def _flush_chunk(self) -> None:
         """Close the open chunk and hand it to the OS (it survives a SIGKILL of this process)."""
-        self.writer._w.flush()
+        self.writer.sync()
+        self._synced_ns = self._last_ns
 
     def _write_loop(self) -> None:
         get, write = self._q.get, self.writer.write_raw
@@ -151,17 +173,22 @@ class RecorderNode(StackNode):
                 item = False
             if item is None:
                 return
-            if item is not False:
-                if delay:
-                    time.sleep(delay)
-                write(*item)
-                pending += 1
-            if period > 0 and pending and time.monotonic() - last_flush >= period:
-                self._flush_chunk()
-                last_flush = time.monotonic()
-                pending = 0
-            elif not pending:
-                last_flush = time.monotonic()
+            try:
+                if item is not False:
+                    if delay:
+                        time.sleep(delay)
+                    write(*item)
+                    self._last_ns = item[3]
+                    pending += 1
+                if period > 0 and pending and time.monotonic() - last_flush >= period:
+                    self._flush_chunk()
+                    last_flush = time.monotonic()
+                    pending = 0
+                elif not pending:
+                    last_flush = time.monotonic()
+            except OSError as exc:                 # disk full, I/O error: stop writing
+                self._write_error = (exc, item[3] if item else self._last_ns)
+                return
 
     def _drop(self, topic: str) -> None:
         self.dropped += 1
@@ -176,7 +203,16 @@ class RecorderNode(StackNode):
 
     def _writer_cb(self, topic, datatype, count=False, event=False):
         if self._q is None:
-            write = self.writer.write_raw
+            raw_write = self.writer.write_raw
+
+            def write(*item):
+                if self._write_error is None:
+                    try:
+                        raw_write(*item)
+                        self._last_ns = item[3]
+                    except OSError as exc:
+                        self._write_error = (exc, item[3])
+                        self._check_done()
         else:
             put, qsize, limit = self._q.put, self._qsize, self.queue_limit
 
@@ -226,6 +262,9 @@ class RecorderNode(StackNode):
         return [f"publisher of {s.topic_name}" for s in self.subs if s.get_publisher_count() < 1]
 
     def _check_done(self) -> None:
+        if self._write_error is not None and self.failure is None:
+            self._write_failed()
+            return
         if self.complete:
             return
         if self.lockstep:
@@ -250,9 +289,16 @@ class RecorderNode(StackNode):
         else:
             status = "true" if self.counts[R.TOPIC_STATE] else "false"
         self._drain()
-        self.writer.close({"complete": status, "diverged_at": self.diverged_at,
-                           "samples": samples, "messages": self.writer.count,
-                           "mode": self.mode, **self._drop_record()})
+        if self._write_error is None:
+            try:
+                self.writer.close({"complete": status, "diverged_at": self.diverged_at,
+                                   "samples": samples, "messages": self.writer.count,
+                                   "mode": self.mode, **self._drop_record()})
+            except OSError as exc:                 # the last chunk or the summary did not fit
+                self._write_error = (exc, self._last_ns)
+        if self._write_error is not None:
+            self._write_failed()
+            return
         if self.dropped:
             self.set_state("finished", WARN, f"recording complete: {self.output} "
                            f"({self.writer.count} messages; {self.dropped} dropped: disk too slow)")
@@ -270,7 +316,8 @@ class RecorderNode(StackNode):
 
     def _drain(self) -> None:
         """Let the writer thread write what is queued (for up to ``close_timeout`` s), then stop
-        it; what it could not write by then is dropped and counted."""
+        it; what it could not write by then is dropped and counted (lost, after a failed
+        write: see _write_failed)."""
         if self._thread is not None:
             self._q.put(None)
             self._thread.join(timeout=self.close_timeout)
@@ -283,21 +330,61 @@ class RecorderNode(StackNode):
                     item = self._q.get_nowait()
                 except queue.Empty:
                     break
-                if item:
+                if item and self._write_error is None:
                     self._drop(item[0])
+
+    def _write_failed(self, closing: bool = False) -> None:
+        """A write failed: stop recording, keep what is on disk, report, and end the node
+        (``closing``: it is ending anyway)."""
+        self.complete = True                       # the callbacks stop here
+        self._drain()                              # the writer thread has stopped by itself
+        exc, ns = self._write_error
+        why = exc.strerror or str(exc) or type(exc).__name__
+        # received = written to the file + dropped (queue full) + lost to the failure
+        self.lost = self.received - self.dropped - self.writer.synced_count
+        at = f"write failed at t = {ns * 1e-9:.1f} s: {why}"
+        end = {"complete": "false", "reason": at, "write_error": why,
+               "errno": errno.errorcode.get(exc.errno, exc.errno), "mode": self.mode,
+               "messages": self.writer.synced_count, "lost_messages": self.lost,
+               **self._drop_record()}
+        try:
+            ended = self.writer.salvage(end)
+        except OSError:
+            ended = False
+        kept = (f"the file keeps {self.writer.synced_count} messages up to "
+                f"t = {self._synced_ns * 1e-9:.2f} s, "
+                + ("with its end record" if ended else "truncated (no room for the end record)"))
+        self.failure = (f"recording {self.output}: {at}; {self.lost} records lost ({kept}); "
+                        f"stopping")
+        self.get_logger().error(self.failure)
+        self.set_state("failed", ERROR, self.failure)
+        # exit a moment later, so that this report reaches the launcher over /diagnostics
+        if not closing and not self.done.done():
+            self._exit_timer = self.create_timer(
+                0.5, lambda: self.done.done() or self.done.set_result(WRITE_FAILED),
+                clock=self._wall)
 
     def close(self) -> None:
         if not self.complete:
             self.complete = True
             self._drain()
-            self.writer.close({"complete": "false", "reason": "stopped before the end of the run",
-                               "samples": min(self.counts.values()),
-                               "messages": self.writer.count, "mode": self.mode,
-                               **self._drop_record()})
+            if self._write_error is None:
+                try:
+                    self.writer.close({"complete": "false",
+                                       "reason": "stopped before the end of the run",
+                                       "samples": min(self.counts.values()),
+                                       "messages": self.writer.count, "mode": self.mode,
+                                       **self._drop_record()})
+                except OSError as exc:
+                    self._write_error = (exc, self._last_ns)
+        if self._write_error is not None and self.failure is None:
+            self._write_failed(closing=True)
 
     def extra_values(self) -> dict:
         v = {"messages": self.writer.count, "samples": min(self.counts.values()),
              "events": self.events, "output": self.output, "dropped": self.dropped}
+        if self.failure is not None:
+            v.update(messages=self.writer.synced_count, lost=self.lost)
         if self._q is not None:
             v["queued"] = self._qsize()
         return v

@@ -1,0 +1,48 @@
+# paper_stuck_realtime with its communication degraded (issue 5): lost and late messages on the
+# state link and on one command link, and a burst outage. Run it with
+#   hyst-adaptive launch config/paper_stuck_links.yaml --mode realtime --out bags/links.mcap
+# (or `simulate` / lockstep for the same faults, reproducibly, with the same seed).
+name: paper_stuck_links
+description: >
+  Section IV, first-order plant x' = phi(x) theta + b1 beta1 u1 + b2 beta2 u2 + eta with two
+  backlash-like hysteretic actuators; actuator 2 sticks at 4.5 at t = 2 s.
+plant:
+  n: 1
+  phi: [["(1 - exp(-x1)) / (1 + exp(-x1))"]]
+  beta: ["1.9 + 0.1*sin(x1)", "2"]
+  delta: "0.1"              # |eta| <= 0.1
+  theta: [2.0]              # true value, unknown to the controller
+  b: [1.0, 1.0]             # true values, unknown to the controller
+  eta: "0.1*sin(t)"         # modelling error
+  x0: [0.5]                 # z(0) = x(0) - y_r(0) = 0.5
+actuators:
+  - {alpha: 1.0, c: 3.1635, B1: 0.345, uc0: 0.0, v0: 0.0}
+  - {alpha: 1.0, c: 3.1635, B1: 0.345, uc0: 0.0, v0: 0.0}
+controller:
+  K: [1.0]                  # not stated in the paper
+  Gamma: 0.1                # Gamma_theta
+  Gamma_kappa: 1.0
+  Gamma_b: 0.1
+  eta_d: 0.1
+  b_min: [0.5, 0.5]
+  b_max: [1.5, 1.5]
+  h_n: "8 + 0.38*sin(x1)"
+  theta_hat0: [0.0]
+  kappa_hat0: [0.0, 0.0, 0.0]
+  D_hat0: 0.0
+  b_hat0: 0.6
+  sign: {mode: tanh, epsilon: 0.1}
+  robust: {dead_zone: 0.02, sigma: 0.05, kappa_max: null}
+reference: "sin(t)"
+faults:
+  - {actuator: 2, time: 2.0, stuck: 4.5}
+simulation: {dt: 0.001, duration: 20.0, integrator: rk4, substeps: 1}
+communication:
+  stale_after: 0.003        # s: an input older than this is stale (held; no adaptation on it)
+  hold_for: 0.1             # s: then the safe command below applies
+  safe_command: [0.0, 0.0]  # u_c per actuator once the input is too old
+  seed: 1                   # losses are drawn from this seed (same in simulate and lockstep)
+  faults:
+    - {link: plant_to_controller, time: 5.0, duration: 5.0, drop: 0.2}
+    - {link: controller_to_actuator_1, time: 12.0, duration: 2.0, delay: 0.005}
+    - {link: plant_to_controller, time: 16.0, duration: 0.3, outage: true}

@@ -1,0 +1,102 @@
+"""Realtime, separate processes: a scheduled burst outage on the state link and a lossy command
+link requested with `hyst-adaptive inject --link` both land in the recording; the controller
+holds, then commands the safe value, and `analyze` reports the time stale per link."""
+from __future__ import annotations
+
+import subprocess
+import threading
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rclpy")
+
+from stack_support import CONFIG, PYTHON, env_for, isolate  # noqa: E402
+
+pytestmark = pytest.mark.timeout(240)
+
+# before actuator 2 sticks (t = 2 s): with a stuck actuator pushing, 0.3 s of safe command 0 is a
+# large transient, and a realtime loop on a loaded machine may then not recover (not the point)
+OUTAGE = (1.0, 0.4)           # start, duration [s]
+HOLD = 0.1
+INJECT_AT = 8.0               # run time [s]; discovery of a new client takes up to ~10 s here
+
+
+def _scenario(tmp_path):
+    d = yaml.safe_load((CONFIG.parent / "paper_stuck_realtime.yaml").read_text())
+    d["name"] = "links_e2e"
+    d["simulation"].update(dt=0.002, duration=12.0)
+    d["communication"] = {"hold_for": HOLD, "safe_command": [0.0, 0.0], "faults": [
+        {"link": "plant_to_controller", "time": OUTAGE[0], "duration": OUTAGE[1],
+         "outage": True}]}
+    path = tmp_path / "links_e2e.yaml"
+    path.write_text(yaml.safe_dump(d, sort_keys=False))
+    return path
+
+
+def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
+    from hyst_adaptive.analysis import analyze_file
+    from hyst_adaptive.launcher import launch_stack
+    from hyst_adaptive.recording import TOPIC_COMMAND, read_recording
+    dom = isolate(monkeypatch)
+    out = tmp_path / "links.mcap"
+    report = {}
+
+    def run(key, args):
+        try:        # the CLI in its own process, as a user without ros2cli runs it
+            p = subprocess.run([str(PYTHON), "-m", "hyst_adaptive.cli", "inject", *args,
+                                "--domain-id", str(dom), "--timeout", "30"],
+                               env=env_for(dom), capture_output=True, text=True, timeout=90)
+            report[key] = (p.returncode, p.stdout + p.stderr)
+        except Exception as exc:     # reported by the assertions below
+            report["error"] = repr(exc)
+    threads = []
+
+    def on_running(_res):
+        for key, args in (("inject", ["--link", "controller_to_actuator_1", "--drop", "0.5",
+                                      "--at", str(INJECT_AT), "--duration", "1.0"]),
+                          ("bad", ["--link", "controller_to_actuator_9", "--drop", "0.5"])):
+            th = threading.Thread(target=run, args=(key, args), daemon=True)
+            th.start()
+            threads.append(th)
+    res = launch_stack(_scenario(tmp_path), mode="realtime", out=out, on_running=on_running,
+                       log_dir=tmp_path / "logs", summary=False)
+    for th in threads:
+        th.join(timeout=90)
+    assert "error" not in report, report
+    assert report["inject"][0] == 0, report["inject"]
+    assert "accepted: link controller_to_actuator_1" in report["inject"][1]
+    assert report["bad"][0] == 1 and "does not exist" in report["bad"][1], report["bad"]
+    assert res.status in (0, 3), res.message          # 3: diverged is a verdict, not a crash
+
+    rec = read_recording(out)
+    faults = {(e["link"], e["phase"], e["source"]): e["t"] for e in rec.link_events
+              if e["event"] == "fault"}
+    np.testing.assert_allclose(faults[("plant_to_controller", "start", "schedule")], OUTAGE[0],
+                               atol=1e-9)
+    np.testing.assert_allclose(faults[("plant_to_controller", "end", "schedule")], sum(OUTAGE),
+                               atol=1e-9)
+    np.testing.assert_allclose(faults[("controller_to_actuator_1", "start", "service")],
+                               INJECT_AT, atol=1e-9)
+    # the controller: held within stale_after of the outage start, safe hold_for later
+    st = [(e["t"], e["state"]) for e in rec.link_events
+          if e["event"] == "state" and e["link"] == "plant_to_controller"
+          and OUTAGE[0] <= e["t"] <= OUTAGE[0] + OUTAGE[1] + 0.1]
+    held = next(t for t, s in st if s == "held")
+    safe = next(t for t, s in st if s == "safe")
+    assert OUTAGE[0] < held < OUTAGE[0] + 0.05, st
+    np.testing.assert_allclose(safe - held, HOLD, atol=0.02)
+    cmd = rec[TOPIC_COMMAND]
+    during = (cmd.t > safe + 0.01) & (cmd.t < OUTAGE[0] + OUTAGE[1] - 0.01)
+    assert during.sum() > 50
+    np.testing.assert_array_equal(cmd.values[during], 0.0)       # the safe command
+
+    r = analyze_file(out)
+    L = r["links"]["links"]
+    # inside the outage: stale from stale_after (3 dt) after its start to its end
+    (outage,) = L["plant_to_controller"]["faults"]
+    np.testing.assert_allclose(outage["time_stale_s"], OUTAGE[1] - 0.006, atol=0.01)
+    assert L["plant_to_controller"]["time_safe_s"] >= OUTAGE[1] - HOLD - 0.01
+    assert L["controller_to_actuator_1"]["faults"][0]["source"] == "service"
+    assert L["controller_to_actuator_1"]["faults"][0]["time_stale_s"] > 0.0

@@ -100,3 +100,63 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     assert L["plant_to_controller"]["time_safe_s"] >= OUTAGE[1] - HOLD - 0.01
     assert L["controller_to_actuator_1"]["faults"][0]["source"] == "service"
     assert L["controller_to_actuator_1"]["faults"][0]["time_stale_s"] > 0.0
+
+
+def test_lockstep_runtime_injection_across_processes_equals_simulate(tmp_path, monkeypatch):
+    """Six processes in paced lockstep; an actuator fault and a link fault requested mid-run with
+    `hyst-adaptive inject` land on deterministic samples: the recording equals `simulate` of the
+    scenario with both faults scheduled where the recorded events say they took effect."""
+    from hyst_adaptive.config import load_scenario
+    from hyst_adaptive.launcher import launch_stack
+    from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
+                                         read_recording)
+    from hyst_adaptive.simulator import simulate
+    dom = isolate(monkeypatch)
+    out = tmp_path / "lockstep.mcap"
+    report = {}
+
+    def run(key, args):
+        try:
+            p = subprocess.run([str(PYTHON), "-m", "hyst_adaptive.cli", "inject", *args,
+                                "--domain-id", str(dom), "--timeout", "30"],
+                               env=env_for(dom), capture_output=True, text=True, timeout=90)
+            report[key] = (p.returncode, p.stdout + p.stderr)
+        except Exception as exc:
+            report["error"] = repr(exc)
+    threads = []
+
+    def on_running(_res):
+        def both():
+            run("actuator", ["--actuator", "1", "--loss", "0.5"])
+            run("link", ["--link", "plant_to_controller", "--drop", "0.4", "--delay", "0.002",
+                         "--duration", "0.5"])
+        th = threading.Thread(target=both, daemon=True)
+        th.start()
+        threads.append(th)
+    # paced at real time so that the requests (a new client needs seconds to discover the
+    # injector here) arrive mid-run
+    res = launch_stack(CONFIG, out=out, duration=14.0, real_time_factor=1.0,
+                       on_running=on_running, log_dir=tmp_path / "logs", summary=False)
+    for th in threads:
+        th.join(timeout=90)
+    assert "error" not in report, report
+    assert report["actuator"][0] == 0 and report["link"][0] == 0, report
+    assert res.status == 0, res.message
+    rec = read_recording(out)
+    (act,) = [e for e in rec.events if e["actuator"] == 1]
+    (start,) = [e for e in rec.link_events if e["event"] == "fault" and e["phase"] == "start"]
+    assert act["source"] == "service" and start["source"] == "service"
+    sc = load_scenario(CONFIG).replace(duration=14.0)
+    d = sc.to_dict()
+    d["faults"].append({"actuator": 1, "time": act["t"], "rho": 0.5})
+    d["communication"]["faults"] = [{"link": "plant_to_controller", "time": start["t"],
+                                     "duration": 0.5, "drop": 0.4, "delay": 0.002}]
+    ref = simulate(type(sc).from_dict(d))
+    assert [e["step"] for e in ref.events if e["actuator"] == 1] == [act["step"]]
+    np.testing.assert_array_equal(rec[TOPIC_TRACKING_ERROR].values, ref.z)
+    np.testing.assert_array_equal(rec[TOPIC_COMMAND].values, ref.uc)
+    np.testing.assert_array_equal(rec[TOPIC_ESTIMATES].values, ref.estimates)
+    states = [(round(e["t"], 9), e["state"]) for e in rec.link_events if e["event"] == "state"]
+    assert states == [(round(e["t"], 9), e["state"]) for e in ref.link_events
+                      if e["event"] == "state"]
+    assert states                                     # the loss and delay did show

@@ -28,6 +28,7 @@ lockstep and real in realtime. Losses are drawn from a per-link random generator
 """
 from __future__ import annotations
 
+import heapq
 import math
 import re
 from dataclasses import dataclass, field
@@ -278,7 +279,7 @@ class LinkReceiver:
         self.limit_ns = self.stale_ns + int(round(comm.hold_for * _NS))
         self.faults: list[LinkFault] = sorted(faults, key=lambda f: f.time)
         self._rng = np.random.default_rng([comm.seed, link_idx])
-        self._queue: list[tuple[int, int, tuple]] = []   # (release_ns, stamp_ns, values)
+        self._queue: list[tuple[int, int, tuple]] = []   # heap of (release_ns, stamp_ns, values)
         self._val = tuple(initial)          # before the first message: the known initial value
         self._stamp = 0
         self.state = "fresh"
@@ -308,21 +309,18 @@ class LinkReceiver:
                 return
             if f.delay > 0.0:
                 self.delayed += 1
-                self._queue.append((now_ns + int(round(f.delay * _NS)), stamp_ns, tuple(values)))
+                heapq.heappush(self._queue, (now_ns + int(round(f.delay * _NS)), stamp_ns,
+                                             tuple(values)))
                 return
         if stamp_ns >= self._stamp:
             self._val, self._stamp = tuple(values), stamp_ns
 
     def poll(self, now_ns: int):
-        if self._queue:
-            keep = []
-            for item in self._queue:
-                if item[0] <= now_ns:
-                    if item[1] >= self._stamp:       # an older sample never replaces a newer
-                        self._val, self._stamp = item[2], item[1]
-                else:
-                    keep.append(item)
-            self._queue = keep
+        q = self._queue
+        while q and q[0][0] <= now_ns:          # a heap by release time: O(log n) per message
+            _rel, stamp, val = heapq.heappop(q)
+            if stamp >= self._stamp:            # an older sample never replaces a newer
+                self._val, self._stamp = val, stamp
         age = now_ns - self._stamp
         state = "fresh" if age <= self.stale_ns else ("held" if age <= self.limit_ns else "safe")
         if self._last_poll is not None:

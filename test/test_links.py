@@ -244,3 +244,32 @@ def test_link_events_survive_the_recording(tmp_path):
                 np.testing.assert_allclose(got[k], v, rtol=0, atol=1e-9)
             else:
                 assert got[k] == v
+
+
+# ----------------------------------------------------------------------------- CLI
+@pytest.mark.parametrize("argv, match", [
+    (["inject"], "give --actuator I"),
+    (["inject", "--link", "plant_to_controller"], "needs --drop P"),
+    (["inject", "--link", "plant_to_controller", "--drop", "0.2", "--actuator", "1"],
+     "not actuator options"),
+    (["inject", "--link", "plant_to_controller", "--outage", "0.5", "--drop", "0.2"],
+     "burst of S seconds"),
+    (["inject", "--link", "plant_to_controller", "--clear", "--delay", "0.01"], "--clear takes no"),
+])
+def test_inject_link_arguments_are_checked_before_any_call(argv, match, capsys):
+    from hyst_adaptive.cli import main
+    assert main(argv) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_faults_listing_shows_links():
+    from hyst_adaptive.cli_stack import _format_health
+    h = {"t": 6.0, "mode": "realtime", "refused_requests": 0, "actuators": [
+        {"actuator": 1, "state": "normal"}],
+        "links": [dict(LinkFault("plant_to_controller", 5.0, 2.0, drop=0.3).to_dict(),
+                       source="service", kind="degraded", in_effect=True),
+                  dict(LinkFault("controller_to_actuator_1", 7.0, None, drop=1.0).to_dict(),
+                       source="schedule", kind="outage", in_effect=False)]}
+    text = _format_health(h)
+    assert "link plant_to_controller: drop 0.3 from t = 5 s for 2 s (service)  [in effect]" in text
+    assert "link controller_to_actuator_1: outage from t = 7 s to the end (schedule)" in text

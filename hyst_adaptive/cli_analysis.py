@@ -187,7 +187,7 @@ def register(sub) -> None:
                     "not bounded.")
     a.add_argument("bags", nargs="+", metavar="BAG", help="MCAP recording(s)")
     a.add_argument("--json", metavar="FILE", help="write the numbers as JSON ('-' = stdout)")
-    a.add_argument("--plots", metavar="DIR", help="write PNG figures (Figs. 1-6, estimates, V)")
+    a.add_argument("--plots", metavar="DIR", help="write PNG figures (Figs. 1-6, estimates, V, links)")
     a.add_argument("--report", metavar="FILE", help="one-page report, FILE.md or FILE.html")
     a.add_argument("--window", type=float, metavar="S",
                    help="fault window length [s] (default: until the next fault or the end)")

@@ -273,3 +273,25 @@ def test_faults_listing_shows_links():
     text = _format_health(h)
     assert "link plant_to_controller: drop 0.3 from t = 5 s for 2 s (service)  [in effect]" in text
     assert "link controller_to_actuator_1: outage from t = 7 s to the end (schedule)" in text
+
+
+def test_analysis_reports_stale_time_per_link_and_draws_it(tmp_path):
+    from hyst_adaptive.analysis import analyze_file
+    from hyst_adaptive.analysis.core import load_run
+    from hyst_adaptive.analysis.figures import plot_recording
+    from hyst_adaptive.recording import write_simulation
+    sc = _short(hold_for=0.05, faults=[{"link": "plant_to_controller", "time": 1.0,
+                                        "duration": 0.3, "outage": True}])
+    res = simulate(sc)
+    write_simulation(res, tmp_path / "o.mcap")
+    r = analyze_file(tmp_path / "o.mcap")
+    L = r["links"]["links"]["plant_to_controller"]
+    # held from 1.003 to 1.053 s, safe to the end of the outage at 1.3 s (then fresh at once)
+    np.testing.assert_allclose([L["time_held_s"], L["time_safe_s"]], [0.05, 0.247], atol=1e-9)
+    assert L["stale_episodes"] == 1 and L["faults"][0]["kind"] == "outage"
+    np.testing.assert_allclose(L["faults"][0]["time_stale_s"], 0.297, atol=1e-9)
+    assert r["links"]["links"]["controller_to_actuator_1"]["time_stale_s"] == 0.0
+    tt = r["links"]["true_tracking"]
+    assert tt["rms_during_link_faults"] > tt["rms_outside_link_faults"] > 0
+    files = [p.name for p, _ in plot_recording(tmp_path / "fig", load_run(tmp_path / "o.mcap"))]
+    assert "links.png" in files and (tmp_path / "fig" / "links.png").stat().st_size > 10_000

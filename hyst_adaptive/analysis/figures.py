@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from ..plots import _mark_faults, plot_run  # noqa: E402
 
-__all__ = ["plot_recording", "plot_lyapunov", "plot_overlays"]
+__all__ = ["plot_recording", "plot_lyapunov", "plot_overlays", "plot_links"]
 
 _CAPTIONS = {
     "tracking_error.png": "Tracking error z1 (paper Fig. 1 / Fig. 4)",
@@ -20,6 +20,8 @@ _CAPTIONS = {
     "estimates.png": "Parameter estimates",
     "lyapunov.png": "Lyapunov function (29) V(t) and W = V + int sum K z^2 (non-increasing "
                     "between failures in Theorem 1)",
+    "links.png": "Communication links: true tracking error with link faults shaded, and the time "
+                 "each receiver's input was stale (held / safe command)",
 }
 
 
@@ -82,7 +84,51 @@ def plot_recording(out_dir, d, trace=None, title="") -> list[tuple[Path, str]]:
     if trace is not None:
         files.append(plot_lyapunov(out, d.t, trace, evs, title,
                                    getattr(d, "gap_steps", ())))
+    if getattr(d.rec, "link_events", None):
+        files.append(plot_links(out, d, title))
     return [(f, _CAPTIONS.get(f.name, f.name)) for f in files]
+
+
+_STATE_COLOR = {"held": "tab:orange", "safe": "tab:red"}
+
+
+def plot_links(out_dir, d, title="") -> Path:
+    """links.png: the true tracking error with the link faults shaded, and per link the
+    stretches its receiver spent held or safe (from /links/events)."""
+    from ..links import link_names, stale_intervals
+    from .links import true_tracking_error
+    evs = d.rec.link_events
+    names = [n for n in link_names(d.m) if any(e["link"] == n for e in evs)]
+    t0, t1 = float(d.t[0]), float(d.t[-1])
+    fig, axes = plt.subplots(2, 1, figsize=(7, 2.6 + 0.35 * len(names)), sharex=True,
+                             gridspec_kw={"height_ratios": [3, max(1, len(names))]})
+    e = true_tracking_error(d)
+    if e is not None:
+        axes[0].plot(d.t, e, lw=1, label="x1 - y_r (plant)")
+    axes[0].plot(d.t, d.z1, lw=0.8, ls="--", label="z1 (controller's view)")
+    for ev in evs:
+        if ev["event"] == "fault" and ev["phase"] == "start":
+            end = next((x["t"] for x in evs if x["event"] == "fault" and x["phase"] == "end"
+                        and x["link"] == ev["link"] and x["t"] > ev["t"]), t1)
+            axes[0].axvspan(ev["t"], end, color="0.9", lw=0)
+    axes[0].set_ylabel("tracking error")
+    axes[0].grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(f"Communication links {title}".strip())
+    for row, name in enumerate(names):
+        states = [x for x in evs if x["event"] == "state" and x["link"] == name]
+        for a, b, st in stale_intervals(states, t0, t1):
+            axes[1].broken_barh([(a, max(b - a, 1e-4))], (row - 0.4, 0.8),
+                                color=_STATE_COLOR[st], lw=0)
+    axes[1].set_yticks(range(len(names)), names, fontsize=7)
+    axes[1].set_ylim(-0.6, len(names) - 0.4)
+    axes[1].set_xlabel("t [s]   (stale input: orange held, red safe command)")
+    axes[1].grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    path = Path(out_dir) / "links.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def plot_overlays(out_dir, runs, labels, traces=None) -> list[tuple[Path, str]]:

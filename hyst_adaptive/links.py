@@ -37,7 +37,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 __all__ = ["LinkFault", "LinkError", "CommConfig", "LinkReceiver", "link_names", "link_index",
-           "link_receiver_role", "link_topic", "check_link_faults", "STATES", "MAX_DELAY",
+           "link_receiver_role", "link_topic", "check_link_faults", "STATES", "STATE_LEVEL", "MAX_DELAY",
            "link_state_event", "link_fault_event", "LinkBook", "LinkSet", "controller_response",
            "actuator_input", "stale_intervals", "link_summary"]
 
@@ -45,6 +45,8 @@ __all__ = ["LinkFault", "LinkError", "CommConfig", "LinkReceiver", "link_names",
 MAX_DELAY = 10.0
 #: the states of a link as its receiver sees it, in order of degradation
 STATES = ("fresh", "held", "safe")
+#: diagnostic_msgs level of each state (OK, WARN, ERROR)
+STATE_LEVEL = {"fresh": 0, "held": 1, "safe": 2}
 _EPS = 1e-9
 _NS = 1_000_000_000
 _LINK_RE = re.compile(r"^(plant_to_controller|controller_to_actuator_([1-9][0-9]*))$")

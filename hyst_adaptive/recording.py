@@ -185,7 +185,8 @@ def link_event_text(ev: dict) -> tuple[int, str, str, str]:
                 f"drop {ev['drop']:g}, delay {ev['delay'] * 1e3:g} ms")
         return (1 if ev["phase"] == "start" else 0, ev["link"], "fault_injector",
                 f"link fault {ev['phase']}: {what} ({ev['source']})")
-    level = {"fresh": 0, "held": 1, "safe": 2}.get(ev["state"], 1)
+    from .links import STATE_LEVEL
+    level = STATE_LEVEL.get(ev["state"], 1)
     return (level, ev["link"], ev["receiver"],
             f"{ev['state']} (input {ev['age'] * 1e3:.1f} ms old)")
 

@@ -23,6 +23,18 @@ HOLD = 0.1
 INJECT_AT = 8.0               # run time [s]; discovery of a new client takes up to ~10 s here
 
 
+def _inject(report: dict, key: str, dom: int, args: list) -> None:
+    """`hyst-adaptive inject ARGS` in its own process, as a user without ros2cli runs it:
+    report[key] = (exit status, output); an exception goes to report["error"]."""
+    try:
+        p = subprocess.run([str(PYTHON), "-m", "hyst_adaptive.cli", "inject", *args,
+                            "--domain-id", str(dom), "--timeout", "30"],
+                           env=env_for(dom), capture_output=True, text=True, timeout=90)
+        report[key] = (p.returncode, p.stdout + p.stderr)
+    except Exception as exc:     # reported by the test's assertions
+        report["error"] = repr(exc)
+
+
 def _scenario(tmp_path):
     d = yaml.safe_load((CONFIG.parent / "paper_stuck_realtime.yaml").read_text())
     d["name"] = "links_e2e"
@@ -44,13 +56,7 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     report = {}
 
     def run(key, args):
-        try:        # the CLI in its own process, as a user without ros2cli runs it
-            p = subprocess.run([str(PYTHON), "-m", "hyst_adaptive.cli", "inject", *args,
-                                "--domain-id", str(dom), "--timeout", "30"],
-                               env=env_for(dom), capture_output=True, text=True, timeout=90)
-            report[key] = (p.returncode, p.stdout + p.stderr)
-        except Exception as exc:     # reported by the assertions below
-            report["error"] = repr(exc)
+        _inject(report, key, dom, args)
     threads = []
 
     def on_running(_res):
@@ -116,13 +122,7 @@ def test_lockstep_runtime_injection_across_processes_equals_simulate(tmp_path, m
     report = {}
 
     def run(key, args):
-        try:
-            p = subprocess.run([str(PYTHON), "-m", "hyst_adaptive.cli", "inject", *args,
-                                "--domain-id", str(dom), "--timeout", "30"],
-                               env=env_for(dom), capture_output=True, text=True, timeout=90)
-            report[key] = (p.returncode, p.stdout + p.stderr)
-        except Exception as exc:
-            report["error"] = repr(exc)
+        _inject(report, key, dom, args)
     threads = []
 
     def on_running(_res):

@@ -9,14 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import metrics as M
 from ..links import STATES, link_names, link_receiver_role, stale_intervals
 from ..recording import TOPIC_LINK_EVENTS, TOPIC_REFERENCE
+from .core import _f
 
 __all__ = ["link_report", "true_tracking_error", "stale_intervals"]
-
-
-def _f(x):
-    return None if x is None or not np.isfinite(x) else float(x)
 
 
 def true_tracking_error(d) -> np.ndarray | None:
@@ -32,9 +30,9 @@ def true_tracking_error(d) -> np.ndarray | None:
     return d.x[:, 0] - yr
 
 
-def _rms(e: np.ndarray) -> float | None:
-    e = e[np.isfinite(e)]
-    return float(np.sqrt(np.mean(e * e))) if e.size else None
+def _rms(e: np.ndarray) -> float:
+    """Sample RMS of the finite values (NaN if none: JSON null)."""
+    return M.rms(e[np.isfinite(e)])
 
 
 def link_report(d) -> dict:

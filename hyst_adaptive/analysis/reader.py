@@ -451,15 +451,21 @@ def _parse_events(ch: _Channel, from_values=fault_event_from_values) -> list:
     return events
 
 
-def read_columnar(path, progress: Callable[[int, int], None] | None = None,
-                  require_hyst: bool = True) -> ColumnarRecording:
-    """Read a recording into columns. Raises RecordingError for files that are not MCAP or not
-    hyst_adaptive recordings (no '{METADATA_NAME}' metadata); a truncated file is not an error."""
+def _recording_path(path) -> Path:
+    """``path`` as a Path, or RecordingError if it is missing or a directory."""
     path = Path(path)
     if not path.exists():
         raise RecordingError(f"{path}: no such file")
     if path.is_dir():
         raise RecordingError(f"{path}: is a directory, not an MCAP recording")
+    return path
+
+
+def read_columnar(path, progress: Callable[[int, int], None] | None = None,
+                  require_hyst: bool = True) -> ColumnarRecording:
+    """Read a recording into columns. Raises RecordingError for files that are not MCAP or not
+    hyst_adaptive recordings (no '{METADATA_NAME}' metadata); a truncated file is not an error."""
+    path = _recording_path(path)
     sc = _Records(path, progress)
     size = sc.run()
     meta = sc.metadata.get(METADATA_NAME)
@@ -527,11 +533,7 @@ class _RawRecords(_Records):
 
 def read_raw_messages(path, topics=None, require_hyst: bool = True) -> RawMessages:
     """All messages (optionally only ``topics``) as raw CDR bytes, for republishing."""
-    path = Path(path)
-    if not path.exists():
-        raise RecordingError(f"{path}: no such file")
-    if path.is_dir():
-        raise RecordingError(f"{path}: is a directory, not an MCAP recording")
+    path = _recording_path(path)
     sc = _RawRecords(path, topics)
     size = sc.run()
     meta = sc.metadata.get(METADATA_NAME)

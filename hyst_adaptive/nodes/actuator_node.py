@@ -17,7 +17,6 @@ exactly the sample the injector assigned (the first t_k >= t_f, as in ``simulate
 from __future__ import annotations
 
 import sys
-import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
@@ -74,18 +73,11 @@ class ActuatorNode(StackNode):
             raw=True)
         self.plan_sub = self.create_subscription(DiagnosticArray, M.TOPIC_PLAN, self._on_plan,
                                                  M.LATCHED_QOS)
-        self.horizon = -1
-        self.plan_seen = False
         self._entries: list[dict] = []     # this actuator's plan entries
         self._applied = None               # the entry in force
         self._pending = None               # lockstep command waiting for the horizon
         self._applied_t = None             # sample/run time the entry in force took effect
         self.samples = 0
-        # realtime
-        self._timer = None
-        self.ticks = 0
-        self.missed = 0
-        self.finished = False
 
     def missing(self) -> list[str]:
         miss = []
@@ -93,18 +85,18 @@ class ActuatorNode(StackNode):
             miss.append(f"publisher of {TOPIC_COMMAND}")
         if self.out_pub.get_subscription_count() < 1:
             miss.append(f"subscriber of {actuator_topic(self.index)}")
-        if not self.plan_seen:
-            miss.append(f"fault plan on {M.TOPIC_PLAN}")
-        return miss
+        return miss + self.port.missing()
+
+    @property
+    def horizon(self) -> int:
+        """The plan's lockstep release horizon (the last sample released)."""
+        return self.port.horizon
 
     # ------------------------------------------------------------------ faults
     def _on_plan(self, msg: DiagnosticArray) -> None:
-        self.port.on_plan(msg)              # the link's faults first: a release may use them
-        horizon, _gen, entries = M.parse_plan(msg)
+        entries = self.port.on_plan(msg)    # the link's faults too: a release may use them
         self._entries = [e for e in entries if e["actuator"] == self.index]
-        self.horizon = horizon
-        self.plan_seen = True
-        if self._pending is not None and self.step_of(self._pending[0]) <= horizon:
+        if self._pending is not None and self.step_of(self._pending[0]) <= self.horizon:
             pending, self._pending = self._pending, None
             self._handle(*pending)
 
@@ -160,8 +152,7 @@ class ActuatorNode(StackNode):
     def _handle(self, ns: int, ucs) -> None:
         k = self.step_of(ns)
         self._apply_faults(k, k * self.dt)
-        self.port.rx.offer(ns, (ucs[self._col],), ns)
-        (uc,), state, _age = self.port.poll(ns)
+        (uc,), state, _age = self.port.sample(ns, (ucs[self._col],))
         u, v = self.actuator.step(actuator_input(uc, state, self._safe))   # validated: finite
         self.out_pub.publish(self._out.fill(ns, (u, v)))
         self.samples += 1

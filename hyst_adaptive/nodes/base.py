@@ -112,6 +112,11 @@ class StackNode(Node):
         self._created = time.monotonic()
         self._last_diag = 0.0
         self._last_sent = None
+        # realtime bookkeeping of the timer nodes (begin_tick)
+        self._timer = None
+        self.ticks = 0
+        self.missed = 0
+        self.finished = False
         self._start_sub = self.create_subscription(ClockMsg, M.TOPIC_START, self._on_start_msg,
                                                    M.LATCHED_QOS)
         self._wall_timer = self.create_timer(0.05, self._wall_tick, clock=self._wall)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 
 from sensor_msgs.msg import JointState
 
@@ -67,12 +66,8 @@ class ControllerNode(StackNode):
         self.blown_up_at = None         # sample time where the law's output was not finite
         self.blown_up_step = None
         # realtime
-        self._x_stamp = None
-        self._timer = None
+        self._x_stamp = None            # newest accepted state (the stamp check)
         self._last_t = None
-        self.ticks = 0
-        self.missed = 0
-        self.finished = False
 
     def missing(self) -> list[str]:
         miss = []
@@ -113,8 +108,7 @@ class ControllerNode(StackNode):
         k = self.step_of(ns)
         t = k * self.dt                     # t_k exactly as simulate computes it
         r = self.ref(t)
-        self.port.rx.offer(ns, x, ns)
-        xv, state, age = self.port.poll(ns)
+        xv, state, _age = self.port.sample(ns, x)
         try:
             s, uc = controller_response(self.ctrl, xv, state, r, self.dt,
                                         self.port.comm.safe_command)
@@ -159,7 +153,7 @@ class ControllerNode(StackNode):
             return
         now, _mono = tick
         t = now * 1e-9
-        xv, state, age = self.port.poll(now)
+        xv, state, _age = self.port.poll(now)
         h = self.dt if self._last_t is None else min(t - self._last_t, 10 * self.dt)
         r = self.ref(t)
         try:

@@ -45,7 +45,7 @@ from std_srvs.srv import Trigger
 from ..config import ConfigError
 from ..failure import Fault, FaultBook, FaultError, check_faults
 from ..links import MAX_DELAY, LinkBook, LinkError, LinkFault, link_fault_event, link_names
-from ..recording import TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS
+from ..recording import TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, time_ns
 from ..simulator import step_time
 from . import messages as M
 from .base import ERROR, OK, WARN, StackNode, run_node
@@ -325,7 +325,6 @@ class FaultInjectorNode(StackNode):
                 if ts > t + _EPS:
                     continue
                 self._link_announced.add(key)
-                from ..recording import time_ns
                 ev = link_fault_event(f, ts, phase, f.time if phase == "start" else None)
                 self.link_events_pub.publish(M.link_event_msg(time_ns(ts), ev))
 
@@ -406,7 +405,6 @@ class FaultInjectorNode(StackNode):
         ev = {"t": t, "step": e["step"] if applied is None else int(round(t / self.dt)), "actuator": f.actuator, "kind": f.kind,
               "value": f.value, "rho": f.rho, "u_stuck": f.u_stuck, "source": f.source,
               "requested_time": e["requested_time"]}
-        from ..recording import time_ns
         self.events_pub.publish(M.fault_event_msg(time_ns(t), ev))
         lvl = ERROR if f.total else WARN
         self.set_state(self.state, lvl, f"actuator {f.actuator} {f.kind} at t = {t:g} s "

@@ -12,16 +12,12 @@ import dataclasses
 
 from diagnostic_msgs.msg import DiagnosticArray
 
-from ..links import LinkReceiver, link_index, link_receiver_role, link_state_event
+from ..links import STATE_LEVEL, LinkReceiver, link_index, link_receiver_role, link_state_event
 from ..recording import TOPIC_LINK_EVENTS
 from . import messages as M
-from .base import ERROR, OK, WARN
 from .params import declare
 
 __all__ = ["LinkPort"]
-
-_LEVEL = {"fresh": OK, "held": WARN, "safe": ERROR}
-
 
 class LinkPort:
 
@@ -61,12 +57,19 @@ class LinkPort:
         self.on_plan(msg)
         self.node.on_plan()
 
-    def on_plan(self, msg: DiagnosticArray) -> None:
-        """Take this link's faults and the lockstep release horizon from a plan."""
-        horizon, _gen, _entries = M.parse_plan(msg)
+    def on_plan(self, msg: DiagnosticArray) -> list:
+        """Take this link's faults and the lockstep release horizon from a plan; returns the
+        plan's actuator fault entries (messages.parse_plan) for the node."""
+        horizon, _gen, entries = M.parse_plan(msg)
         self.rx.set_faults(f for f in M.parse_plan_links(msg) if f.link == self.link)
         self.horizon = horizon
         self.plan_seen = True
+        return entries
+
+    def sample(self, ns: int, values):
+        """Lockstep: the sample stamped t_k arrives at t_k; the value in use then (``poll``)."""
+        self.rx.offer(ns, values, ns)
+        return self.poll(ns)
 
     def poll(self, now_ns: int):
         """The value in use at ``now_ns`` (``LinkReceiver.poll``); publishes state changes."""
@@ -79,7 +82,7 @@ class LinkPort:
             state, age = out[1], out[2]
             what = {"fresh": "fresh", "held": "held, adaptation frozen" if self.role ==
                     "controller" else "held", "safe": "too old: safe command"}[state]
-            self.node.report_link(_LEVEL[state], f"link {self.link} {what} "
+            self.node.report_link(STATE_LEVEL[state], f"link {self.link} {what} "
                                   f"(input {age * 1e3:.1f} ms old)")
         return out
 

@@ -63,7 +63,6 @@ class PlantNode(StackNode):
         self.substeps = sc.simulation.substeps
         self.x = [float(v) for v in sc.plant.x0]
         self.k = 0
-        self.finished = False
         self.diverged_at = None
         self._state_msg = M.VectorMsg(signal_names(sc.n, sc.m, sc.p)[TOPIC_STATE])
         self._clock_msg = ClockMsg()
@@ -101,9 +100,7 @@ class PlantNode(StackNode):
         self._rt_timer = None
         self._t0_wall = None
         self._n_missing = 0
-        # realtime statistics
-        self.ticks = 0
-        self.missed = 0
+        # realtime statistics (ticks, missed: the base class)
         self.max_period_error = 0.0
         self._last_tick_ns = None
         self._t_prev_ns = None

@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -130,12 +131,15 @@ class RecorderNode(StackNode):
                                             daemon=True)
             self._thread.start()
         self.subs = []
+        #: per step topic, the publishers this reader has matched (DDS matched event): the graph
+        #: count alone can see a publisher before its data can reach us, and in realtime the
+        #: first samples (a whole short run, once, in CI) were then never recorded
+        self._matched: dict[str, int] = {}
         for topic in self.step_topics:
             typ, name = ((ClockMsg, R.CLOCK) if topic == R.TOPIC_CLOCK else
                          (JointState, R.JOINT_STATE))
-            self.subs.append(self.create_subscription(
-                typ, topic, self._writer_cb(topic, name, count=True), M.step_qos(self.lockstep),
-                raw=True))
+            self.subs.append(self._step_subscription(typ, topic, self._writer_cb(
+                topic, name, count=True)))
         self.subs.append(self.create_subscription(
             DiagnosticArray, R.TOPIC_FAULT_EVENTS, self._writer_cb(
                 R.TOPIC_FAULT_EVENTS, R.DIAGNOSTIC_ARRAY, event=True), M.EVENTS_QOS, raw=True))
@@ -258,8 +262,23 @@ class RecorderNode(StackNode):
     def _on_plan(self, msg: DiagnosticArray) -> None:
         self._plan_entries = M.parse_plan(msg)[2]
 
+    def _step_subscription(self, typ, topic: str, cb):
+        qos = M.step_qos(self.lockstep)
+
+        def matched(status) -> None:
+            self._matched[topic] = status.current_count
+        try:
+            sub = self.create_subscription(typ, topic, cb, qos, raw=True, event_callbacks=(
+                SubscriptionEventCallbacks(matched=matched)))
+        except UnsupportedEventTypeError:        # an RMW without the event: graph counts only
+            return self.create_subscription(typ, topic, cb, qos, raw=True)
+        self._matched[topic] = 0
+        return sub
+
     def missing(self) -> list[str]:
-        return [f"publisher of {s.topic_name}" for s in self.subs if s.get_publisher_count() < 1]
+        miss = [f"publisher of {s.topic_name}" for s in self.subs if s.get_publisher_count() < 1]
+        return miss + [f"matched publisher of {t}" for t, n in self._matched.items()
+                       if n < 1 and f"publisher of {t}" not in miss]
 
     def _check_done(self) -> None:
         if self._write_error is not None and self.failure is None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -10,7 +11,8 @@ from pathlib import Path
 __all__ = ["main"]
 
 
-def _progress(stream=sys.stderr):
+def _progress(stream=None):
+    stream = stream or sys.stderr              # looked up now: main() may have wrapped it
     start = time.perf_counter()
 
     def report(k: int, total: int):
@@ -125,7 +127,57 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _ClosedPipeSafe:
+    """A text stream that goes quiet when its reader goes away (``hyst-adaptive … | head``):
+    the first BrokenPipeError points the file descriptor at /dev/null and the command carries
+    on, so files being written (a recording) are still completed and no traceback is printed."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.closed_pipe = False
+
+    def _gone(self) -> None:
+        self.closed_pipe = True
+        try:
+            fd = self._stream.fileno()
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, fd)
+            os.close(null)
+        except (OSError, ValueError):
+            pass
+
+    def write(self, text):
+        if not self.closed_pipe:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._gone()
+        return len(text)
+
+    def flush(self):
+        if not self.closed_pipe:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._gone()
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _guard_pipes() -> None:
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        try:
+            stream.fileno()                     # a real pipe or file (not a test's capture)
+        except (AttributeError, OSError, ValueError):
+            continue
+        if not isinstance(stream, _ClosedPipeSafe):
+            setattr(sys, name, _ClosedPipeSafe(stream))
+
+
 def main(argv=None) -> int:
+    _guard_pipes()
     args = build_parser().parse_args(argv)
     from .config import ConfigError
     try:

@@ -10,8 +10,9 @@ from pathlib import Path
 __all__ = ["register", "cmd_analyze", "cmd_replay", "analysis_document"]
 
 
-def _byte_progress(name: str, stream=sys.stderr, every: float = 0.5, min_size: int = 8 << 20):
+def _byte_progress(name: str, stream=None, every: float = 0.5, min_size: int = 8 << 20):
     """Progress on long files: one line (or a \\r-updated line on a terminal) every ``every`` s."""
+    stream = stream or sys.stderr              # looked up now: main() may have wrapped it
     start = time.perf_counter()
     state = {"next": start + every, "shown": False}
 

@@ -28,6 +28,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,11 +84,53 @@ class LaunchResult:
     summary: dict | None = None
     message: str = ""
     wall_time: float = 0.0
+    #: seconds from the launch until the run started (the plant's /stack/start)
     connect_time: float | None = None
+    #: seconds from the start of the run until it ended (the plant finished, or it was stopped)
     run_time: float | None = None
     steps: int = 0
     pids: dict = field(default_factory=dict)
     logs: Path | None = None
+    #: Fast DDS shared-memory files of killed nodes that the launcher removed
+    shm_removed: list = field(default_factory=list)
+    #: each process's exit status once stopped (negative: killed by that signal)
+    exit_codes: dict = field(default_factory=dict)
+    _stop: threading.Event = field(default_factory=threading.Event, repr=False)
+    _progress: threading.Condition = field(default_factory=threading.Condition, repr=False)
+    #: stamp [s] of the newest /plant/state seen (only with ``follow_state``)
+    latest_stamp: float | None = None
+
+    def request_stop(self) -> None:
+        """Stop the run now, as Ctrl-C does (status 130; the recording is finalized). Safe to
+        call from any thread, e.g. an ``on_running`` helper thread."""
+        self._stop.set()
+        with self._progress:
+            self._progress.notify_all()
+
+    def wait_for_sample(self, t: float, timeout: float) -> bool:
+        """Block until the plant has published its state for sample time >= ``t`` [s] (lockstep:
+        sim time; realtime: run time), the run has ended, or ``timeout`` s passed; True if the
+        sample was seen. Needs ``launch_stack(..., follow_state=True)``."""
+        end = time.monotonic() + timeout
+        with self._progress:
+            while (self.latest_stamp is None or self.latest_stamp < t) and not self._stop.is_set():
+                left = end - time.monotonic()
+                if left <= 0 or self._ended:
+                    break
+                self._progress.wait(min(left, 0.1))
+            return self.latest_stamp is not None and self.latest_stamp >= t
+
+    _ended: bool = False
+
+    def _seen(self, stamp: float) -> None:
+        with self._progress:
+            self.latest_stamp = stamp
+            self._progress.notify_all()
+
+    def _end(self) -> None:
+        with self._progress:
+            self._ended = True
+            self._progress.notify_all()
 
 
 def _param_text(v) -> str:
@@ -202,17 +245,38 @@ def summary_from_recording(path, duration=None) -> dict:
 
 
 class _Monitor:
-    """A small rclpy node in the launcher's process that follows /diagnostics."""
+    """A small rclpy node in the launcher's process: the run's start (the plant's latched
+    /stack/start, seen the moment it is published, not on the next periodic report), node states
+    on /diagnostics (a change of state is published at once), and optionally every /plant/state
+    stamp (``follow``: best effort, so it never slows the loop)."""
 
-    def __init__(self, context):
+    def __init__(self, context, res: LaunchResult, follow: bool = False):
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
+        from rosgraph_msgs.msg import Clock as ClockMsg
 
         from .nodes import messages as M
+        self.res = res
         self.node = Node("launch_monitor", context=context, start_parameter_services=False)
         self.states: dict[str, dict] = {}
+        self.started_at: float | None = None      # perf_counter when /stack/start arrived
+        self.finished_at: float | None = None     # ... when the plant reported "finished"
         self.sub = self.node.create_subscription(DiagnosticArray, M.TOPIC_DIAGNOSTICS,
                                                  self._cb, M.DIAG_QOS)
+        self.start_sub = self.node.create_subscription(ClockMsg, M.TOPIC_START, self._on_start,
+                                                       M.LATCHED_QOS)
+        self.state_sub = None
+        if follow:
+            from .recording import TOPIC_STATE
+            from sensor_msgs.msg import JointState
+            stamp = M.cdr_stamp_ns
+            self.state_sub = self.node.create_subscription(
+                JointState, TOPIC_STATE, lambda data: res._seen(stamp(data) * 1e-9),
+                M.LATEST_QOS, raw=True)
+
+    def _on_start(self, msg) -> None:
+        if self.started_at is None:
+            self.started_at = time.perf_counter()
 
     def _cb(self, msg) -> None:
         from .nodes.messages import level_of, values_of
@@ -222,6 +286,9 @@ class _Monitor:
                 v["_level"] = level_of(st)
                 v["_message"] = st.message
                 self.states[st.hardware_id] = v
+                if (st.hardware_id == "plant" and v["state"] == "finished"
+                        and self.finished_at is None):
+                    self.finished_at = time.perf_counter()
 
 
 def _log(stream, text):
@@ -256,12 +323,17 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
                  duration: float | None = None, dt: float | None = None,
                  real_time_factor: float = 0.0, startup_timeout: float = 30.0,
                  timeout: float | None = None, node_params: dict | None = None,
-                 log_dir=None, stream=sys.stderr, on_running=None,
-                 summary: bool = True) -> LaunchResult:
+                 log_dir=None, stream="stderr", on_running=None,
+                 summary: bool = True, follow_state: bool = False) -> LaunchResult:
     """Run one scenario through the node stack and return the result (status 0 = complete).
 
-    ``on_running(result)`` is called once the run has started (tests use it to act mid-run).
+    ``on_running(result)`` is called the moment the run starts (the plant's /stack/start);
+    with ``follow_state`` the launcher also follows /plant/state, so a helper thread can wait
+    for a given sample (``result.wait_for_sample``) and act there, and ``result.request_stop()``
+    ends the run as Ctrl-C does.
     """
+    if stream == "stderr":                     # looked up now: the CLI may have wrapped it
+        stream = sys.stderr
     config = Path(config).resolve()
     scenario = load_scenario(config)
     if dt or duration:
@@ -284,11 +356,9 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
     if timeout is None:
         timeout = startup_timeout + (scenario.simulation.duration * 3 + 60 if mode == "realtime"
                                      or real_time_factor else 3600.0)
-    if composed:
-        return _launch_composed(scenario, config, out, common, node_params, timeout, stream,
-                                on_running, summary)
-    return _launch_processes(scenario, out, common, node_params, timeout, stream, log_dir,
-                             on_running, summary)
+    run = _launch_composed if composed else _launch_processes
+    return run(scenario, config, out, common, node_params, timeout, stream, log_dir, on_running,
+               summary, follow_state)
 
 
 def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) -> LaunchResult:
@@ -316,10 +386,11 @@ def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) ->
     return res
 
 
-def _launch_processes(scenario, out, common, node_params, timeout, stream, log_dir, on_running,
-                      summary) -> LaunchResult:
+def _launch_processes(scenario, config, out, common, node_params, timeout, stream, log_dir,
+                      on_running, summary, follow_state) -> LaunchResult:
     import rclpy
     from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
     t0 = time.perf_counter()
     specs = node_specs(scenario, out, node_params)
     logs = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="hyst_adaptive_launch_"))
@@ -329,16 +400,20 @@ def _launch_processes(scenario, out, common, node_params, timeout, stream, log_d
     res = LaunchResult(status=1, out=out, logs=logs)
     procs: dict[str, subprocess.Popen] = {}
     errs: dict[str, Path] = {}
+    shm = _ShmFiles()
     ctx = Context()
     rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     monitor = None
-    started = None
     previous = None
-    interrupted: list = []
-    from rclpy.executors import SingleThreadedExecutor
     ex = SingleThreadedExecutor(context=ctx)
+
+    def ended(status: int, message: str = "") -> None:
+        res.status = status
+        if message:
+            res.message = message
+            _log(stream, message)
     try:
-        monitor = _Monitor(ctx)
+        monitor = _Monitor(ctx, res, follow_state)
         ex.add_node(monitor.node)
         for s in specs:
             errs[s.role] = logs / f"{s.role}.log"
@@ -350,25 +425,25 @@ def _launch_processes(scenario, out, common, node_params, timeout, stream, log_d
         _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(procs)} processes "
                      f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')}, logs {logs})")
         deadline = time.monotonic() + timeout
-        last_report = time.monotonic()
-        previous = _catch_sigint(lambda: interrupted.append(1))
+        last_report = last_shm = time.monotonic()
+        previous = _catch_sigint(res.request_stop)
+        announced = False
         while True:
             ex.spin_once(timeout_sec=0.02)
-            if interrupted:
+            if res._stop.is_set():
                 raise KeyboardInterrupt
             plant = monitor.states.get("plant", {})
-            if started is None and plant.get("state") in ("running", "finished"):
-                started = time.perf_counter()
-                res.connect_time = started - t0
+            if monitor.started_at is not None and not announced:
+                announced = True
+                res.connect_time = monitor.started_at - t0
+                shm.note(procs)
                 _log(stream, f"launch: all {len(procs)} nodes connected after "
                              f"{res.connect_time:.2f} s; running")
                 if on_running is not None:
                     on_running(res)
             dead = [(r, p.returncode) for r, p in procs.items() if p.poll() is not None]
-            rec_done = [d for d in dead if d[0] == "recorder" and d[1] == 0]
-            if rec_done:
-                res.run_time = time.perf_counter() - (started or t0)
-                res.status = 0
+            if ("recorder", 0) in dead:
+                ended(0)
                 break
             # the recorder could not write (disk full, I/O error): it says so on /diagnostics
             # (state "failed", ERROR) and then exits with WRITE_FAILED; either ends the run
@@ -379,37 +454,34 @@ def _launch_processes(scenario, out, common, node_params, timeout, stream, log_d
                        or f"recorder (pid {procs['recorder'].pid}) exited with "
                           f"{describe_exit(WRITE_FAILED)}: writing the recording failed "
                           f"(see {errs['recorder']})")
-                res.message = f"launch: {why}"
-                _log(stream, res.message)
-                res.status = WRITE_FAILED
-                res.run_time = time.perf_counter() - (started or t0)
+                ended(WRITE_FAILED, f"launch: {why}")
                 break
             if dead:
                 role, code = dead[0]
                 tail = _tail(errs[role])
                 if role == "plant" and code == 3:
-                    res.message = (f"launch: start barrier failed: "
-                                   f"{plant.get('_message') or 'nodes not connected'}")
+                    msg = (f"launch: start barrier failed: "
+                           f"{plant.get('_message') or 'nodes not connected'}")
                 else:
-                    res.message = (f"launch: node {role} (pid {procs[role].pid}) died: "
-                                   f"{describe_exit(code)}; stopping the others")
-                _log(stream, res.message + (f"\n    last output of {role}:\n{tail}" if tail else ""))
-                res.status = 1
-                res.run_time = time.perf_counter() - (started or t0)
+                    msg = (f"launch: node {role} (pid {procs[role].pid}) died: "
+                           f"{describe_exit(code)}; stopping the others")
+                ended(1, msg)
+                if tail:
+                    _log(stream, f"    last output of {role}:\n{tail}")
                 break
             now = time.monotonic()
             if now > deadline:
                 waiting = [f"{r}: {v.get('_message')}" for r, v in monitor.states.items()
                            if v.get("state") != "running"]
-                res.message = (f"launch: timed out after {timeout:.0f} s"
-                               + (f" ({'; '.join(waiting)})" if waiting else ""))
-                _log(stream, res.message)
-                res.status = 124
-                res.run_time = time.perf_counter() - (started or t0)
+                ended(124, f"launch: timed out after {timeout:.0f} s"
+                      + (f" ({'; '.join(waiting)})" if waiting else ""))
                 break
+            if announced and now - last_shm > 2.0:
+                last_shm = now
+                shm.note(procs)
             if now - last_report > 2.0 and stream is not None:
                 last_report = now
-                if started is None:
+                if not announced:
                     waiting = sorted(r for r, v in monitor.states.items()
                                      if v.get("state") == "waiting")
                     unseen = [s.role for s in specs if s.role not in monitor.states]
@@ -420,23 +492,121 @@ def _launch_processes(scenario, out, common, node_params, timeout, stream, log_d
                                  + (f" ({plant['steps_per_s']} steps/s)"
                                     if "steps_per_s" in plant else ""))
     except KeyboardInterrupt:
-        res.status = 130
-        res.message = "launch: interrupted; stopping the nodes (the recording is finalized)"
-        _log(stream, res.message)
-        res.run_time = time.perf_counter() - (started or t0)
+        ended(130, "launch: interrupted; stopping the nodes (the recording is finalized)")
     finally:
+        stopped = time.perf_counter()
+        res._end()
         _restore_sigint(previous)
-        codes = _stop_all(procs, stream)
+        codes = res.exit_codes = _stop_all(procs, stream)
         if monitor is not None:
+            _set_run_time(res, monitor.started_at, monitor.finished_at, stopped)
             monitor.node.destroy_node()
         ex.shutdown()
         rclpy.try_shutdown(context=ctx)
+        # after our own participant is gone too (it maps the nodes' segments to read them)
+        res.shm_removed = shm.remove_orphans(procs, codes)
+        if res.shm_removed:
+            _log(stream, f"launch: removed {len(res.shm_removed)} shared-memory file(s) of "
+                         f"killed node(s) from /dev/shm")
         for role, code in codes.items():
             if code not in (0, None) and res.status == 0 and role != "recorder":
                 _log(stream, f"launch: {role} exited with {describe_exit(code)} while stopping")
     res.wall_time = time.perf_counter() - t0
     return _finish_result(res, scenario, stream, f"node stack, {common['mode']}, "
                           f"{len(procs)} processes", summary)
+
+
+def _set_run_time(res: LaunchResult, started, finished, stopped) -> None:
+    """Run time: from the start of the run to the plant's end (or to the stop, for a run that
+    ended early), so that steps/s is right for a run that stopped early too."""
+    if started is None:
+        return
+    end = finished if finished is not None and finished >= started else stopped
+    res.run_time = max(end - started, 0.0)
+
+
+class _ShmFiles:
+    """Fast DDS shared-memory files (/dev/shm) that the launched nodes use, so that those of a
+    node killed by a signal (which cannot clean up) are removed afterwards.
+
+    Only files that one of our PIDs had mapped or open (read from /proc/<pid>/maps and fd while
+    it ran) are candidates, and only those that no live process uses any more are removed, with
+    their lock (``_el``) and mutex (``sem.*_mutex``) companions: nothing of anyone else's."""
+
+    ROOT = Path("/dev/shm")
+
+    def __init__(self):
+        self.used: dict[str, set[str]] = {}
+
+    def note(self, procs: dict) -> None:
+        for role, p in procs.items():
+            if p.poll() is None:
+                self.used.setdefault(role, set()).update(_shm_names(p.pid))
+
+    def remove_orphans(self, procs: dict, codes: dict) -> list[str]:
+        killed = [r for r, c in codes.items() if c is not None and c < 0]
+        names: set[str] = set()
+        for role in killed:
+            for name in self.used.get(role, ()):
+                base = name[:-3] if name.endswith("_el") else name
+                if base.startswith("fastrtps_"):
+                    names.update((base, base + "_el", f"sem.{base}_mutex"))
+        names = {n for n in names if (self.ROOT / n).exists()}
+        if not names:
+            return []
+        busy = _shm_in_use(exclude=os.getpid())
+        mine = _shm_names(os.getpid())
+        # Fast DDS keeps the segments it has read from mapped for the life of this process,
+        # after its participant is gone; a killed node's own segment (random name, written only
+        # by that node) is never opened again, so our stale mapping does not keep it. Port
+        # segments are opened by number, and one we still map stays.
+        busy |= {n for n in mine if not _participant_segment(n)}
+        removed = []
+        for n in sorted(names - busy):
+            try:
+                (self.ROOT / n).unlink()
+                removed.append(n)
+            except OSError:
+                pass
+        return removed
+
+
+def _shm_names(pid: int) -> set[str]:
+    """Names of the /dev/shm files process ``pid`` has mapped or open ({} if it is gone)."""
+    out = set()
+    try:
+        with open(f"/proc/{pid}/maps") as fh:
+            for line in fh:
+                i = line.find("/dev/shm/")
+                if i >= 0:
+                    out.add(line[i + 9:].strip().removesuffix(" (deleted)"))
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            try:
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if target.startswith("/dev/shm/"):
+                out.add(target[9:])
+    except OSError:
+        pass
+    return out
+
+
+def _shm_in_use(exclude: int | None = None) -> set[str]:
+    """Every /dev/shm file some live process on this machine (but ``exclude``) has mapped or
+    open."""
+    busy = set()
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and int(entry) != exclude:
+            busy |= _shm_names(int(entry))
+    return busy
+
+
+def _participant_segment(name: str) -> bool:
+    """fastrtps_<16 hex digits>[_el] (a participant's own segment), not fastrtps_port<N>."""
+    base = name.removeprefix("sem.").removesuffix("_mutex").removesuffix("_el")
+    tail = base.removeprefix("fastrtps_")
+    return tail != base and len(tail) == 16 and all(c in "0123456789abcdef" for c in tail)
 
 
 def _catch_sigint(action):
@@ -452,7 +622,7 @@ def _restore_sigint(previous) -> None:
         signal.signal(signal.SIGINT, previous)
 
 
-def _stop_all(procs: dict, stream, grace: float = 5.0) -> dict:
+def _stop_all(procs: dict, stream, grace: float = 10.0) -> dict:
     """SIGINT every child still running, then SIGTERM, then SIGKILL (only our own PIDs)."""
     for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
         alive = [p for p in procs.values() if p.poll() is None]
@@ -505,8 +675,8 @@ def build_composed(scenario, config, out, common, node_params, context):
     return nodes
 
 
-def _launch_composed(scenario, config, out, common, node_params, timeout, stream, on_running,
-                     summary) -> LaunchResult:
+def _launch_composed(scenario, config, out, common, node_params, timeout, stream, log_dir,
+                     on_running, summary, follow_state) -> LaunchResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.task import Future
@@ -518,41 +688,48 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
     rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     nodes = []
     executor = None
+    monitor = None
+    stopped = None
     try:
         nodes = build_composed(scenario, config, out, common, node_params, ctx)
+        monitor = _Monitor(ctx, res, follow_state)
         quiet_gc()
         plant, recorder = nodes[0], nodes[-1]
         executor = make_executor(common["executor"], context=ctx)
-        for n in nodes:
+        for n in nodes + [monitor.node]:
             executor.add_node(n)
         _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(nodes)} nodes composed in "
                      f"one process on one {type(executor).__name__} "
                      f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')})")
         stop = Future()
-        plant.done.add_done_callback(lambda f: stop.done() or stop.set_result(("plant", f.result())))
-        recorder.done.add_done_callback(
-            lambda f: stop.done() or stop.set_result(("recorder", f.result())))
-        # Ctrl-C: a KeyboardInterrupt raised inside a callback run by the EventsExecutor's C++
-        # loop comes out as a pybind11 RuntimeError (seen here), so SIGINT only sets the stop
-        # future and the loop below ends within 0.5 s.
-        previous = _catch_sigint(lambda: stop.done() or stop.set_result(("interrupt", None)))
+
+        def finish(why):
+            if not stop.done():
+                stop.set_result(why)
+        plant.done.add_done_callback(lambda f: finish(("plant", f.result())))
+        recorder.done.add_done_callback(lambda f: finish(("recorder", f.result())))
+        # Ctrl-C (or request_stop): a KeyboardInterrupt raised inside a callback run by the
+        # EventsExecutor's C++ loop comes out as a pybind11 RuntimeError (seen here), so it only
+        # sets a flag and the loops below end within 0.05-0.5 s.
+        previous = _catch_sigint(res.request_stop)
         try:
             deadline = time.monotonic() + timeout
-            while not plant.started and not stop.done() and time.monotonic() < deadline:
+            while (not plant.started and not stop.done() and not res._stop.is_set()
+                   and time.monotonic() < deadline):
                 executor.spin_once(timeout_sec=0.05)
-            started = time.perf_counter()
-            res.connect_time = started - t0
             if plant.started and not stop.done():
+                started = monitor.started_at or time.perf_counter()
+                res.connect_time = started - t0
                 _log(stream, f"launch: connected after {res.connect_time:.2f} s; running")
                 if on_running is not None:
                     on_running(res)
-            while not stop.done() and time.monotonic() < deadline:
+            while not stop.done() and not res._stop.is_set() and time.monotonic() < deadline:
                 executor.spin_until_future_complete(
                     stop, timeout_sec=max(0.0, min(0.5, deadline - time.monotonic())))
         finally:
             _restore_sigint(previous)
-        res.run_time = time.perf_counter() - started
-        if stop.done() and stop.result()[0] == "interrupt":
+            stopped = time.perf_counter()
+        if res._stop.is_set():
             raise KeyboardInterrupt
         if stop.done() and stop.result() == ("recorder", WRITE_FAILED):
             res.message = f"launch: {recorder.failure or recorder.detail}"
@@ -572,11 +749,15 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
         res.message = "launch: interrupted; the recording is finalized"
         _log(stream, res.message)
     finally:
+        res._end()
+        if monitor is not None:
+            _set_run_time(res, monitor.started_at, monitor.finished_at,
+                          stopped or time.perf_counter())
         for n in nodes:
             n.close()
         if executor is not None:
             executor.shutdown()
-        for n in nodes:
+        for n in nodes + ([monitor.node] if monitor is not None else []):
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)
     res.wall_time = time.perf_counter() - t0

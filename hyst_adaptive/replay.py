@@ -20,6 +20,7 @@ from pathlib import Path
 
 import rclpy
 from rclpy.context import Context
+from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from .analysis.reader import read_raw_messages
@@ -59,13 +60,14 @@ def replay(path, rate: float = 1.0, topics=None, loop: bool = False, clock: bool
            wait_subscribers: int = 0, wait_timeout: float = 5.0, start: float = 0.0,
            verbose: bool = False, context: Context | None = None,
            stop: threading.Event | None = None, node_name: str = "hyst_adaptive_replay",
-           max_loops: int | None = None) -> dict:
+           max_loops: int | None = None, ack_timeout: float = 10.0) -> dict:
     """Republish ``path``; returns {published, counts, topics, wall_s, loops, max_lag_s,
     truncation} (``max_lag_s``: how far publishing fell behind the paced schedule).
 
     ``context``: an initialised rclpy Context to use (default: a private one, initialised and
     shut down here). ``stop``: an Event that ends the replay early (also ends --loop).
-    ``max_loops``: with ``loop``, stop after that many passes (tests)."""
+    ``max_loops``: with ``loop``, stop after that many passes (tests). ``ack_timeout``: at the
+    end, how long to wait for the subscribers to acknowledge every message."""
     if not rate > 0:
         raise ValueError("rate must be > 0")
     raw = read_raw_messages(path, topics=topics)
@@ -147,6 +149,12 @@ def replay(path, rate: float = 1.0, topics=None, loop: bool = False, clock: bool
                     break
                 if not loop or (max_loops is not None and loops >= max_loops):
                     break
+            # reliable delivery ends with the writer: a subscriber that lags (a loaded
+            # machine) would lose the tail if the node went away before it acknowledged it
+            end = time.monotonic() + ack_timeout
+            for p in pubs.values():
+                left = max(0.0, end - time.monotonic())
+                p.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
         finally:
             node.destroy_node()
     finally:

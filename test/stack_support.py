@@ -1,8 +1,11 @@
 """Helpers for the node-stack tests: DDS isolation and paths (imported by test_nodes_* / e2e)."""
 from __future__ import annotations
 
+import collections
+import fcntl
 import itertools
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -14,12 +17,35 @@ PYTHON = ROOT / ".venv" / "bin" / "python"
 _counter = itertools.count()
 
 
-def fresh_domain() -> int:
-    """A ROS_DOMAIN_ID in 1..100 unique within this pytest process, derived from its pid.
+_LOCKS = Path(tempfile.gettempdir()) / "hyst_adaptive_test_domains"
+_held: collections.deque = collections.deque()      # (domain, fd) this process holds
 
+
+def fresh_domain() -> int:
+    """A ROS_DOMAIN_ID in 1..100 that no other test process on this machine is using.
+
+    Domains are the only isolation between runs on one host, and two pytest sessions (two
+    checkouts, CI beside a developer) once picked the same id and talked to each other. Each
+    id is taken with an exclusive flock on a file under the temp directory, held until this
+    process has taken four more (tests run one after another) or exits. The search starts at
+    a pid-derived id so that sessions rarely contend.
     (Ids >= 102 fall into this machine's ephemeral port range; 233 crashes create_node.)
     """
-    return 1 + (os.getpid() * 7 + 13 * next(_counter)) % 100
+    _LOCKS.mkdir(exist_ok=True)
+    start = os.getpid() * 7 + 13 * next(_counter)
+    for i in range(100):
+        dom = 1 + (start + i) % 100
+        fd = os.open(_LOCKS / f"{dom}.lock", os.O_CREAT | os.O_RDWR, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)   # also refuses ids we hold
+        except OSError:
+            os.close(fd)
+            continue
+        _held.append((dom, fd))
+        while len(_held) > 5:
+            os.close(_held.popleft()[1])                     # closing releases the lock
+        return dom
+    raise RuntimeError(f"no free ROS_DOMAIN_ID in 1..100 (locks in {_LOCKS})")
 
 
 def isolate(monkeypatch) -> int:
@@ -90,3 +116,32 @@ def composed_lockstep(ctx, sc, out, before_spin=None, timeout=60.0):
     assert spin_composed(ctx, nodes, timeout=timeout), [f"{n.role}: {n.state} {n.detail}"
                                                         for n in nodes]
     return nodes
+
+
+def set_parameters(node: str, values: dict, timeout: float = 60.0) -> bool:
+    """``ros2 param set`` from the test process: set ``values`` on the running ``node`` (a fully
+    qualified name) through its parameter services, from a private Context on this process's
+    domain; True if every one was accepted."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        n = Node("test_parameter_client", context=ctx)
+        client = AsyncParameterClient(n, node)
+        if not client.wait_for_services(timeout_sec=timeout):
+            return False
+        fut = client.set_parameters([Parameter(k, value=v) for k, v in values.items()])
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(n)
+        ex.spin_until_future_complete(fut, timeout_sec=timeout)
+        ok = fut.done() and all(r.successful for r in fut.result().results)
+        ex.shutdown()
+        n.destroy_node()
+        return ok
+    finally:
+        rclpy.try_shutdown(context=ctx)

@@ -173,7 +173,9 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
         assert node.failure.startswith(
             f"recording {out}: write failed at t = 0.1 s: {text}; 50 records lost "
             f"(the file keeps 100 messages up to t = 0.10 s, with its end record)"), node.failure
-        for _ in range(20):                        # the report on /diagnostics, at ERROR
+        end = time.monotonic() + 30.0              # the report on /diagnostics, at ERROR
+        while (not [s for s in reports if M.level_of(s) == ERROR and s.message == node.failure]
+               and time.monotonic() < end):
             ex.spin_once(timeout_sec=0.05)
         failed = [s for s in reports if M.level_of(s) == ERROR]
         assert failed and failed[-1].message == node.failure
@@ -192,7 +194,7 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
 
 # ----------------------------------------------------------------------------- the real thing
 RUN = 20.0                 # s of scenario: preflight wants ~8.7 MB for it, the tmpfs has 12 MiB
-FILL_AFTER = 1.5           # s after the launcher saw the run start, the disk is filled
+FILL_AFTER = 1.5           # s: the disk is filled once the plant has published this sample
 MESSAGE = re.compile(
     r"recording (?P<path>\S+): write failed at t = (?P<t>[0-9.]+) s: (?P<why>[^;]+); "
     r"(?P<lost>\d+) records lost \(the file keeps (?P<kept>\d+) messages up to "
@@ -247,7 +249,8 @@ def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
 
     def on_running(res):
         def fill():
-            time.sleep(FILL_AFTER)
+            if not res.wait_for_sample(FILL_AFTER, timeout=60.0):
+                return
             filled["size_before"] = out.stat().st_size
             filled["bytes"] = _fill(tiny_disk)
             filled["at"] = time.monotonic()
@@ -265,6 +268,7 @@ def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
     t0 = time.monotonic()
     res = launch_stack(CONFIG, out=out, duration=RUN, real_time_factor=1.0, summary=False,
                        on_running=on_running, log_dir=tmp_path / "logs", stream=Stream(),
+                       follow_state=True,
                        startup_timeout=30.0, timeout=120.0)
     for pid in res.pids.values():                  # nothing left running
         with pytest.raises(ProcessLookupError):

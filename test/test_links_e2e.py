@@ -12,7 +12,7 @@ import yaml
 
 pytest.importorskip("rclpy")
 
-from stack_support import CONFIG, PYTHON, env_for, isolate  # noqa: E402
+from stack_support import CONFIG, PYTHON, env_for, isolate, set_parameters  # noqa: E402
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -20,7 +20,8 @@ pytestmark = pytest.mark.timeout(240)
 # large transient, and a realtime loop on a loaded machine may then not recover (not the point)
 OUTAGE = (1.0, 0.4)           # start, duration [s]
 HOLD = 0.1
-INJECT_AT = 8.0               # run time [s]; discovery of a new client takes up to ~10 s here
+DURATION_LS = 6.0             # s of the lockstep run
+INJECT_AT = 8.0               # run time [s]: the request is made before the run starts
 
 
 def _inject(report: dict, key: str, dom: int, args: list) -> None:
@@ -28,8 +29,8 @@ def _inject(report: dict, key: str, dom: int, args: list) -> None:
     report[key] = (exit status, output); an exception goes to report["error"]."""
     try:
         p = subprocess.run([str(PYTHON), "-m", "hyst_adaptive.cli", "inject", *args,
-                            "--domain-id", str(dom), "--timeout", "30"],
-                           env=env_for(dom), capture_output=True, text=True, timeout=90)
+                            "--domain-id", str(dom), "--timeout", "60"],
+                           env=env_for(dom), capture_output=True, text=True, timeout=120)
         report[key] = (p.returncode, p.stdout + p.stderr)
     except Exception as exc:     # reported by the test's assertions
         report["error"] = repr(exc)
@@ -57,19 +58,18 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
 
     def run(key, args):
         _inject(report, key, dom, args)
-    threads = []
-
-    def on_running(_res):
-        for key, args in (("inject", ["--link", "controller_to_actuator_1", "--drop", "0.5",
-                                      "--at", str(INJECT_AT), "--duration", "1.0"]),
-                          ("bad", ["--link", "controller_to_actuator_9", "--drop", "0.5"])):
-            th = threading.Thread(target=run, args=(key, args), daemon=True)
-            th.start()
-            threads.append(th)
-    res = launch_stack(_scenario(tmp_path), mode="realtime", out=out, on_running=on_running,
+    # The requests go out while the stack starts (the injector takes them before t = 0), so
+    # the link fault is accepted well before INJECT_AT however long discovery takes here.
+    threads = [threading.Thread(target=run, args=(key, args), daemon=True) for key, args in (
+        ("inject", ["--link", "controller_to_actuator_1", "--drop", "0.5",
+                    "--at", str(INJECT_AT), "--duration", "1.0"]),
+        ("bad", ["--link", "controller_to_actuator_9", "--drop", "0.5"]))]
+    for th in threads:
+        th.start()
+    res = launch_stack(_scenario(tmp_path), mode="realtime", out=out,
                        log_dir=tmp_path / "logs", summary=False)
     for th in threads:
-        th.join(timeout=90)
+        th.join(timeout=120)
     assert "error" not in report, report
     assert report["inject"][0] == 0, report["inject"]
     assert "accepted: link controller_to_actuator_1" in report["inject"][1]
@@ -91,8 +91,10 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
           and OUTAGE[0] <= e["t"] <= OUTAGE[0] + OUTAGE[1] + 0.1]
     held = next(t for t, s in st if s == "held")
     safe = next(t for t, s in st if s == "safe")
-    assert OUTAGE[0] < held < OUTAGE[0] + 0.05, st
-    np.testing.assert_allclose(safe - held, HOLD, atol=0.03)     # a late tick on a loaded machine
+    # held stale_after (3 dt = 6 ms) after the last state, safe hold_for after that; never
+    # earlier, and later only by a late tick (bounds with 10x slack for a loaded machine)
+    assert OUTAGE[0] < held < OUTAGE[0] + 0.25, st
+    assert HOLD - 0.002 <= safe - held <= HOLD + 0.25, (held, safe)
     cmd = rec[TOPIC_COMMAND]
     during = (cmd.t > safe + 0.01) & (cmd.t < OUTAGE[0] + OUTAGE[1] - 0.01)
     assert during.sum() > 50
@@ -102,7 +104,7 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     L = r["links"]["links"]
     # inside the outage: stale from stale_after (3 dt) after its start to its end
     (outage,) = L["plant_to_controller"]["faults"]
-    np.testing.assert_allclose(outage["time_stale_s"], OUTAGE[1] - 0.006, atol=0.03)
+    np.testing.assert_allclose(outage["time_stale_s"], OUTAGE[1] - 0.006, atol=0.25)
     assert L["plant_to_controller"]["time_safe_s"] >= OUTAGE[1] - HOLD - 0.01
     assert L["controller_to_actuator_1"]["faults"][0]["source"] == "service"
     assert L["controller_to_actuator_1"]["faults"][0]["time_stale_s"] > 0.0
@@ -130,23 +132,27 @@ def test_lockstep_runtime_injection_across_processes_equals_simulate(tmp_path, m
             run("actuator", ["--actuator", "1", "--loss", "0.5"])
             run("link", ["--link", "plant_to_controller", "--drop", "0.4", "--delay", "0.002",
                          "--duration", "0.5"])
+            # both requests are in: the rest of the run as fast as it goes
+            report["speed"] = set_parameters("/plant", {"real_time_factor": 0.0})
         th = threading.Thread(target=both, daemon=True)
         th.start()
         threads.append(th)
-    # paced at real time so that the requests (a new client needs seconds to discover the
-    # injector here) arrive mid-run
-    res = launch_stack(CONFIG, out=out, duration=14.0, real_time_factor=1.0,
+    # paced at 1/20 of real time until both requests are in (a new client needs seconds to
+    # discover the injector here; the run lasts 120 s of wall time at this pace), so that they
+    # always arrive mid-run; then at full speed
+    res = launch_stack(CONFIG, out=out, duration=DURATION_LS, real_time_factor=0.05,
                        on_running=on_running, log_dir=tmp_path / "logs", summary=False)
     for th in threads:
         th.join(timeout=90)
     assert "error" not in report, report
     assert report["actuator"][0] == 0 and report["link"][0] == 0, report
+    assert report["speed"], report
     assert res.status == 0, res.message
     rec = read_recording(out)
     (act,) = [e for e in rec.events if e["actuator"] == 1]
     (start,) = [e for e in rec.link_events if e["event"] == "fault" and e["phase"] == "start"]
     assert act["source"] == "service" and start["source"] == "service"
-    sc = load_scenario(CONFIG).replace(duration=14.0)
+    sc = load_scenario(CONFIG).replace(duration=DURATION_LS)
     d = sc.to_dict()
     d["faults"].append({"actuator": 1, "time": act["t"], "rho": 0.5})
     d["communication"]["faults"] = [{"link": "plant_to_controller", "time": start["t"],

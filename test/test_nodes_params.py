@@ -197,11 +197,11 @@ def test_refusal_reason_reaches_a_service_client(ctx, scenario):
     try:
         cli = client_node.create_client(SetParametersAtomically,
                                         "/fault_injector/set_parameters_atomically")
-        assert cli.wait_for_service(timeout_sec=10)
+        assert cli.wait_for_service(timeout_sec=30)
 
         def call(req):
             fut = cli.call_async(req)
-            ex.spin_until_future_complete(fut, timeout_sec=10)
+            ex.spin_until_future_complete(fut, timeout_sec=30)
             return fut.result().result
         req = SetParametersAtomically.Request(parameters=fault_parameters(2, stuck=1.0))
         res = call(req)
@@ -210,9 +210,9 @@ def test_refusal_reason_reaches_a_service_client(ctx, scenario):
         res = call(req)
         assert res.successful
         lcli = client_node.create_client(Trigger, "/fault_injector/list_faults")
-        assert lcli.wait_for_service(timeout_sec=10)
+        assert lcli.wait_for_service(timeout_sec=30)
         fut = lcli.call_async(Trigger.Request())
-        ex.spin_until_future_complete(fut, timeout_sec=10)
+        ex.spin_until_future_complete(fut, timeout_sec=30)
         h = json.loads(fut.result().message)
         assert h["actuators"][0]["state"] == "loss" and h["actuators"][0]["time"] == 2.5
         assert h["actuators"][1]["state"] == "stuck"

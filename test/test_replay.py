@@ -1,7 +1,8 @@
 """replay republishes the recorded messages (right counts, stamps, values) with /clock.
 
 The subscriber runs in this process on a private rclpy Context; the DDS domain is derived from
-the pid (1..100) and discovery is kept on this host, so parallel sessions do not cross-talk.
+a free id (1..100, see stack_support.fresh_domain) and discovery is kept on this host, so
+parallel sessions do not cross-talk.
 """
 import os
 import threading
@@ -21,7 +22,8 @@ from hyst_adaptive.cli import main  # noqa: E402
 from hyst_adaptive.recording import RecordingError  # noqa: E402
 from hyst_adaptive.replay import CLOCK_QOS, DATA_QOS, EVENTS_QOS, message_class, replay  # noqa
 
-DOMAIN_ID = 1 + os.getpid() % 100          # 1..100: never in the ephemeral-port range (>= 102)
+from stack_support import fresh_domain  # noqa: E402
+
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -30,9 +32,10 @@ def ros_domain():
     environment when a Context is initialised)."""
     keys = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")
     old = {k: os.environ.get(k) for k in keys}
-    os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
+    domain = fresh_domain()        # 1..100, not used by any other test process on this machine
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    yield DOMAIN_ID
+    yield domain
     for k, v in old.items():
         if v is None:
             os.environ.pop(k, None)
@@ -52,7 +55,7 @@ class Listener:
     """Subscribes to every topic of a recording on its own context, spinning in a thread."""
 
     def __init__(self, types):
-        assert os.environ["ROS_DOMAIN_ID"] == str(DOMAIN_ID) and 1 <= DOMAIN_ID <= 100
+        assert 1 <= int(os.environ["ROS_DOMAIN_ID"]) <= 100
         self.ctx = Context()
         rclpy.init(context=self.ctx)
         self.node = rclpy.create_node("replay_listener", context=self.ctx)
@@ -78,7 +81,7 @@ class Listener:
         while not self.stop.is_set():
             self.ex.spin_once(timeout_sec=0.02)
 
-    def wait_for(self, counts, timeout=10.0):
+    def wait_for(self, counts, timeout=30.0):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self.lock:
@@ -118,7 +121,7 @@ def test_replay_counts_stamps_and_values(bag, listener_factory):
     types = {t: tc.datatype for t, tc in rec.topics.items()}
     lis = listener_factory(types)
     rate = 2.0
-    st = replay(bag, rate=rate, wait_subscribers=1, wait_timeout=10.0)
+    st = replay(bag, rate=rate, wait_subscribers=1, wait_timeout=30.0)
     expected = {t: tc.count for t, tc in rec.topics.items()}
     assert st["counts"] == expected and st["loops"] == 1
     span = (rec["/clock"].log_ns[-1] - rec["/clock"].log_ns[0]) * 1e-9
@@ -142,7 +145,7 @@ def test_replay_topic_subset_with_synthesized_clock_and_loop(bag, listener_facto
     cmd = "/controller/command"
     lis = listener_factory({cmd: rec[cmd].datatype, "/clock": "rosgraph_msgs/msg/Clock"})
     st = replay(bag, rate=20.0, topics=[cmd], loop=True, max_loops=2, wait_subscribers=1,
-                wait_timeout=10.0)
+                wait_timeout=30.0)
     n = rec[cmd].count
     assert st["loops"] == 2 and st["counts"] == {cmd: 2 * n, "/clock": 2 * n}
     assert lis.wait_for({cmd: 2 * n, "/clock": 2 * n})

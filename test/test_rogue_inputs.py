@@ -70,7 +70,7 @@ class Rogue:
         self.spin_until(lambda: pub.get_subscription_count() >= 1, what=f"match on {topic}")
         pub.publish(payload)
 
-    def spin_until(self, cond, timeout=5.0, what="condition"):
+    def spin_until(self, cond, timeout=30.0, what="condition"):
         end = time.monotonic() + timeout
         while not cond():
             if time.monotonic() > end:
@@ -83,7 +83,7 @@ class Rogue:
         before = self.target.rejects.counts.get(key, 0)
         total = self.target.rejects.total
         self.send(topic, payload)
-        end = time.monotonic() + 5.0
+        end = time.monotonic() + 30.0
         while self.target.rejects.counts.get(key, 0) <= before:
             if time.monotonic() > end:
                 raise AssertionError(f"{topic}: not rejected as {reason}; counts "

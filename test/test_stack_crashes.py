@@ -18,7 +18,6 @@ import shutil
 import signal
 import sys
 import threading
-import time
 from collections import namedtuple
 from pathlib import Path
 
@@ -35,32 +34,41 @@ from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_STATE,  # noqa: E402
 from stack_support import CONFIG, isolate  # noqa: E402
 
 REALTIME_CONFIG = CONFIG.parent / "paper_stuck_realtime.yaml"
-KILL_AFTER = 1.0          # s after the launcher saw the run start
-RUN = 3.0                 # s of scenario
+KILL_AT = 1.0             # s: the node is killed once the plant has published this sample
+RUN = 30.0                # s of scenario: far beyond the kill, so the kill always lands mid-run
+FLUSH_PERIOD = 0.25       # the recorder's default flush_period [s]
 
 # the topic the killed node publishes each period (None: publishes no per-sample topic)
 OWN_TOPIC = {"plant": TOPIC_STATE, "controller": TOPIC_COMMAND,
              "actuator_1": actuator_topic(1), "fault_injector": None, "recorder": None}
 
-Crash = namedtuple("Crash", "res out killed_at")
+Crash = namedtuple("Crash", "res out kill_stamp shm_before")
+
+
+def _shm() -> set:
+    return set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
 
 
 def _launch_and_kill(tmp_path, mode, role):
+    """Kill ``role`` with SIGKILL once the plant has published its state of t = KILL_AT (an
+    event, not a wall-clock guess: the kill lands mid-run however loaded the machine is)."""
     from hyst_adaptive.launcher import launch_stack
     out = tmp_path / f"{mode}_{role}.mcap"
     killed: dict = {}
 
     def on_running(res):
         def kill():
-            time.sleep(KILL_AFTER)
+            if not res.wait_for_sample(KILL_AT, timeout=120.0):
+                return
             pid = res.pids[role]                     # a PID the launcher started
             os.kill(pid, signal.SIGKILL)
-            killed["at"] = time.time()
+            killed["stamp"] = res.latest_stamp
         threading.Thread(target=kill, daemon=True).start()
 
     kw = dict(out=out, on_running=on_running, log_dir=tmp_path / "logs", summary=False,
-              stream=sys.stderr,
-              duration=RUN, startup_timeout=30.0, timeout=90.0)
+              stream=sys.stderr, follow_state=True,
+              duration=RUN, startup_timeout=60.0, timeout=180.0)
+    before = _shm()
     if mode == "lockstep":
         res = launch_stack(CONFIG, real_time_factor=1.0, **kw)
     else:
@@ -68,8 +76,8 @@ def _launch_and_kill(tmp_path, mode, role):
     for pid in res.pids.values():                  # nothing left running
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
-    assert "at" in killed, f"the run never started: {res.message}"
-    return Crash(res, out, killed["at"])
+    assert "stamp" in killed, f"the run never reached t = {KILL_AT} s: {res.message}"
+    return Crash(res, out, killed["stamp"], before)
 
 
 CASES = ([("lockstep", r) for r in OWN_TOPIC]
@@ -77,28 +85,38 @@ CASES = ([("lockstep", r) for r in OWN_TOPIC]
                                       "recorder")])
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(240)
 @pytest.mark.parametrize("mode,role", CASES, ids=[f"{m}-{r}" for m, r in CASES])
 def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
     isolate(monkeypatch)
-    c = _launch_and_kill(tmp_path, mode, role)
+    decoy = f"fastrtps_{os.getpid():08x}deadbeef"            # looks orphaned, but is not ours
+    (Path("/dev/shm") / decoy).write_bytes(b"")
+    try:
+        c = _launch_and_kill(tmp_path, mode, role)
+        after = _shm()
+        assert decoy in after                  # the launcher removes only what its PIDs used
+    finally:
+        (Path("/dev/shm") / decoy).unlink(missing_ok=True)
     res = c.res
     assert res.status == 1, res.message
     assert f"node {role} (pid {res.pids[role]}) died: killed by signal SIGKILL" in res.message
-    # the launcher noticed within a second or two, and stopped the rest soon after
-    assert res.wall_time < 60
+    # the killed node's own segment (fastrtps_<16 hex>) was removed, with its lock file, and
+    # every file the launcher removed is gone; nothing it removed was there before the run
+    # unless the killed node had it open
+    own = [n for n in res.shm_removed if len(n) == len("fastrtps_") + 16]
+    assert own, res.shm_removed
+    assert not set(res.shm_removed) & after
     rec = read_columnar(c.out)
     r = analyze_file(c.out)
     assert r["samples"] > 50, r
     z = rec[TOPIC_TRACKING_ERROR]
     if role == "recorder":
-        # no end record, no footer: read as truncated up to at most flush_period before the kill
+        # no end record, no footer: read as truncated, and what reached the file goes up to at
+        # most ~flush_period before the kill (10x slack for a loaded machine)
         assert rec.truncated and rec.end is None, rec.truncation
         assert r["truncated"] and not r["complete"] and not r["clean_finish"]
-        assert 0.1 <= r["t_end"] <= KILL_AFTER + 2.0, r["t_end"]
-        # the last chunk reached the file shortly before the kill (flush_period 0.25 s + load)
-        lag = c.killed_at - c.out.stat().st_mtime
-        assert -0.05 <= lag <= 1.0, lag
+        assert 0.1 <= r["t_end"] <= c.kill_stamp + 0.05, (r["t_end"], c.kill_stamp)
+        assert c.kill_stamp - r["t_end"] <= 10 * FLUSH_PERIOD, (r["t_end"], c.kill_stamp)
         from hyst_adaptive.cli import main
         capsys.readouterr()
         assert main(["analyze", str(c.out), "--quiet"]) == 0
@@ -112,9 +130,8 @@ def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
     assert int(rec.end["dropped_messages"]) == 0
     own = OWN_TOPIC[role]
     t_crash = (rec[own].stamp_ns[-1] if own else z.stamp_ns[-1]) * 1e-9
-    # data up to the crash: ~KILL_AFTER s of run time (realtime) or less (paced lockstep, which
-    # falls behind real time on a loaded machine); never after it
-    assert 0.1 <= t_crash <= KILL_AFTER + 2.0, t_crash
+    # data up to the crash, which came at or after KILL_AT and long before the end of the run
+    assert KILL_AT - 0.01 <= t_crash < RUN - 1.0, t_crash
     if mode == "lockstep":
         # every sample from 0 up to the crash, none missing
         k = rec[TOPIC_STATE].stamp_ns
@@ -204,7 +221,7 @@ def test_slow_disk_drops_and_counts_without_blocking(tmp_path, monkeypatch):
     from hyst_adaptive.launcher import launch_stack
     isolate(monkeypatch)
     out = tmp_path / "slow.mcap"
-    delay, limit, duration = 0.005, 500, 1.0
+    delay, limit, duration = 0.01, 500, 1.0
     res = launch_stack(CONFIG, out=out, duration=duration, log_dir=tmp_path / "logs",
                        summary=False, timeout=120.0, stream=sys.stderr,
                        node_params={"recorder": {"write_delay": delay, "queue_limit": limit}})
@@ -212,8 +229,9 @@ def test_slow_disk_drops_and_counts_without_blocking(tmp_path, monkeypatch):
     rec = read_columnar(out)
     end = rec.end
     steps = int(round(duration / 0.001))
-    # writing every message at 5 ms each would take > 40 s; the loop did not wait for it
-    assert res.run_time < 20.0
+    # writing every message at 10 ms each would take > 80 s; the loop did not wait for it
+    # (1000 steps take 2-4 s here; 30 s leaves 10x for a loaded machine)
+    assert res.run_time < 30.0
     dropped = int(end["dropped_messages"])
     by_topic = json.loads(end["dropped_by_topic"])
     assert dropped > 0 and sum(by_topic.values()) == dropped

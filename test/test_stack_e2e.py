@@ -1,6 +1,6 @@
 """End to end with real processes: launch, service-call fault injection, node death, Ctrl-C.
 
-Each test runs on its own ROS_DOMAIN_ID (1..100, from the pid) with localhost discovery, and
+Each test runs on its own ROS_DOMAIN_ID (1..100, a free one: stack_support.fresh_domain) with localhost discovery, and
 every process it starts is stopped by PID (timeouts everywhere).
 HYST_E2E_DURATION shortens the lockstep comparison run (default: the paper's full 20 s).
 """
@@ -25,6 +25,8 @@ from stack_support import CONFIG, ROOT, env_for, fresh_domain, isolate  # noqa: 
 
 HYST = str(ROOT / ".venv" / "bin" / "hyst-adaptive")
 DURATION = float(os.environ.get("HYST_E2E_DURATION", "20"))
+#: realtime runs that the test stops itself once it has what it needs (never reached)
+RUN_RT = 120.0
 
 
 def _run(args, domain, timeout):
@@ -128,23 +130,36 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
         except Exception as exc:
             report["error2"] = repr(exc)
 
-    threads = []
-
     def on_running(res):
-        for target in (cli_call, refusals, cli_faults):
-            th = threading.Thread(target=target, daemon=True)
-            th.start()
-            threads.append(th)
+        def drive():
+            calls = [threading.Thread(target=f, daemon=True) for f in (cli_call, refusals,
+                                                                         cli_faults)]
+            for th in calls:
+                th.start()
+            for th in calls:
+                th.join(timeout=120)
+            # every request has been answered: let the run go on for 1 s (and past the
+            # scheduled failure at 2 s), then stop it; the run is long enough that this always
+            # happens mid-run, however slow discovery of the CLI's client is on a loaded machine
+            t = res.latest_stamp or 0.0
+            res.wait_for_sample(max(t + 1.0, 3.0), timeout=120.0)
+            report["stopped_after"] = res.latest_stamp
+            res.request_stop()
+        driver = threading.Thread(target=drive, daemon=True)
+        driver.start()
+        threads.append(driver)
 
+    threads = []
     # 500 Hz: at 1 kHz the stack saturates 2 shared cores and a new client needs ~10 s to
-    # discover the injector (see README.md, "Fault injection")
-    res = launch_stack(config, mode="realtime", out=out, duration=10.0, dt=0.002,
-                       on_running=on_running,
+    # discover the injector (see docs/node_stack.md, "Fault injection")
+    res = launch_stack(config, mode="realtime", out=out, duration=RUN_RT, dt=0.002,
+                       on_running=on_running, follow_state=True,
                        log_dir=tmp_path / "logs", summary=False)
     for th in threads:
         th.join(timeout=30)
     assert not [k for k in report if k.startswith("error")], report
-    assert res.status == 0, res.message
+    assert "stopped_after" in report, res.message
+    assert res.status == 130, res.message             # stopped by the test, recording final
     for accepted, reason in report["refused"]:
         assert not accepted and reason
     assert "already failed" in report["refused"][0][1]
@@ -162,7 +177,8 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
         [(e["actuator"], e["kind"], e["source"]) for e in evs] == [
         (2, "stuck", "schedule"), (1, "loss", "service")]
     t_f = [e["t"] for e in evs if e["source"] == "service"][0]
-    assert 0.1 < t_f < 9.0
+    assert 0.1 < t_f < report["stopped_after"] - 0.9
+    assert rec.end["complete"] == "false"
     a1 = rec[actuator_topic(1)]
     u, v = a1.values[:, 0], a1.values[:, 1]
     # realtime events carry the tick at which the actuator applied the fault: exact split
@@ -185,39 +201,63 @@ def test_killed_node_stops_the_launch(tmp_path, monkeypatch):
 
     def on_running(res):
         def kill():
-            time.sleep(1.0)
-            os.kill(res.pids["actuator_2"], signal.SIGKILL)    # a PID this test started
+            if res.wait_for_sample(1.0, timeout=60.0):            # 1000 samples recorded
+                os.kill(res.pids["actuator_2"], signal.SIGKILL)    # a PID this test started
         threading.Thread(target=kill, daemon=True).start()
 
-    t0 = time.monotonic()
     res = launch_stack(CONFIG, out=out, on_running=on_running, log_dir=tmp_path / "logs",
-                       summary=False, real_time_factor=1.0)
-    assert time.monotonic() - t0 < 60
+                       summary=False, real_time_factor=1.0, follow_state=True)
     assert res.status == 1
     assert "node actuator_2" in res.message and "SIGKILL" in res.message
     rec = read_recording(out)                                    # readable, marked incomplete
     assert rec.end["complete"] == "false"
-    assert len(rec[TOPIC_TRACKING_ERROR].t) > 100
-    assert _mcap_ros2_messages(out) > 100
+    assert len(rec[TOPIC_TRACKING_ERROR].t) >= 1000
+    assert _mcap_ros2_messages(out) > 1000
     for pid in res.pids.values():                                # nothing left running
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
 
 
+def _wait_for_state(t: float, timeout: float) -> bool:
+    """Follow /plant/state on this process's domain (a private Context) until a sample with
+    stamp >= t [s] arrives; True if it did."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from hyst_adaptive.nodes.messages import LATEST_QOS, cdr_stamp_ns
+    ctx = Context()
+    rclpy.init(context=ctx)
+    seen = []
+    try:
+        node = Node("state_watch", context=ctx)
+        node.create_subscription(JointState, "/plant/state",
+                                 lambda d: seen.append(cdr_stamp_ns(d) * 1e-9), LATEST_QOS,
+                                 raw=True)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        end = time.monotonic() + timeout
+        while not (seen and seen[-1] >= t) and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        ex.shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    return bool(seen) and seen[-1] >= t
+
+
 @pytest.mark.timeout(120)
-def test_ctrl_c_finalizes_the_recording(tmp_path):
-    dom = fresh_domain()
+def test_ctrl_c_finalizes_the_recording(tmp_path, monkeypatch):
+    dom = isolate(monkeypatch)
     out = tmp_path / "interrupted.mcap"
     p = subprocess.Popen([HYST, "launch", str(CONFIG), "--composed", "--out", str(out),
                           "--real-time-factor", "1.0", "--domain-id", str(dom)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=env_for(dom), cwd=ROOT)
     try:
-        deadline = time.monotonic() + 60
-        for line in p.stderr:
-            if "running" in line or time.monotonic() > deadline:
-                break
-        time.sleep(1.0)
+        assert _wait_for_state(0.5, timeout=60.0), "the run never reached t = 0.5 s"
         p.send_signal(signal.SIGINT)
         out_text, err = p.communicate(timeout=30)
     finally:
@@ -225,6 +265,43 @@ def test_ctrl_c_finalizes_the_recording(tmp_path):
             p.kill()
             p.wait()
     assert p.returncode == 130, err
+    assert "Traceback" not in err, err
     rec = read_recording(out)
     assert rec.end["complete"] == "false"
-    assert 200 < len(rec[TOPIC_TRACKING_ERROR].t) < 5000
+    n = len(rec[TOPIC_TRACKING_ERROR].t)
+    assert 500 <= n < 20001, n                     # stopped after t = 0.5 s, before the end
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
+    """Ctrl-C mid-run (the launcher's SIGINT to every node): each node stops publishing, logs
+    that it stopped, and exits 0 on its own; no traceback, no FATAL line, no SIGKILL."""
+    from hyst_adaptive.launcher import launch_stack
+    isolate(monkeypatch)
+    out = tmp_path / "stopped.mcap"
+
+    def on_running(res):
+        def stop():
+            res.wait_for_sample(1.0, timeout=60.0)
+            res.request_stop()
+        threading.Thread(target=stop, daemon=True).start()
+
+    kw = dict(mode="realtime", dt=0.002) if mode == "realtime" else dict(real_time_factor=1.0)
+    res = launch_stack(CONFIG.parent / "paper_stuck_realtime.yaml", out=out, duration=RUN_RT,
+                       on_running=on_running, follow_state=True, log_dir=tmp_path / "logs",
+                       summary=False, **kw)
+    assert res.status == 130, res.message
+    assert res.exit_codes == {role: 0 for role in res.pids}, res.exit_codes
+    for role in res.pids:
+        log = (tmp_path / "logs" / f"{role}.log").read_text(errors="replace")
+        assert "Traceback" not in log and "[FATAL]" not in log, f"{role}:\n{log[-3000:]}"
+        assert "SIGINT received: stopping" in log and "stopped" in log, f"{role}:\n{log}"
+    rec = read_recording(out)
+    assert rec.end["complete"] == "false"
+    # the recorder took what was on its way when the stop came: everything up to the sample
+    # the launcher had seen (realtime: the controller's tick at or after it)
+    z = rec[TOPIC_TRACKING_ERROR]
+    assert z.t[-1] >= 1.0 - 0.01, z.t[-1]
+    if mode == "lockstep":
+        np.testing.assert_array_equal(np.round(z.t * 1e3), np.arange(len(z.t)))   # no gaps

@@ -8,6 +8,8 @@ every node of the stack reports ready (the start barrier), by publishing ``/stac
 """
 from __future__ import annotations
 
+import faulthandler
+import signal
 import sys
 import time
 
@@ -15,6 +17,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
+from rclpy.signals import SignalHandlerOptions
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -216,9 +219,33 @@ class StackNode(Node):
 
     def set_state(self, state: str, level: int = OK, detail: str = "") -> None:
         changed = (state, level, detail) != (self.state, self.level, self.detail)
+        new_state = state != self.state
         self.state, self.level, self.detail = state, level, detail
         if changed:
             self.publish_diagnostics()
+        if new_state:          # one log line per change of state (a hand-started node talks)
+            text = f"{state}: {detail}" if detail else state
+            # rclpy ties a severity to its call site: one call per severity
+            if level == ERROR:
+                self.get_logger().error(text)
+            elif level == WARN:
+                self.get_logger().warning(text)
+            else:
+                self.get_logger().info(text)
+
+    def stop_watchdog(self) -> float:
+        """Seconds this node may take to stop after a signal (see ``STOP_WATCHDOG``)."""
+        return STOP_WATCHDOG
+
+    def request_stop(self, reason: str) -> None:
+        """Stop now (SIGINT/SIGTERM): no timer fires again, and ``done`` completes, so the spin
+        loop returns while the context is still valid (nothing publishes into a dead context)."""
+        self.get_logger().info(f"{reason}: stopping")
+        self.finished = True
+        for timer in list(self.timers):
+            timer.cancel()
+        if not self.done.done():
+            self.done.set_result(0)
 
     def _wall_tick(self) -> None:
         now = time.monotonic()
@@ -271,13 +298,50 @@ def quiet_gc() -> None:
     gc.freeze()
 
 
+#: seconds a node may take to stop after SIGINT/SIGTERM before it dumps its threads' stacks to
+#: its log and exits with status 1 (the launcher waits 10 s before it sends SIGTERM); the
+#: recorder allows for its drain and close (``StackNode.stop_watchdog``)
+STOP_WATCHDOG = 4.0
+
+
+class _StopSignals:
+    """SIGINT/SIGTERM handlers for a node process (rclpy's own handler is off).
+
+    rclpy's handler shuts the context down at once, under a running timer callback, which then
+    fails to publish ("publisher's context is invalid"). Here a signal only asks the node to stop:
+    its timers are cancelled and ``done`` is completed, the spin loop returns, and the context is
+    shut down after the node is destroyed. A second signal, or one during construction, raises
+    KeyboardInterrupt; a stop that hangs is ended by the watchdog (stack dump in the log)."""
+
+    def __init__(self):
+        self.node = None
+        self.signum = None
+        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT,
+                                                                      signal.SIGTERM)}
+
+    def _handle(self, signum, frame) -> None:
+        first = self.signum is None
+        self.signum = signum
+        if self.node is None or not first:
+            raise KeyboardInterrupt
+        faulthandler.dump_traceback_later(self.node.stop_watchdog(), exit=True)
+        self.node.request_stop(f"{signal.Signals(signum).name} received")
+
+    def restore(self) -> None:
+        # the watchdog stays armed through interpreter exit (Fast DDS teardown runs there)
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+
+
 def run_node(factory, args=None) -> int:
     """The Jazzy main pattern for one node in its own process; returns the exit status."""
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = _StopSignals()
     node = None
     status = 0
     try:
         node = factory()
+        stop.node = node
         quiet_gc()
         executor = make_executor(node.executor_kind)
         executor.add_node(node)
@@ -285,20 +349,19 @@ def run_node(factory, args=None) -> int:
         # timeout (no callback ever runs, SIGINT is never seen): always give one.
         while not node.done.done():
             executor.spin_until_future_complete(node.done, timeout_sec=0.5)
-        status = int(node.done.result() or 0) if node.done.done() else 0
+        status = int(node.done.result() or 0)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ConfigError, ParameterException) as exc:
         print(f"[{getattr(factory, '__name__', 'node')}] configuration error: {exc}",
               file=sys.stderr)
         status = 2
-    except Exception:
-        # SIGTERM shuts the context down under a running callback (RCLError etc.): a clean stop
-        if node is not None and node.context.ok():
-            raise
     finally:
         if node is not None:
             node.close()
+            if stop.signum is not None:
+                node.get_logger().info("stopped")
             node.destroy_node()
         rclpy.try_shutdown()
+        stop.restore()
     return status

@@ -399,6 +399,36 @@ class RecorderNode(StackNode):
         if self._write_error is not None and self.failure is None:
             self._write_failed(closing=True)
 
+    # ------------------------------------------------------------------ stopping
+    #: on a stop request, messages still arrive for this long after the last one (the nodes
+    #: stop at the same moment, but this process may lag behind them: 0.25 s of samples were
+    #: once waiting in its reader queues in a realtime run); at most STOP_DRAIN_MAX
+    STOP_QUIET = 0.15
+    STOP_DRAIN_MAX = 1.0
+
+    def request_stop(self, reason: str) -> None:
+        """SIGINT/SIGTERM: take what has already reached this node's readers, then stop (the
+        file is finalized in ``close``, end record ``complete: false``)."""
+        self.get_logger().info(f"{reason}: stopping (taking the messages still arriving)")
+        self.finished = True
+        for timer in list(self.timers):
+            timer.cancel()
+        began = time.monotonic()
+        state = {"received": self.received, "at": began}
+
+        def drained() -> None:
+            now = time.monotonic()
+            if self.received != state["received"]:
+                state["received"], state["at"] = self.received, now
+            if now - state["at"] >= self.STOP_QUIET or now - began >= self.STOP_DRAIN_MAX:
+                timer.cancel()
+                if not self.done.done():
+                    self.done.set_result(0)
+        timer = self.create_timer(0.02, drained, clock=self._wall)
+
+    def stop_watchdog(self) -> float:
+        return self.STOP_DRAIN_MAX + self.close_timeout + 2.0
+
     def extra_values(self) -> dict:
         v = {"messages": self.writer.count, "samples": min(self.counts.values()),
              "events": self.events, "output": self.output, "dropped": self.dropped}

@@ -25,11 +25,11 @@ setup(
     entry_points={
         "console_scripts": [
             "hyst-adaptive = hyst_adaptive.cli:main",
-            "plant_node = hyst_adaptive.nodes.plant_node:main",
-            "actuator_node = hyst_adaptive.nodes.actuator_node:main",
-            "controller_node = hyst_adaptive.nodes.controller_node:main",
-            "fault_injector_node = hyst_adaptive.nodes.fault_injector_node:main",
-            "recorder_node = hyst_adaptive.nodes.recorder_node:main",
+            "plant_node = hyst_adaptive.stack.plant_node:main",
+            "actuator_node = hyst_adaptive.stack.actuator_node:main",
+            "controller_node = hyst_adaptive.stack.controller_node:main",
+            "fault_injector_node = hyst_adaptive.stack.fault_injector_node:main",
+            "recorder_node = hyst_adaptive.stack.recorder_node:main",
         ],
     },
 )

@@ -80,9 +80,9 @@ def main(argv=None) -> int:
     if args.bag:
         bag = Path(args.bag)
     else:
-        from hyst_adaptive.config import load_scenario
-        from hyst_adaptive.recording import write_simulation
-        from hyst_adaptive.simulator import simulate
+        from hyst_adaptive.core.config import load_scenario
+        from hyst_adaptive.record import write_simulation
+        from hyst_adaptive.core.simulator import simulate
         tmp = tempfile.TemporaryDirectory()
         bag = Path(tmp.name) / "paper_stuck.mcap"
         print("writing the paper run (config/paper_stuck.yaml) ...", file=sys.stderr)
@@ -90,19 +90,19 @@ def main(argv=None) -> int:
     # warm every import (sympy, rosbags, mcap_ros2) so that only the work is timed
     import mcap_ros2.decoder  # noqa: F401
     from hyst_adaptive.analysis.core import analyze_file
-    from hyst_adaptive.analysis.reader import read_columnar
-    from hyst_adaptive.config import Scenario  # noqa: F401
+    from hyst_adaptive.record import read_recording
+    from hyst_adaptive.core.config import Scenario  # noqa: F401
 
     dec, n_dec = timed(lambda: decode_all(bag), args.repeat)
     raw, n_raw = timed(lambda: iterate_raw(bag), args.repeat)
-    rd, rec = timed(lambda: read_columnar(bag), args.repeat)
+    rd, rec = timed(lambda: read_recording(bag), args.repeat)
     an, res = timed(lambda: analyze_file(bag), args.repeat)
     assert n_dec == n_raw == rec.message_count == res["messages"]
     nums = {
         "bag": str(bag), "file_size": bag.stat().st_size, "messages": n_dec,
         "samples": res["samples"],
         "decode_mcap_ros2_s": min(dec), "iterate_mcap_raw_s": min(raw),
-        "read_columnar_s": min(rd), "analyze_s": min(an),
+        "read_recording_s": min(rd), "analyze_s": min(an),
         "decode_all_runs_s": dec, "analyze_all_runs_s": an,
         "ratio_analyze_to_decode": min(an) / min(dec),
         "columnar_bytes": sum(tc.nbytes for tc in rec.topics.values()),
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     print(f"mcap decode (all)  : {nums['decode_mcap_ros2_s']:.3f} s   "
           f"(median {statistics.median(dec):.3f}; raw iteration without decoding "
           f"{nums['iterate_mcap_raw_s']:.3f} s)")
-    print(f"columnar read      : {nums['read_columnar_s']:.3f} s   "
+    print(f"columnar read      : {nums['read_recording_s']:.3f} s   "
           f"({nums['columnar_bytes'] / 1e6:.1f} MB of arrays, "
           f"{nums['bytes_per_float64_sample']:.1f} B per float64 sample incl. time stamps)")
     print(f"analyze (no plots) : {nums['analyze_s']:.3f} s   "

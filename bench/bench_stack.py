@@ -27,11 +27,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hyst_adaptive.config import load_scenario  # noqa: E402
-from hyst_adaptive.launcher import launch_stack  # noqa: E402
-from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_STATE, actuator_topic,  # noqa: E402
+from hyst_adaptive.core.config import load_scenario  # noqa: E402
+from hyst_adaptive.stack.launcher import launch_stack  # noqa: E402
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_STATE, actuator_topic,  # noqa: E402
                                      read_recording)
-from hyst_adaptive.simulator import simulate  # noqa: E402
+from hyst_adaptive.core.simulator import simulate  # noqa: E402
 
 CONFIG = ROOT / "config" / "paper_stuck.yaml"
 

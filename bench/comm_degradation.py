@@ -31,9 +31,9 @@ sys.path.insert(0, str(ROOT))
 from hyst_adaptive.analysis import analyze_file  # noqa: E402
 from hyst_adaptive.analysis.core import load_run  # noqa: E402
 from hyst_adaptive.analysis.links import true_tracking_error  # noqa: E402
-from hyst_adaptive.config import load_scenario  # noqa: E402
-from hyst_adaptive.recording import write_simulation  # noqa: E402
-from hyst_adaptive.simulator import simulate  # noqa: E402
+from hyst_adaptive.core.config import load_scenario  # noqa: E402
+from hyst_adaptive.record import write_simulation  # noqa: E402
+from hyst_adaptive.core.simulator import simulate  # noqa: E402
 
 T_FAULT = 5.0
 
@@ -59,7 +59,7 @@ def run_cell(sc, engine: str, tmp: Path, tag: str) -> dict:
     if engine == "simulate":
         write_simulation(simulate(sc), out)
     else:
-        from hyst_adaptive.launcher import launch_stack
+        from hyst_adaptive.stack.launcher import launch_stack
         cfg = tmp / f"{tag}.yaml"
         cfg.write_text(yaml.safe_dump(sc.to_dict(), sort_keys=False))
         launch_stack(cfg, mode="realtime", out=out, stream=None, summary=False)

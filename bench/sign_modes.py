@@ -17,9 +17,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hyst_adaptive.config import Scenario, load_scenario  # noqa: E402
-from hyst_adaptive.simulator import simulate  # noqa: E402
-from hyst_adaptive.summary import summarize  # noqa: E402
+from hyst_adaptive.core.config import Scenario, load_scenario  # noqa: E402
+from hyst_adaptive.core.simulator import simulate  # noqa: E402
+from hyst_adaptive.analysis.summary import summarize  # noqa: E402
 
 
 def row(label, sc: Scenario):

@@ -12,6 +12,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "paper_stuck.yaml"
+REALTIME_CONFIG = ROOT / "config" / "paper_stuck_realtime.yaml"
+#: boundary layer of the realtime end-to-end tests: those test the stack's plumbing (injection,
+#: crashes, stops, links), not its control quality (bench/), and must not depend on how much
+#: loop delay a loaded machine adds; tanh(z_n / 0.5) keeps the loop gain near 20/s, which
+#: tolerates tens of ms of delay
+TOLERANT_EPSILON = 0.5
 PYTHON = ROOT / ".venv" / "bin" / "python"
 
 _counter = itertools.count()
@@ -81,7 +87,7 @@ def spin_composed(ctx, nodes, extra=(), timeout=60.0):
     """Spin a composed stack (launcher.build_composed, the recorder last) plus ``extra`` nodes on
     one EventsExecutor until the recorder is done; always closes and destroys every node.
     Returns whether the recorder finished."""
-    from hyst_adaptive.nodes.base import make_executor
+    from hyst_adaptive.stack.base import make_executor
     ex = make_executor("events", ctx)
     for n in list(nodes) + list(extra):
         ex.add_node(n)
@@ -100,7 +106,7 @@ def spin_composed(ctx, nodes, extra=(), timeout=60.0):
 def composed_lockstep(ctx, sc, out, before_spin=None, timeout=60.0):
     """Build and run the lockstep stack for ``sc`` in-process, recording to ``out``;
     ``before_spin({role: node})`` may act on the nodes before the run."""
-    from hyst_adaptive.launcher import build_composed
+    from hyst_adaptive.stack.launcher import build_composed
     common = {"scenario": str(CONFIG), "mode": "lockstep", "executor": "events",
               "dt": sc.simulation.dt, "duration": sc.simulation.duration,
               "startup_timeout": 20.0}
@@ -145,3 +151,31 @@ def set_parameters(node: str, values: dict, timeout: float = 60.0) -> bool:
         return ok
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def tolerant_realtime_config(tmp_path, changes=None) -> Path:
+    """``paper_stuck_realtime.yaml`` with the delay-tolerant boundary layer (TOLERANT_EPSILON)
+    and ``changes`` (a dict merged into the scenario), written under ``tmp_path``."""
+    import yaml
+    d = yaml.safe_load(REALTIME_CONFIG.read_text())
+    d["controller"]["sign"] = {"mode": "tanh", "epsilon": TOLERANT_EPSILON}
+    for key, value in (changes or {}).items():
+        if isinstance(value, dict) and isinstance(d.get(key), dict):
+            d[key].update(value)
+        else:
+            d[key] = value
+    path = tmp_path / "realtime_tolerant.yaml"
+    path.write_text(yaml.safe_dump(d, sort_keys=False))
+    return path
+
+
+def plan_message(sc, horizon: int, faults=(), requested=None):
+    """A /faults/plan message as the injector publishes it (lockstep grid): ``faults``
+    (core ``Fault``s) accepted in order, samples up to ``horizon`` released."""
+    from hyst_adaptive import record as R
+    from hyst_adaptive.core.faultplan import FaultPlan
+    from hyst_adaptive.stack import messages as M
+    plan = FaultPlan(sc.m, sc.simulation.dt, horizon=horizon)
+    for f in faults:
+        plan.request(f, requested=requested)
+    return M.diag_array(0, R.plan_statuses(plan))

@@ -12,7 +12,7 @@ from hyst_adaptive.analysis.core import analyze_file, load_run, analyze_run
 from hyst_adaptive.analysis.report import format_run, write_report
 from hyst_adaptive.analysis.synth import drop_messages, short_scenario, simulate_to
 from hyst_adaptive.cli import main
-from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS,
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS,
                                      TOPIC_STATE, TOPIC_TRACKING_ERROR, actuator_topic,
                                      write_simulation)
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from hyst_adaptive.analysis.core import SCHEMA_VERSION, analyze_file
-from hyst_adaptive.analysis.reader import read_columnar
+from hyst_adaptive.record import read_recording
 from hyst_adaptive.analysis.synth import short_scenario, simulate_to
 from hyst_adaptive.cli import main
-from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_STATE,
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_STATE,
                                      TOPIC_TRACKING_ERROR, actuator_topic, write_simulation)
-from hyst_adaptive.summary import summarize
+from hyst_adaptive.analysis.summary import summarize
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +86,7 @@ def test_analyze_json_matches_simulator_summary(run, capsys):
 
 def test_columnar_reader_matches_simulation(run):
     _, bag, res = run
-    rec = read_columnar(bag)
+    rec = read_recording(bag)
     assert not rec.truncated and rec.end["complete"] == "true"
     np.testing.assert_array_equal(rec[TOPIC_TRACKING_ERROR].values, res.z)
     np.testing.assert_array_equal(rec[TOPIC_COMMAND].values, res.uc)
@@ -180,21 +180,21 @@ def test_theorem_check_lists_interval_where_V_rises(run, tmp_path):
 
 def test_progress_is_reported(run):
     import io
-    from hyst_adaptive.cli_analysis import _byte_progress
+    from hyst_adaptive.cli.analysis import _byte_progress
     _, bag, _ = run
     calls = []
-    read_columnar(bag, progress=lambda done, total: calls.append((done, total)))
+    read_recording(bag, progress=lambda done, total: calls.append((done, total)))
     size = bag.stat().st_size
     assert calls and calls[-1] == (size, size)
     assert all(0 < d <= t == size for d, t in calls)
     buf = io.StringIO()
     rep = _byte_progress("run.mcap", stream=buf, every=0.0, min_size=0)
     rep(size // 2, size)
-    read_columnar(bag, progress=rep)
+    read_recording(bag, progress=rep)
     text = buf.getvalue()
     assert "reading run.mcap:  50.0 %" in text and "reading run.mcap: 100.0 %" in text
     quiet = io.StringIO()                     # small files: no progress lines at all
-    read_columnar(bag, progress=_byte_progress("run.mcap", stream=quiet))
+    read_recording(bag, progress=_byte_progress("run.mcap", stream=quiet))
     assert quiet.getvalue() == ""
 
 

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from hyst_adaptive import metrics as M
+from hyst_adaptive.analysis import metrics as M
 
 
 def test_sine_rms_is_amplitude_over_sqrt2():

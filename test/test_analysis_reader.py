@@ -4,9 +4,9 @@ import pytest
 from mcap.writer import CompressionType, Writer as McapWriter
 
 from hyst_adaptive.analysis.core import analyze_file
-from hyst_adaptive.analysis.reader import read_columnar, read_raw_messages
+from hyst_adaptive.record import read_recording, read_raw_messages
 from hyst_adaptive.analysis.synth import short_scenario, simulate_to
-from hyst_adaptive.recording import (END_METADATA_NAME, JOINT_STATE, METADATA_NAME,
+from hyst_adaptive.record import (END_METADATA_NAME, JOINT_STATE, METADATA_NAME,
                                      TOPIC_COMMAND, TOPIC_TRACKING_ERROR, joint_state, msgdef,
                                      typestore)
 
@@ -52,7 +52,7 @@ def test_layouts_decode_identically(bag, tmp_path, variant):
           "uncompressed": dict(compression=CompressionType.NONE),
           "small_chunks": dict(chunk_size=1024)}[variant]
     other = _rewrite(path, tmp_path / f"{variant}.mcap", **kw)
-    a, b = read_columnar(path), read_columnar(other)
+    a, b = read_recording(path), read_recording(other)
     assert not b.truncated and b.message_count == a.message_count
     for topic, tc in a.topics.items():
         np.testing.assert_array_equal(b[topic].log_ns, tc.log_ns)
@@ -68,7 +68,7 @@ def test_truncated_unchunked_reads_every_complete_message(bag, tmp_path):
     data = full.read_bytes()
     cut = tmp_path / "flat_cut.mcap"
     cut.write_bytes(data[:len(data) // 2])
-    rec = read_columnar(cut)
+    rec = read_recording(cut)
     assert rec.truncated and "cut off" in rec.truncation["reason"]
     n = rec[TOPIC_TRACKING_ERROR].count
     assert 0.4 * res.samples < n < 0.6 * res.samples
@@ -90,7 +90,7 @@ def test_message_with_other_layout_is_decoded_by_name(bag, tmp_path):
             return ser(msg, JOINT_STATE).tobytes()
         return data
     other = _rewrite(path, tmp_path / "odd.mcap", tamper=tamper)
-    tc = read_columnar(other)[TOPIC_COMMAND]
+    tc = read_recording(other)[TOPIC_COMMAND]
     assert tc.irregular == 2
     np.testing.assert_array_equal(tc.values, res.uc)
 
@@ -116,7 +116,7 @@ def test_agrees_with_the_mcap_library_message_by_message(bag):
     """Every message the mcap package's reader yields is in the columns, with its times."""
     from mcap.reader import make_reader
     path, _ = bag
-    rec = read_columnar(path)
+    rec = read_recording(path)
     seen = {}
     with open(path, "rb") as fh:
         reader = make_reader(fh)

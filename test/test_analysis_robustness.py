@@ -7,10 +7,10 @@ import pytest
 from mcap.writer import Writer as McapWriter
 
 from hyst_adaptive.analysis.core import analyze_file
-from hyst_adaptive.analysis.reader import read_columnar
+from hyst_adaptive.record import read_recording
 from hyst_adaptive.analysis.synth import short_scenario, simulate_to, write_stamped
 from hyst_adaptive.cli import main
-from hyst_adaptive.recording import TOPIC_COMMAND, TOPIC_TRACKING_ERROR, RecordingError
+from hyst_adaptive.record import TOPIC_COMMAND, TOPIC_TRACKING_ERROR, RecordingError
 
 
 @pytest.fixture(scope="module")
@@ -43,8 +43,8 @@ def test_truncated_recording_is_analysed_as_far_as_it_goes(bag, tmp_path, fracti
     assert 0 < r["samples"] < res.samples
     assert r["t_end"] == pytest.approx(res.t[r["samples"] - 1])
     # values up to the cut are the full run's values
-    full = read_columnar(path)
-    part = read_columnar(cut)
+    full = read_recording(path)
+    part = read_recording(cut)
     n = part[TOPIC_TRACKING_ERROR].count
     assert (part[TOPIC_TRACKING_ERROR].values == full[TOPIC_TRACKING_ERROR].values[:n]).all()
     # CLI: exit 0, says truncated and where, in the table, the JSON and the report
@@ -61,7 +61,7 @@ def test_cut_inside_the_first_chunk_is_a_clear_error(bag, tmp_path):
     data = path.read_bytes()
     cut = tmp_path / "cut15.mcap"
     cut.write_bytes(data[:int(len(data) * 0.15)])   # metadata complete, first chunk cut off
-    rec = read_columnar(cut)
+    rec = read_recording(cut)
     assert rec.truncated and rec.message_count == 0 and "cut off" in rec.truncation["reason"]
     assert rec.metadata and 0 < rec.truncation["offset"] < len(data) * 0.15
     with pytest.raises(RecordingError, match="lacks topic.*truncated at byte .*chunk cut off"):
@@ -118,7 +118,7 @@ def test_wrong_files_give_clear_errors(tmp_path, capsys):
 
 def test_missing_topic_is_named(bag, tmp_path):
     _, res = bag
-    from hyst_adaptive.recording import TOPIC_CLOCK, TOPIC_ESTIMATES, TOPIC_STATE, actuator_topic
+    from hyst_adaptive.record import TOPIC_CLOCK, TOPIC_ESTIMATES, TOPIC_STATE, actuator_topic
     keep = {TOPIC_CLOCK, TOPIC_STATE, TOPIC_TRACKING_ERROR, TOPIC_ESTIMATES,
             actuator_topic(1), actuator_topic(2)}
     p = write_stamped(tmp_path / "nocmd.mcap", res, topics=keep)
@@ -143,7 +143,7 @@ def test_diverged_and_nonfinite_runs_are_not_bounded(bag, tmp_path, capsys):
 
     import numpy as np
 
-    from hyst_adaptive.recording import write_simulation
+    from hyst_adaptive.record import write_simulation
     _, res = bag
     div = copy.copy(res)
     div.diverged_at = 3.5
@@ -171,7 +171,7 @@ def test_growth_rule_flags_exponential_not_linear_drift(bag, tmp_path):
 
     import numpy as np
 
-    from hyst_adaptive.recording import write_simulation
+    from hyst_adaptive.record import write_simulation
     _, res = bag
     names = res.estimate_names
     drift = copy.copy(res)

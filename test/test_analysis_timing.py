@@ -3,8 +3,8 @@ import pytest
 
 from hyst_adaptive.analysis.core import analyze_file
 from hyst_adaptive.analysis.synth import short_scenario, write_stamped
-from hyst_adaptive.recording import TOPIC_COMMAND, TOPIC_STATE
-from hyst_adaptive.simulator import simulate
+from hyst_adaptive.record import TOPIC_COMMAND, TOPIC_STATE
+from hyst_adaptive.core.simulator import simulate
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def test_latency_from_publish_stamps(result, tmp_path):
 
 
 def test_no_latency_for_sim_time_recordings(result, tmp_path):
-    from hyst_adaptive.recording import write_simulation
+    from hyst_adaptive.record import write_simulation
     p = write_simulation(result, tmp_path / "sim.mcap")
     lat = analyze_file(p)["timing"]["latency"]
     assert lat["available"] is False and "sim-time" in lat["reason"]

@@ -11,11 +11,11 @@ import math
 import numpy as np
 import pytest
 
-from hyst_adaptive.backstepping import BacksteppingDesign
-from hyst_adaptive.config import Scenario
-from hyst_adaptive.controller import AdaptiveController, sign_function
-from hyst_adaptive.plant import StrictFeedbackPlant
-from hyst_adaptive.reference import Reference
+from hyst_adaptive.core.backstepping import BacksteppingDesign
+from hyst_adaptive.core.config import Scenario
+from hyst_adaptive.core.controller import AdaptiveController, sign_function
+from hyst_adaptive.core.plant import StrictFeedbackPlant
+from hyst_adaptive.core.reference import Reference
 
 ACT = {"alpha": 1.0, "c": 3.1635, "B1": 0.345}
 NO_ROBUST = {"dead_zone": 0.0, "sigma": 0.0, "kappa_max": None}
@@ -244,7 +244,7 @@ def test_robust_modifications(robust, check):
 def test_ideal_kappa_reproduces_alpha():
     """With the ideal kappa of (32) the m actuator channels deliver exactly alpha (eq. 31, in its
     consistent form with rho_i and the stuck terms): sum_i b_i beta_i (rho_i c_i u_ci + u_ki)."""
-    from hyst_adaptive.lyapunov import ideal_kappa
+    from hyst_adaptive.core.lyapunov import ideal_kappa
     sc = paper_scenario()
     c = [a.c for a in sc.actuators]
     b = sc.plant.b

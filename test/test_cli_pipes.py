@@ -37,7 +37,7 @@ def test_closed_pipe_is_quiet(args):
 
 
 def test_closed_pipe_still_completes_the_recording(tmp_path):
-    from hyst_adaptive.recording import read_recording
+    from hyst_adaptive.record import read_recording
     out = tmp_path / "run.mcap"
     rc, text, err = _through_head(["simulate", str(CONFIG), "--duration", "2", "--out", str(out)])
     assert rc == 0 and "Traceback" not in text + err, (text, err)

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hyst_adaptive import cli
-from hyst_adaptive.config import ConfigError, Scenario, load_scenario
+from hyst_adaptive.cli import app as cli
+from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "config" / "paper_stuck.yaml"

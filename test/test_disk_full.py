@@ -23,8 +23,9 @@ import time
 import pytest
 from mcap.writer import MCAP0_MAGIC
 
-from hyst_adaptive import recording as R
-from hyst_adaptive.analysis.reader import read_columnar
+from hyst_adaptive import record as R
+from hyst_adaptive.record import writer as writer_module
+from hyst_adaptive.record import read_recording
 from stack_support import CONFIG, ctx, isolate  # noqa: F401  (ctx: fixture; rclpy only in it)
 
 ENOSPC_TEXT = os.strerror(errno.ENOSPC)            # "No space left on device"
@@ -94,10 +95,10 @@ def test_salvage_after_enospc(tmp_path, monkeypatch, room):
     if room == "no room at all":
         def full(*a):
             raise OSError(errno.ENOSPC, ENOSPC_TEXT)
-        monkeypatch.setattr(R.os, "pwrite", full)
+        monkeypatch.setattr(writer_module.os, "pwrite", full)
     ended = w.salvage({"complete": "false", "reason": f"write failed: {ENOSPC_TEXT}"})
     assert w.salvage({}) is False                  # once only
-    rec = read_columnar(out)
+    rec = read_recording(out)
     assert rec.message_count == synced             # exactly what was synced, nothing half
     assert rec[R.TOPIC_STATE].count == synced
     if room == "end record fits":
@@ -131,10 +132,10 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from hyst_adaptive.config import load_scenario
-    from hyst_adaptive.nodes import messages as M
-    from hyst_adaptive.nodes.base import ERROR
-    from hyst_adaptive.nodes.recorder_node import WRITE_FAILED, RecorderNode
+    from hyst_adaptive.core.config import load_scenario
+    from hyst_adaptive.stack import messages as M
+    from hyst_adaptive.stack.base import ERROR
+    from hyst_adaptive.stack.recorder_node import WRITE_FAILED, RecorderNode
 
     out = tmp_path / "run.mcap"
     params = {"scenario": str(CONFIG), "mode": "lockstep", "duration": 3.0, "output": str(out),
@@ -144,7 +145,7 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
     listener = Node("listener", context=ctx)
     reports = []
     listener.create_subscription(
-        DiagnosticArray, M.TOPIC_DIAGNOSTICS,
+        DiagnosticArray, R.TOPIC_DIAGNOSTICS,
         lambda m: reports.extend(s for s in m.status if s.hardware_id == "recorder"), M.DIAG_QOS)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -186,7 +187,7 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
         ex.shutdown()
         node.destroy_node()
         listener.destroy_node()
-    rec = read_columnar(out)
+    rec = read_recording(out)
     assert not rec.truncated and rec.message_count == 100
     assert rec.end["complete"] == "false" and rec.end["lost_messages"] == "50"
     assert rec.end["errno"] == errno.errorcode[code] and text in rec.end["reason"]
@@ -238,8 +239,8 @@ def _fill(directory) -> int:
 def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
     pytest.importorskip("rclpy")
     from hyst_adaptive.analysis.core import analyze_file
-    from hyst_adaptive.launcher import WRITE_FAILED, estimate_recording_bytes, launch_stack
-    from hyst_adaptive.config import load_scenario
+    from hyst_adaptive.stack.launcher import WRITE_FAILED, estimate_recording_bytes, launch_stack
+    from hyst_adaptive.core.config import load_scenario
 
     isolate(monkeypatch)
     out = tiny_disk / "run.mcap"
@@ -284,7 +285,7 @@ def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
     t_fail, t_kept, lost = float(m["t"]), float(m["t_kept"]), int(m["lost"])
     assert lost > 0 and 0.2 < t_kept <= t_fail < RUN / 2
     r = analyze_file(out)
-    rec = read_columnar(out)
+    rec = read_recording(out)
     assert rec.message_count == int(m["kept"])
     assert not r["complete"] and r["samples"] > 100
     # samples up to the last synced chunk: at most ~flush_period (0.25 s, paced 1:1) before

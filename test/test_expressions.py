@@ -1,4 +1,4 @@
-"""The safe expression parser (hyst_adaptive.expressions).
+"""The safe expression parser (hyst_adaptive.core.expressions).
 
 Scenario files carry the plant's functions as text; the parser must accept exactly numbers,
 whitelisted symbols/functions and arithmetic, and reject everything else with a message that
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from hyst_adaptive.expressions import (FUNCTIONS, T, ExpressionError, compile_scalar,
+from hyst_adaptive.core.expressions import (FUNCTIONS, T, ExpressionError, compile_scalar,
                                        parse_expression, state_symbols)
 
 X = state_symbols(3)

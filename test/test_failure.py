@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from hyst_adaptive.failure import FailureState, Fault, FaultBook, FaultError, check_faults
+from hyst_adaptive.core.failure import FailureState, Fault, FaultError, check_faults
+from hyst_adaptive.core.faultplan import FaultPlan, activation_step
 
 
 # ----------------------------------------------------------------------------- Fault
@@ -111,9 +112,14 @@ def test_failure_state_fails_only_once():
     assert (st.rho, st.u_stuck, st.health) == (0.5, 0.0, "loss")   # unchanged
 
 
-# ----------------------------------------------------------------------------- FaultBook
-def _snapshot(book):
-    return copy.deepcopy((book.accepted, book._pending, book.health()))
+# ----------------------------------------------------------------------------- FaultPlan
+def _snapshot(plan):
+    return copy.deepcopy((plan.entries, plan.health(), plan.generation))
+
+
+def _due_faults(plan, k_max):
+    """The faults in the order a run up to sample k_max applies them."""
+    return [e.fault for k in range(k_max + 1) for e in plan.due_at_step(k)]
 
 
 @pytest.mark.parametrize("existing, new, message", [
@@ -122,56 +128,77 @@ def _snapshot(book):
     ([], Fault.loss(3, 1.0, 0.5), r"actuator 3 does not exist"),
     ([Fault.stuck(2, 5.0, 1.0)], Fault.stuck(1, 0.5, 1.0), r"2 of 2 actuators fail totally"),
 ])
-def test_faultbook_request_refused_changes_nothing(existing, new, message):
-    book = FaultBook(2, existing)
-    before = _snapshot(book)
+def test_faultplan_request_refused_changes_nothing(existing, new, message):
+    plan = FaultPlan(2, 0.1, existing)
+    before = _snapshot(plan)
     with pytest.raises(FaultError, match=r"^fault request.*" + message):
-        book.request(new, now=0.7)
-    assert _snapshot(book) == before
-    # and the pending faults still come out as before
-    assert book.due(100.0) == sorted(existing, key=lambda f: f.time)
+        plan.request(new, now=0.7)
+    assert _snapshot(plan) == before
+    # and the accepted faults still take effect as before
+    assert _due_faults(plan, 1000) == sorted(existing, key=lambda f: f.time)
 
 
-def test_faultbook_schedule_is_validated():
+def test_faultplan_schedule_is_validated():
     with pytest.raises(FaultError, match=r"already fails"):
-        FaultBook(2, [Fault.loss(1, 1.0, 0.5), Fault.loss(1, 2.0, 0.2)])
+        FaultPlan(2, 0.1, [Fault.loss(1, 1.0, 0.5), Fault.loss(1, 2.0, 0.2)])
 
 
-def test_faultbook_due_order_and_once():
+def test_faultplan_due_order_and_once():
     sched = [Fault.stuck(3, 5.0, 1.0), Fault.loss(1, 1.0, 0.5), Fault.loss(2, 2.0, 0.3),
              Fault.loss(4, 2.0, 0.7)]
-    book = FaultBook(4, sched)
-    assert book.due(0.999) == []
-    assert book.due(1.0) == [sched[1]]
-    assert book.due(1.0) == []                       # returned only once
-    got = book.due(4.0)
-    assert got == [sched[2], sched[3]]               # time order; ties keep insertion order
-    assert book.due(5.0 - 1e-10) == [sched[0]]       # round-off tolerance of t = k dt
-    assert book.due(1e9) == []
+    plan = FaultPlan(4, 0.5, sched)
+    assert [plan.due_at_step(k) for k in range(2)] == [[], []]        # t = 0, 0.5
+    assert [e.fault for e in plan.due_at_step(2)] == [sched[1]]       # t = 1.0
+    assert [e.fault for e in plan.due_at_step(4)] == [sched[2], sched[3]]  # ties: acceptance
+    assert [e.fault for e in plan.due_at_step(10)] == [sched[0]]
+    assert _due_faults(plan, 100) == [sched[1], sched[2], sched[3], sched[0]]   # each once
 
 
-def test_faultbook_due_round_off():
-    # t_k = k * dt computed in floats: 0.1 * 3 = 0.30000000000000004 > 0.3 but also 0.3 ~ 3 * 0.1
-    book = FaultBook(2, [Fault.loss(1, 3 * 0.1, 0.5)])
-    assert book.due(0.3) != []
+@pytest.mark.parametrize("t, dt, k", [
+    (2.0, 0.001, 2000), (2.0000000001, 0.001, 2000),       # within the 1e-9 s tolerance
+    (2.0004, 0.001, 2001), (2.0006, 0.001, 2001),           # off the grid: the next sample
+    (1.9996, 0.001, 2000), (5.0 - 1e-10, 0.5, 10), (0.0, 0.001, 0),
+    (3 * 0.1, 0.1, 3), (0.3, 0.1, 3),                         # t_k = k dt round-off
+])
+def test_activation_is_the_first_sample_at_or_after_the_fault(t, dt, k):
+    assert activation_step(t, dt) == k
+    plan = FaultPlan(2, dt, [Fault.loss(1, t, 0.5)])
+    assert plan.entries[0].step == k and plan.due_at_step(k)
 
 
-def test_faultbook_runtime_request_in_the_past_is_moved_to_now():
-    book = FaultBook(2, [Fault.loss(1, 10.0, 0.5)])
-    got = book.request(Fault.stuck(2, 0.0, 2.5, source="service"), now=3.25)
-    assert (got.time, got.actuator, got.u_stuck, got.source) == (3.25, 2, 2.5, "service")
-    future = FaultBook(2).request(Fault.loss(1, 8.0, 0.2), now=3.0)
-    assert future.time == 8.0                        # a future request keeps its time
-    assert book.due(3.25) == [got]
-    assert book.due(10.0)[0].actuator == 1
+def test_faultplan_runtime_request_in_the_past_is_moved_to_now():
+    plan = FaultPlan(2, 0.25, [Fault.loss(1, 10.0, 0.5)])
+    got = plan.request(Fault.stuck(2, 0.0, 2.5, source="service"), now=3.25)
+    assert (got.fault.time, got.actuator, got.u_stuck, got.source) == (3.25, 2, 2.5, "service")
+    assert got.requested_time == 0.0
+    future = FaultPlan(2, 0.25).request(Fault.loss(1, 8.0, 0.2), now=3.0)
+    assert future.fault.time == 8.0                  # a future request keeps its time
+    assert plan.due_at_step(13) == [got]             # t = 3.25
+    assert plan.due_at_step(40)[0].actuator == 1
 
 
-def test_faultbook_health():
-    book = FaultBook(3, [Fault.loss(2, 1.0, 0.4)])
-    book.request(Fault.stuck(3, 2.0, -1.5, source="service"))
-    h = book.health()
+def test_faultplan_health():
+    plan = FaultPlan(3, 0.1, [Fault.loss(2, 1.0, 0.4)])
+    plan.request(Fault.stuck(3, 2.0, -1.5, source="service"))
+    h = plan.health()
     assert [r["state"] for r in h] == ["normal", "loss", "stuck"]
     assert [r["rho"] for r in h] == [1.0, 0.4, 0.0]
     assert [r["u_stuck"] for r in h] == [0.0, 0.0, -1.5]
     assert [r["source"] for r in h] == [None, "schedule", "service"]
     assert [r["time"] for r in h] == [None, 1.0, 2.0]
+
+
+def test_faultplan_entry_in_force_and_repair():
+    plan = FaultPlan(2, 0.1, [Fault.stuck(2, 1.0, 4.5)])
+    assert plan.active(2, step=9) is None and plan.active(2, step=10).u_stuck == 4.5
+    assert plan.active(2, time=0.95) is None and plan.active(2, time=1.0) is not None
+    rep = plan.repair(2, now=2.0)
+    assert (rep.repaired_step, rep.repaired_time) == (20, 2.0)
+    assert plan.active(2, step=19) is not None and plan.active(2, step=20) is None
+    assert plan.in_force == [] and plan.events_up_to(100) == 2        # failure + repair
+    with pytest.raises(FaultError, match="nothing to repair"):
+        plan.repair(2, now=3.0)
+    again = plan.request(Fault.loss(2, 3.0, 0.5, source="service"))  # test rig: fails again
+    assert plan.active(2, step=30) == again
+    realtime = FaultPlan(2, 0.1, [Fault.loss(1, 1.04, 0.5)], grid=False)
+    assert realtime.entries[0].time == 1.04 and realtime.entries[0].step == 11

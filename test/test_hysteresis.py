@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from hyst_adaptive.actuator import HystereticActuator
-from hyst_adaptive.config import ActuatorConfig
-from hyst_adaptive.failure import Fault, FaultError
-from hyst_adaptive.hysteresis import BacklashHysteresis, hysteresis_step
+from hyst_adaptive.core.actuator import HystereticActuator
+from hyst_adaptive.core.config import ActuatorConfig
+from hyst_adaptive.core.failure import Fault, FaultError
+from hyst_adaptive.core.hysteresis import BacklashHysteresis, hysteresis_step
 
 PAPER = dict(alpha=1.0, c=3.1635, B1=0.345)
 PARAMS = [

@@ -1,4 +1,4 @@
-"""Link faults and the stale-input policy, without ROS (hyst_adaptive.links and simulate)."""
+"""Link faults and the stale-input policy, without ROS (hyst_adaptive.core.links and simulate)."""
 from __future__ import annotations
 
 import math
@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from hyst_adaptive.config import ConfigError, load_scenario
-from hyst_adaptive.links import (CommConfig, LinkBook, LinkError, LinkFault, LinkReceiver,
+from hyst_adaptive.core.config import ConfigError, load_scenario
+from hyst_adaptive.core.links import (CommConfig, LinkBook, LinkError, LinkFault, LinkReceiver,
                                  link_index, link_names)
-from hyst_adaptive.simulator import simulate
+from hyst_adaptive.core.simulator import simulate
 from stack_support import CONFIG
 
 MS = 1_000_000
@@ -205,7 +205,7 @@ def test_command_outage_moves_the_actuator_to_its_safe_command():
                 faults=[{"link": "controller_to_actuator_1", "time": 1.0, "duration": 0.3,
                          "outage": True}])
     res = simulate(sc)
-    from hyst_adaptive.hysteresis import BacklashHysteresis
+    from hyst_adaptive.core.hysteresis import BacklashHysteresis
     a = sc.actuators[0]
     # replay actuator 1's input: command, held command, then the safe 0 from 1.0235 s on
     k0 = int(round(1.0 / sc.simulation.dt))
@@ -231,14 +231,14 @@ def test_same_seed_same_run_other_seed_other_losses():
 
 
 def test_link_events_survive_the_recording(tmp_path):
-    from hyst_adaptive.recording import read_recording, write_simulation
+    from hyst_adaptive.record import read_recording, write_simulation
     res = simulate(_short(faults=[{"link": "plant_to_controller", "time": 0.5, "duration": 0.2,
                                    "drop": 0.6}]))
     write_simulation(res, tmp_path / "l.mcap")
     rec = read_recording(tmp_path / "l.mcap")
     assert len(rec.link_events) == len(res.link_events) > 3
     for got, want in zip(rec.link_events, res.link_events):
-        assert got.keys() == want.keys()
+        assert got.keys() >= want.keys()          # (the reader adds log_ns, level, message)
         for k, v in want.items():
             if isinstance(v, float):
                 np.testing.assert_allclose(got[k], v, rtol=0, atol=1e-9)
@@ -263,7 +263,7 @@ def test_inject_link_arguments_are_checked_before_any_call(argv, match, capsys):
 
 
 def test_faults_listing_shows_links():
-    from hyst_adaptive.cli_stack import _format_health
+    from hyst_adaptive.cli.stack import _format_health
     h = {"t": 6.0, "mode": "realtime", "refused_requests": 0, "actuators": [
         {"actuator": 1, "state": "normal"}],
         "links": [dict(LinkFault("plant_to_controller", 5.0, 2.0, drop=0.3).to_dict(),
@@ -279,7 +279,7 @@ def test_analysis_reports_stale_time_per_link_and_draws_it(tmp_path):
     from hyst_adaptive.analysis import analyze_file
     from hyst_adaptive.analysis.core import load_run
     from hyst_adaptive.analysis.figures import plot_recording
-    from hyst_adaptive.recording import write_simulation
+    from hyst_adaptive.record import write_simulation
     sc = _short(hold_for=0.05, faults=[{"link": "plant_to_controller", "time": 1.0,
                                         "duration": 0.3, "outage": True}])
     res = simulate(sc)

@@ -12,7 +12,8 @@ import yaml
 
 pytest.importorskip("rclpy")
 
-from stack_support import CONFIG, PYTHON, env_for, isolate, set_parameters  # noqa: E402
+from stack_support import (CONFIG, PYTHON, env_for, isolate, set_parameters,  # noqa: E402
+                           tolerant_realtime_config)
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -37,7 +38,7 @@ def _inject(report: dict, key: str, dom: int, args: list) -> None:
 
 
 def _scenario(tmp_path):
-    d = yaml.safe_load((CONFIG.parent / "paper_stuck_realtime.yaml").read_text())
+    d = yaml.safe_load(tolerant_realtime_config(tmp_path).read_text())
     d["name"] = "links_e2e"
     d["simulation"].update(dt=0.002, duration=12.0)
     d["communication"] = {"hold_for": HOLD, "safe_command": [0.0, 0.0], "faults": [
@@ -50,8 +51,8 @@ def _scenario(tmp_path):
 
 def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     from hyst_adaptive.analysis import analyze_file
-    from hyst_adaptive.launcher import launch_stack
-    from hyst_adaptive.recording import TOPIC_COMMAND, read_recording
+    from hyst_adaptive.stack.launcher import launch_stack
+    from hyst_adaptive.record import TOPIC_COMMAND, read_recording
     dom = isolate(monkeypatch)
     out = tmp_path / "links.mcap"
     report = {}
@@ -114,11 +115,11 @@ def test_lockstep_runtime_injection_across_processes_equals_simulate(tmp_path, m
     """Six processes in paced lockstep; an actuator fault and a link fault requested mid-run with
     `hyst-adaptive inject` land on deterministic samples: the recording equals `simulate` of the
     scenario with both faults scheduled where the recorded events say they took effect."""
-    from hyst_adaptive.config import load_scenario
-    from hyst_adaptive.launcher import launch_stack
-    from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
+    from hyst_adaptive.core.config import load_scenario
+    from hyst_adaptive.stack.launcher import launch_stack
+    from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
                                          read_recording)
-    from hyst_adaptive.simulator import simulate
+    from hyst_adaptive.core.simulator import simulate
     dom = isolate(monkeypatch)
     out = tmp_path / "lockstep.mcap"
     report = {}

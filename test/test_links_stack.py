@@ -11,7 +11,7 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 
-from hyst_adaptive.config import load_scenario  # noqa: E402
+from hyst_adaptive.core.config import load_scenario  # noqa: E402
 from stack_support import CONFIG, composed_lockstep, ctx, isolate  # noqa: E402,F401
 
 pytestmark = pytest.mark.timeout(180)
@@ -30,14 +30,14 @@ def _scenario(link_faults, duration=0.6, **comm):
 
 
 def _run_composed(ctx, sc, before_spin=None):
-    from hyst_adaptive.recording import read_recording
+    from hyst_adaptive.record import read_recording
     out = Path(tempfile.mkdtemp()) / "links.mcap"
     composed_lockstep(ctx, sc, out, before_spin, timeout=90)
     return read_recording(out)
 
 
 def _assert_equal_to_simulate(rec, ref):
-    from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
+    from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
                                          actuator_topic)
     assert rec[TOPIC_TRACKING_ERROR].values.shape == ref.z.shape
     np.testing.assert_array_equal(rec[TOPIC_TRACKING_ERROR].values, ref.z)
@@ -58,7 +58,7 @@ def _assert_equal_to_simulate(rec, ref):
 
 
 def test_scheduled_link_faults_lockstep_equals_simulate(ctx):
-    from hyst_adaptive.simulator import simulate
+    from hyst_adaptive.core.simulator import simulate
     sc = _scenario(LINK_FAULTS)
     ref = simulate(sc)
     kinds = {e["state"] for e in ref.link_events if e["event"] == "state"}
@@ -71,7 +71,7 @@ def test_scheduled_link_faults_lockstep_equals_simulate(ctx):
 def test_link_fault_requested_from_the_injector_equals_the_scheduled_one(ctx):
     """A service-style request (parameters set atomically on /fault_injector) before the run
     lands exactly where the same fault in the schedule does."""
-    from hyst_adaptive.simulator import simulate
+    from hyst_adaptive.core.simulator import simulate
     # lockstep releases 200 samples (0.2 s) ahead: a request for t >= 0.201 s lands exactly
     req = {"link": "plant_to_controller", "time": 0.3, "duration": 0.1, "drop": 0.7,
            "delay": 0.002}
@@ -100,7 +100,7 @@ def test_link_fault_requested_from_the_injector_equals_the_scheduled_one(ctx):
       "plant_to_controller.duration": 0.1}, "overlap"),
 ])
 def test_bad_link_requests_are_refused_with_the_reason(ctx, params, match):
-    from hyst_adaptive.nodes.fault_injector_node import FaultInjectorNode
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
     sc = _scenario([{"link": "plant_to_controller", "time": 0.3, "duration": 0.1, "drop": 0.2}])
     inj = FaultInjectorNode(scenario=sc, context=ctx, parameter_overrides=[
         Parameter("scenario", value=str(CONFIG))])
@@ -115,7 +115,7 @@ def test_bad_link_requests_are_refused_with_the_reason(ctx, params, match):
 
 
 def test_clearing_a_link_ends_its_fault_now(ctx):
-    from hyst_adaptive.nodes.fault_injector_node import FaultInjectorNode
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
     sc = _scenario([{"link": "controller_to_actuator_2", "time": 0.0, "drop": 0.3}])
     inj = FaultInjectorNode(scenario=sc, context=ctx, parameter_overrides=[
         Parameter("scenario", value=str(CONFIG))])

@@ -4,7 +4,7 @@ Inside each interval between failures, (34) gives dV_j/dt <= -sum_k K_k z_k^2, s
 
     W(t) = V_j(t) + int_0^t sum_k K_k z_k(s)^2 ds
 
-must be non-increasing (hyst_adaptive.lyapunov.lyapunov_trace; it may jump at a failure, where
+must be non-increasing (hyst_adaptive.core.lyapunov.lyapunov_trace; it may jump at a failure, where
 the ideal kappa and S_j change). The theorem assumes continuous time and ideal switching, so the
 runs use controller.sign.mode = "sign" and a small step. What remains is discretization error:
 with a sampled sign the loop chatters in a band of width O(dt) around z_n = 0 and kappa_hat, D_hat
@@ -23,11 +23,11 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from hyst_adaptive.backstepping import BacksteppingDesign
-from hyst_adaptive.config import Scenario
-from hyst_adaptive.expressions import T, state_symbols
-from hyst_adaptive.lyapunov import disturbance_bound, ideal_kappa, lyapunov_trace
-from hyst_adaptive.simulator import simulate
+from hyst_adaptive.core.backstepping import BacksteppingDesign
+from hyst_adaptive.core.config import Scenario
+from hyst_adaptive.core.expressions import T, state_symbols
+from hyst_adaptive.core.lyapunov import disturbance_bound, ideal_kappa, lyapunov_trace
+from hyst_adaptive.core.simulator import simulate
 
 ACT = {"alpha": 1.0, "c": 3.1635, "B1": 0.345, "uc0": 0.0, "v0": 0.0}   # Section IV hysteresis
 DURATION = 2.0

@@ -32,9 +32,9 @@ import yaml
 
 pytest.importorskip("rclpy")
 
-from hyst_adaptive.config import load_scenario  # noqa: E402
-from hyst_adaptive.launcher import _stop_all, node_specs  # noqa: E402
-from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_TRACKING_ERROR,  # noqa: E402
+from hyst_adaptive.core.config import load_scenario  # noqa: E402
+from hyst_adaptive.stack.launcher import _stop_all, node_specs  # noqa: E402
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_TRACKING_ERROR,  # noqa: E402
                                      actuator_topic, read_recording)
 from stack_support import CONFIG, PYTHON, ROOT, fresh_domain  # noqa: E402
 
@@ -216,7 +216,7 @@ def _roles(scenario):
 def test_lockstep_across_hosts_equals_simulate(netns_ok, tmp_path, discovery, duration):
     """multicast: SPDP over multicast on the links (ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET);
     static: multicast off on every link, discovery only through ROS_STATIC_PEERS."""
-    from hyst_adaptive.simulator import simulate
+    from hyst_adaptive.core.simulator import simulate
     sc = load_scenario(CONFIG).replace(duration=duration)
     hosts = Hosts(_roles(sc), multicast=discovery == "multicast")
     out = tmp_path / "lockstep.mcap"

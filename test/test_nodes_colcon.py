@@ -35,7 +35,7 @@ def test_colcon_install_tree_has_ros2_run_layout(tmp_path):
         assert path.is_file(), f"{path} missing (ros2 run looks in lib/<package>/)"
         assert os.access(path, os.X_OK)
         text = path.read_text()
-        assert f"hyst_adaptive.nodes.{exe}" in text or "load_entry_point" in text or \
+        assert f"hyst_adaptive.stack.{exe}" in text or "load_entry_point" in text or \
             "importlib" in text
     share = install / "hyst_adaptive" / "share"
     assert (share / "ament_index" / "resource_index" / "packages" / "hyst_adaptive").is_file()

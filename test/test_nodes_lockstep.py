@@ -10,8 +10,10 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 
-from hyst_adaptive.config import load_scenario  # noqa: E402
-from stack_support import CONFIG, composed_lockstep, ctx, isolate, spin_composed  # noqa: E402,F401
+from hyst_adaptive import record as R  # noqa: E402
+from hyst_adaptive.core.config import load_scenario  # noqa: E402
+from stack_support import (CONFIG, composed_lockstep, ctx, isolate,  # noqa: E402,F401
+                           plan_message, spin_composed)
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -23,27 +25,27 @@ def _scenario(duration=0.3, fault_time=0.1):
 
 
 def test_actuator_waits_for_the_release_horizon(ctx):
-    from hyst_adaptive.nodes import messages as M
-    from hyst_adaptive.nodes.actuator_node import ActuatorNode
+    from hyst_adaptive.core.failure import Fault
+    from hyst_adaptive.stack.actuator_node import ActuatorNode
     sc = _scenario()
     act = ActuatorNode(index=2, scenario=sc, context=ctx, parameter_overrides=[
         Parameter("scenario", value=str(CONFIG)), Parameter("index", value=2)])
     try:
         sent = []
-        act.out_pub.publish = lambda data: sent.append(M.decode_vector(data))
-        cmd = M.VectorMsg(["uc1", "uc2"])
+        act.out_pub.publish = lambda data: sent.append(
+            (R.cdr_stamp_ns(data), R.parse_joint_state(data)[2]))
+        cmd = R.JointStateEncoder(["uc1", "uc2"])
 
         def command(k, uc2):
-            return cmd.fill(act.step_ns(k), [0.0, uc2])
-        act._on_plan(M.plan_msg(0, 99, 1, []))
-        act._next_step = 99          # as if commands 0..98 had been handled (steps come in order)
-        act._on_command_lockstep(command(99, 1.0))
+            return cmd.encode(act.step_ns(k), [0.0, uc2])
+        act.cmd_in._on_plan(plan_message(sc, horizon=99))
+        act.cmd_in.next_step = 99    # as if commands 0..98 had been handled (steps come in order)
+        act.cmd_in._on_lockstep(command(99, 1.0))
         assert len(sent) == 1                                    # released: handled at once
-        act._on_command_lockstep(command(100, 1.5))
-        assert len(sent) == 1 and act._pending is not None     # beyond the horizon: waits
-        entry = {"actuator": 2, "kind": "stuck", "rho": 0.0, "u_stuck": 4.5,
-                 "source": "service", "requested_time": 0.05, "time": 0.1, "step": 100}
-        act._on_plan(M.plan_msg(0, 300, 2, [entry]))
+        act.cmd_in._on_lockstep(command(100, 1.5))
+        assert len(sent) == 1 and act.cmd_in._pending is not None   # beyond the horizon: waits
+        act.cmd_in._on_plan(plan_message(sc, horizon=300, requested=0.05,
+                                         faults=[Fault(2, 0.1, 0.0, 4.5, "service")]))
         assert len(sent) == 2
         assert sent[1][1][0] == 4.5                              # fault in force at step 100
         assert sent[1][0] == act.step_ns(100)
@@ -54,9 +56,9 @@ def test_actuator_waits_for_the_release_horizon(ctx):
 
 def test_composed_lockstep_equals_simulate(ctx):
     """All nodes on one executor on a private Context; the recording equals simulate exactly."""
-    from hyst_adaptive.recording import (TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR, actuator_topic,
+    from hyst_adaptive.record import (TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR, actuator_topic,
                                          read_recording)
-    from hyst_adaptive.simulator import simulate
+    from hyst_adaptive.core.simulator import simulate
     sc = _scenario()
     out = Path(tempfile.mkdtemp()) / "composed.mcap"
     composed_lockstep(ctx, sc, out)
@@ -75,15 +77,15 @@ def test_composed_lockstep_equals_simulate(ctx):
 
 def test_composed_diverging_run_stops_where_simulate_does(ctx):
     """A run that blows up ends at the same sample as simulate, marked diverged."""
-    from hyst_adaptive.launcher import build_composed
-    from hyst_adaptive.recording import TOPIC_TRACKING_ERROR, read_recording
-    from hyst_adaptive.simulator import simulate
+    from hyst_adaptive.stack.launcher import build_composed
+    from hyst_adaptive.record import TOPIC_TRACKING_ERROR, read_recording
+    from hyst_adaptive.core.simulator import simulate
     d = load_scenario(CONFIG).to_dict()
     d["controller"]["Gamma_kappa"] = [[200.0 if i == j else 0.0 for j in range(3)]
                                       for i in range(3)]
     d["controller"]["robust"] = {"dead_zone": 0.0, "sigma": 0.0, "kappa_max": None}
     d["simulation"].update(dt=0.01, duration=10.0)
-    from hyst_adaptive.config import Scenario
+    from hyst_adaptive.core.config import Scenario
     sc = Scenario.from_dict(d)
     ref = simulate(sc)
     assert ref.diverged_at is not None

@@ -9,7 +9,7 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 
-from hyst_adaptive.config import ConfigError, load_scenario  # noqa: E402
+from hyst_adaptive.core.config import ConfigError, load_scenario  # noqa: E402
 from stack_support import CONFIG, ctx, isolate  # noqa: E402,F401  (ctx: fixture)
 
 pytestmark = pytest.mark.timeout(120)
@@ -27,11 +27,11 @@ def _common(**extra):
 
 
 def test_every_parameter_has_a_descriptor(ctx, scenario):
-    from hyst_adaptive.nodes.actuator_node import ActuatorNode
-    from hyst_adaptive.nodes.controller_node import ControllerNode
-    from hyst_adaptive.nodes.fault_injector_node import FaultInjectorNode
-    from hyst_adaptive.nodes.plant_node import PlantNode
-    from hyst_adaptive.nodes.recorder_node import RecorderNode
+    from hyst_adaptive.stack.actuator_node import ActuatorNode
+    from hyst_adaptive.stack.controller_node import ControllerNode
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
+    from hyst_adaptive.stack.plant_node import PlantNode
+    from hyst_adaptive.stack.recorder_node import RecorderNode
     import tempfile
     out = tempfile.mktemp(suffix=".mcap")
     nodes = [PlantNode(scenario=scenario, context=ctx, parameter_overrides=_common()),
@@ -77,8 +77,8 @@ def test_every_parameter_has_a_descriptor(ctx, scenario):
 
 
 def test_bad_parameters_are_refused_at_startup(ctx, scenario):
-    from hyst_adaptive.nodes.actuator_node import ActuatorNode
-    from hyst_adaptive.nodes.plant_node import PlantNode
+    from hyst_adaptive.stack.actuator_node import ActuatorNode
+    from hyst_adaptive.stack.plant_node import PlantNode
     with pytest.raises(ConfigError, match="scenario"):
         PlantNode(context=ctx, parameter_overrides=[Parameter("mode", value="lockstep")])
     with pytest.raises(ConfigError, match="mode: must be one of"):
@@ -91,7 +91,7 @@ def test_bad_parameters_are_refused_at_startup(ctx, scenario):
 
 
 def test_plant_reads_scenario_file_and_overrides(ctx):
-    from hyst_adaptive.nodes.plant_node import PlantNode
+    from hyst_adaptive.stack.plant_node import PlantNode
     node = PlantNode(context=ctx, parameter_overrides=_common(dt=0.002, duration=1.0))
     try:
         assert node.dt == 0.002 and node.steps == 500
@@ -105,10 +105,10 @@ def _set(inj, **params):
 
 
 def test_fault_requests_validated_refused_with_reason(ctx, scenario):
-    from hyst_adaptive.nodes.fault_injector_node import FaultInjectorNode
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
     inj = FaultInjectorNode(scenario=scenario, context=ctx, parameter_overrides=_common())
     try:
-        before = [dict(e) for e in inj.entries]
+        before = list(inj.entries)
         cases = [
             ({"actuator_2.rho": 0.5}, "already failed"),                 # second failure, Remark 2
             ({"actuator_1.stuck": 1.0}, "Assumption 1"),                # no working actuator left
@@ -125,7 +125,7 @@ def test_fault_requests_validated_refused_with_reason(ctx, scenario):
             r = _set(inj, **req)
             assert not r.successful, req
             assert why in r.reason, (req, r.reason)
-        assert [dict(e) for e in inj.entries] == before              # nothing changed
+        assert list(inj.entries) == before                            # nothing changed
         assert math.isnan(inj.get_parameter("actuator_1.stuck").value)
         assert inj.get_parameter("actuator_1.rho").value == 1.0
         with pytest.raises(Exception):                                 # unknown actuator
@@ -134,8 +134,7 @@ def test_fault_requests_validated_refused_with_reason(ctx, scenario):
         r = _set(inj, **{"actuator_1.rho": 0.5, "actuator_1.at": 1.0})
         assert r.successful, r.reason
         e = inj.entries[-1]
-        assert (e["actuator"], e["kind"], e["rho"], e["source"], e["step"]) == (
-            1, "loss", 0.5, "service", 1000)
+        assert (e.actuator, e.kind, e.rho, e.source, e.step) == (1, "loss", 0.5, "service", 1000)
         assert inj.get_parameter("actuator_1.at").value == 1.0
         assert inj.get_parameter("actuator_1.rho").value == 0.5
         r = _set(inj, **{"actuator_1.rho": 0.2})                        # fails only once
@@ -149,31 +148,32 @@ def test_fault_requests_validated_refused_with_reason(ctx, scenario):
 
 def test_fault_now_lands_on_first_unreleased_step(ctx, scenario):
     """Lockstep determinism: 'now' = the first sample not yet released to the actuators."""
-    from hyst_adaptive.nodes.fault_injector_node import FaultInjectorNode, effective_step
+    from hyst_adaptive.core.faultplan import activation_step
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
     inj = FaultInjectorNode(scenario=scenario, context=ctx,
                             parameter_overrides=_common(fault_lead_steps=50))
     try:
         assert inj.horizon == 50
         r = _set(inj, **{"actuator_1.rho": 0.25})
         assert r.successful, r.reason
-        assert inj.entries[-1]["step"] == 51
-        assert effective_step(2.0, 0.001) == 2000
-        assert effective_step(2.0000000001, 0.001) == 2000      # within the core's 1e-9 s
-        assert effective_step(2.0005, 0.001) == 2001
+        assert inj.entries[-1].step == 51
+        assert activation_step(2.0, 0.001) == 2000
+        assert activation_step(2.0000000001, 0.001) == 2000      # within the core's 1e-9 s
+        assert activation_step(2.0005, 0.001) == 2001
     finally:
         inj.destroy_node()
 
 
 def test_repair_only_on_a_test_rig(ctx, scenario):
-    from hyst_adaptive.nodes.fault_injector_node import FaultInjectorNode
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
     inj = FaultInjectorNode(scenario=scenario, context=ctx,
                             parameter_overrides=_common(allow_repair=True))
     try:
         assert not _set(inj, **{"actuator_1.rho": 1.0}).successful     # nothing to repair
         r = _set(inj, **{"actuator_2.rho": 1.0})
         assert r.successful, r.reason
-        e = [e for e in inj.entries if e["actuator"] == 2][0]
-        assert e["repaired_step"] is not None
+        e = [e for e in inj.entries if e.actuator == 2][0]
+        assert e.repaired_step is not None
         assert math.isnan(inj.get_parameter("actuator_2.stuck").value)
         assert _set(inj, **{"actuator_2.stuck": 1.0}).successful       # can fail again
     finally:
@@ -186,8 +186,8 @@ def test_refusal_reason_reaches_a_service_client(ctx, scenario):
     from rclpy.executors import SingleThreadedExecutor
     from std_srvs.srv import Trigger
 
-    from hyst_adaptive.cli_stack import fault_parameters
-    from hyst_adaptive.nodes.fault_injector_node import FaultInjectorNode
+    from hyst_adaptive.cli.stack import fault_parameters
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
     import json
     inj = FaultInjectorNode(scenario=scenario, context=ctx, parameter_overrides=_common())
     client_node = rclpy.create_node("test_client", context=ctx)
@@ -226,8 +226,8 @@ def test_params_file_and_command_line_overrides(ctx, tmp_path):
     """--ros-args --params-file and -p name:=value, as ros2 run passes them."""
     import yaml
 
-    from hyst_adaptive.nodes.fault_injector_node import FaultInjectorNode
-    from hyst_adaptive.nodes.plant_node import PlantNode
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
+    from hyst_adaptive.stack.plant_node import PlantNode
     f = tmp_path / "stack.yaml"
     f.write_text(yaml.safe_dump({"/**": {"ros__parameters": {
         "scenario": str(CONFIG), "duration": 2.0, "real_time_factor": 0.5}}}))
@@ -243,7 +243,7 @@ def test_params_file_and_command_line_overrides(ctx, tmp_path):
         "--ros-args", "--params-file", str(f), "-p", "actuator_1.rho:=0.5",
         "-p", "actuator_1.at:=1.0"])
     try:
-        kinds = sorted((e["actuator"], e["kind"], e["step"]) for e in inj.entries)
+        kinds = sorted((e.actuator, e.kind, e.step) for e in inj.entries)
         assert kinds == [(1, "loss", 1000), (2, "stuck", 2000)]
     finally:
         inj.destroy_node()

@@ -4,9 +4,9 @@
   values of random types at random paths, deleted and unknown fields) either accepts the
   scenario (and then reads its own ``to_dict`` back unchanged) or raises ``ConfigError`` /
   ``FaultError`` whose message names the field and the rule (``<field>: <rule>``);
-* fault requests: ``Fault`` / ``FaultBook.request`` with random actuator, time, rho, u_stuck,
+* fault requests: ``Fault`` / ``FaultPlan.request`` with random actuator, time, rho, u_stuck,
   source: accepted, or ``FaultError`` naming the rule, and a refused request changes nothing;
-* message validation (``hyst_adaptive.nodes.messages.InputCheck`` / ``decode_checked``, the one
+* message validation (``hyst_adaptive.stack.messages.InputCheck`` / ``decode_checked``, the one
   place the nodes check inputs): random bytes, random float vectors and names are accepted
   exactly when valid, and otherwise raise ``RejectedInput`` with a reason of
   ``REJECT_REASONS`` and a non-empty detail.
@@ -23,8 +23,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hyst_adaptive.config import ConfigError, Scenario, load_scenario
-from hyst_adaptive.failure import Fault, FaultBook, FaultError
+from hyst_adaptive import record as R
+from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario
+from hyst_adaptive.core.failure import Fault, FaultError
+from hyst_adaptive.core.faultplan import FaultPlan
 from stack_support import CONFIG
 
 pytestmark = pytest.mark.timeout(120)
@@ -151,7 +153,7 @@ LINKS = st.one_of(st.sampled_from(["plant_to_controller", "controller_to_actuato
     "delay": st.one_of(NUMBERS, st.text(max_size=2))}), min_size=1, max_size=5),
     st.floats(min_value=0, max_value=10))
 def test_link_requests_are_accepted_or_refused_with_the_reason(requests, now):
-    from hyst_adaptive.links import LinkBook, LinkError, LinkFault
+    from hyst_adaptive.core.links import LinkBook, LinkError, LinkFault
     book = LinkBook(2)
     for args in requests:
         before = list(book.faults)
@@ -199,7 +201,7 @@ def fault_args(draw):
 @given(st.integers(min_value=1, max_value=4), st.lists(fault_args(), min_size=1, max_size=5),
        st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True)))
 def test_fault_requests_are_accepted_or_refused_with_the_rule(m, requests, now):
-    book = FaultBook(m)
+    plan = FaultPlan(m, 0.001)
     for args in requests:
         try:
             fault = Fault(**args)
@@ -207,36 +209,36 @@ def test_fault_requests_are_accepted_or_refused_with_the_rule(m, requests, now):
             msg = str(exc)
             assert _names_a_field(msg) and any(w in msg for w in RULE_WORDS), repr(exc)
             continue
-        before = list(book.accepted)
+        before = list(plan.in_force)
         try:
-            got = book.request(fault, now=now)
+            got = plan.request(fault, now=now).fault
         except FaultError as exc:
             msg = str(exc)
             assert _names_a_field(msg) and any(w in msg for w in RULE_WORDS), repr(exc)
-            assert book.accepted == before                      # a refusal changes nothing
+            assert plan.in_force == before                      # a refusal changes nothing
             continue
-        assert book.accepted == before + [got]
+        assert plan.in_force == before + [got]
         assert 1 <= got.actuator <= m and 0.0 <= got.rho < 1.0 and got.rho * got.u_stuck == 0
         assert math.isfinite(got.time) and got.time >= 0
-    totals = sum(f.total for f in book.accepted)
+    totals = sum(f.total for f in plan.in_force)
     assert totals <= m - 1                                       # Assumption 1 always holds
-    assert len({f.actuator for f in book.accepted}) == len(book.accepted)   # Remark 2
+    assert len({f.actuator for f in plan.in_force}) == len(plan.in_force)   # Remark 2
 
 
 # ----------------------------------------------------------------------------- messages
 rclpy = pytest.importorskip("rclpy")
-from hyst_adaptive.nodes import messages as M  # noqa: E402
-from hyst_adaptive.recording import JointStateEncoder  # noqa: E402
+from hyst_adaptive.stack import messages as M  # noqa: E402
+from hyst_adaptive.record import JointStateEncoder  # noqa: E402
 
 NAMES = ["theta_hat_1", "kappa_hat_1", "kappa_hat_2_1", "kappa_hat_2_2", "D_hat", "b_hat"]
-CHECK = M.InputCheck("/controller/estimates", NAMES)
+CHECK = R.InputCheck("/controller/estimates", NAMES)
 GOOD = JointStateEncoder(NAMES).encode(1_500_000_000, [0.5] * len(NAMES))
 FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
 def _reject_ok(exc):
-    assert isinstance(exc, M.RejectedInput)
-    assert exc.reason in M.REJECT_REASONS and exc.detail.strip(), repr(exc)
+    assert isinstance(exc, R.RejectedInput)
+    assert exc.reason in R.REJECT_REASONS and exc.detail.strip(), repr(exc)
     assert str(exc).startswith(exc.reason + ": ")
 
 
@@ -246,7 +248,7 @@ def test_random_bytes_are_rejected_with_a_reason(data):
     for blob in (data, b"\x00\x01\x00\x00" + data, GOOD[:12] + data):
         try:
             ns, vals = CHECK.decode(blob)
-        except M.RejectedInput as exc:
+        except R.RejectedInput as exc:
             _reject_ok(exc)
         else:          # it happened to be a valid JointState with exactly these names
             assert len(vals) == len(NAMES) and all(math.isfinite(v) for v in vals)
@@ -267,7 +269,7 @@ def test_corrupted_valid_messages_never_crash(data):
             blob += data.draw(st.binary(max_size=16))
     try:
         ns, vals = CHECK.decode(bytes(blob))
-    except M.RejectedInput as exc:
+    except R.RejectedInput as exc:
         _reject_ok(exc)
     else:
         assert len(vals) == len(NAMES) and all(math.isfinite(v) for v in vals)
@@ -290,7 +292,7 @@ def test_vectors_are_accepted_iff_finite(values, sec, nsec):
     for blob in (fast, slow):
         try:
             got_ns, got = CHECK.decode(blob)
-        except M.RejectedInput as exc:
+        except R.RejectedInput as exc:
             _reject_ok(exc)
             assert exc.reason == "nonfinite"
             assert not all(math.isfinite(v) for v in values)
@@ -320,7 +322,7 @@ def test_names_are_accepted_iff_exactly_the_expected_ones(names, data):
     for blob in blobs:
         try:
             CHECK.decode(blob)
-        except M.RejectedInput as exc:
+        except R.RejectedInput as exc:
             _reject_ok(exc)
             assert names != NAMES
             assert exc.reason == ("length" if len(names) != len(NAMES) else "names")
@@ -335,8 +337,8 @@ def test_names_are_accepted_iff_exactly_the_expected_ones(names, data):
 def test_stamp_rules(ns, newest, now, future, step):
     blob = JointStateEncoder(NAMES).encode(ns, [0.0] * len(NAMES))
     try:
-        got, _ = M.decode_checked(CHECK, blob, newest_ns=newest, now_ns=now, future_ns=future)
-    except M.RejectedInput as exc:
+        got, _ = R.decode_checked(CHECK, blob, newest_ns=newest, now_ns=now, future_ns=future)
+    except R.RejectedInput as exc:
         _reject_ok(exc)
         assert (exc.reason == "past" and ns < newest) or (exc.reason == "future"
                                                            and ns > now + future)
@@ -344,8 +346,8 @@ def test_stamp_rules(ns, newest, now, future, step):
         assert got == ns and (newest is None or ns >= newest) and ns <= now + future
     dt_ns = 1_000_000
     try:
-        M.decode_checked(CHECK, blob, expected_step=step, dt_ns=dt_ns)
-    except M.RejectedInput as exc:
+        R.decode_checked(CHECK, blob, expected_step=step, dt_ns=dt_ns)
+    except R.RejectedInput as exc:
         _reject_ok(exc)
         assert exc.reason == "step" and round(ns / dt_ns) != step
     else:

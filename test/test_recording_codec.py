@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from hyst_adaptive.recording import JOINT_STATE, JointStateEncoder, joint_state, typestore
+from hyst_adaptive.record import JOINT_STATE, JointStateEncoder, joint_state, typestore
 
 
 @pytest.mark.parametrize("names", [["u", "v"], ["x1"], ["theta_hat_1", "kappa_hat_1", "D_hat"],

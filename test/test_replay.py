@@ -16,11 +16,11 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
-from hyst_adaptive.analysis.reader import read_columnar  # noqa: E402
+from hyst_adaptive.record import read_recording  # noqa: E402
 from hyst_adaptive.analysis.synth import short_scenario, simulate_to  # noqa: E402
 from hyst_adaptive.cli import main  # noqa: E402
-from hyst_adaptive.recording import RecordingError  # noqa: E402
-from hyst_adaptive.replay import CLOCK_QOS, DATA_QOS, EVENTS_QOS, message_class, replay  # noqa
+from hyst_adaptive.record import RecordingError  # noqa: E402
+from hyst_adaptive.stack.replay import CLOCK_QOS, DATA_QOS, EVENTS_QOS, message_class, replay  # noqa
 
 from stack_support import fresh_domain  # noqa: E402
 
@@ -117,7 +117,7 @@ def _stamp(msg):
 
 
 def test_replay_counts_stamps_and_values(bag, listener_factory):
-    rec = read_columnar(bag)
+    rec = read_recording(bag)
     types = {t: tc.datatype for t, tc in rec.topics.items()}
     lis = listener_factory(types)
     rate = 2.0
@@ -141,7 +141,7 @@ def test_replay_counts_stamps_and_values(bag, listener_factory):
 
 
 def test_replay_topic_subset_with_synthesized_clock_and_loop(bag, listener_factory):
-    rec = read_columnar(bag)
+    rec = read_recording(bag)
     cmd = "/controller/command"
     lis = listener_factory({cmd: rec[cmd].datatype, "/clock": "rosgraph_msgs/msg/Clock"})
     st = replay(bag, rate=20.0, topics=[cmd], loop=True, max_loops=2, wait_subscribers=1,

@@ -18,10 +18,11 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from hyst_adaptive.config import load_scenario  # noqa: E402
-from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_STATE, actuator_topic,  # noqa: E402
+from hyst_adaptive import record as R
+from hyst_adaptive.core.config import load_scenario  # noqa: E402
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_STATE, actuator_topic,  # noqa: E402
                                      signal_names)
-from stack_support import CONFIG, ctx, isolate, spin_composed  # noqa: E402,F401
+from stack_support import CONFIG, ctx, isolate, plan_message, spin_composed  # noqa: E402,F401
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -44,7 +45,7 @@ class Rogue:
     def __init__(self, ctx, target):
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from hyst_adaptive.nodes import messages as M
+        from hyst_adaptive.stack import messages as M
         self.M = M
         self.node = rclpy.create_node("rogue", context=ctx)
         self.target = target
@@ -54,7 +55,7 @@ class Rogue:
         self.raw = {}
         self.obj = {}
         self.diag = []
-        self.node.create_subscription(DiagnosticArray, M.TOPIC_DIAGNOSTICS, self.diag.append,
+        self.node.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS, self.diag.append,
                                       M.DIAG_QOS)
 
     def _pub(self, topic, raw):
@@ -129,7 +130,7 @@ def _js(ns, names, values):
 
 
 def _raw(ns, names, values):
-    from hyst_adaptive.recording import JointStateEncoder
+    from hyst_adaptive.record import JointStateEncoder
     return JointStateEncoder(names).encode(ns, values)
 
 
@@ -158,13 +159,12 @@ def _bad_vectors(names, good):
 
 
 def test_controller_rejects_rogue_states_lockstep(ctx):
-    from hyst_adaptive.nodes.controller_node import ControllerNode
+    from hyst_adaptive.stack.controller_node import ControllerNode
     sc = _scenario()
     ctl = ControllerNode(scenario=sc, context=ctx, parameter_overrides=_overrides())
     rogue = Rogue(ctx, ctl)
     try:
-        from hyst_adaptive.nodes import messages as M
-        ctl.port.on_plan(M.plan_msg(0, 10**6, 1, []))          # everything released
+        ctl.state_in._on_plan(plan_message(sc, 10**6))          # everything released
         names = signal_names(sc.n, sc.m, sc.p)[TOPIC_STATE]
         good = [0.5] + [0.0] * (sc.n - 1)
         est0 = list(ctl.ctrl.estimates())
@@ -188,16 +188,16 @@ def test_controller_rejects_rogue_states_lockstep(ctx):
 
 
 def test_actuator_rejects_rogue_commands_lockstep(ctx):
-    from hyst_adaptive.nodes import messages as M
-    from hyst_adaptive.nodes.actuator_node import ActuatorNode
+    from hyst_adaptive.stack import messages as M
+    from hyst_adaptive.stack.actuator_node import ActuatorNode
     sc = _scenario()
     act = ActuatorNode(index=1, scenario=sc, context=ctx,
                        parameter_overrides=_overrides(index=1))
     rogue = Rogue(ctx, act)
     try:
         sent = []
-        act.out_pub.publish = lambda data: sent.append(M.InputCheck("/o", ["u", "v"]).decode(data))
-        act._on_plan(M.plan_msg(0, 10**6, 1, []))              # everything released
+        act.out_pub.publish = lambda data: sent.append(R.InputCheck("/o", ["u", "v"]).decode(data))
+        act.cmd_in._on_plan(plan_message(sc, 10**6))           # everything released
         names = signal_names(sc.n, sc.m, sc.p)[TOPIC_COMMAND]
         good = [0.3] * sc.m
         hyst0 = _hyst(act)
@@ -219,7 +219,7 @@ def test_actuator_rejects_rogue_commands_lockstep(ctx):
 
 
 def test_plant_rejects_rogue_actuator_outputs_and_duplicates(ctx):
-    from hyst_adaptive.nodes.plant_node import PlantNode
+    from hyst_adaptive.stack.plant_node import PlantNode
     sc = _scenario()
     plant = PlantNode(scenario=sc, context=ctx,
                       parameter_overrides=_overrides(require_recorder=False))
@@ -243,8 +243,8 @@ def test_plant_rejects_rogue_actuator_outputs_and_duplicates(ctx):
 
 
 def test_realtime_old_and_far_future_stamps_are_rejected(ctx):
-    from hyst_adaptive.nodes.actuator_node import ActuatorNode
-    from hyst_adaptive.nodes.controller_node import ControllerNode
+    from hyst_adaptive.stack.actuator_node import ActuatorNode
+    from hyst_adaptive.stack.controller_node import ControllerNode
     sc = _scenario()
     ctl = ControllerNode(scenario=sc, context=ctx,
                          parameter_overrides=_overrides("realtime", future_limit=0.5))
@@ -258,23 +258,23 @@ def test_realtime_old_and_far_future_stamps_are_rejected(ctx):
         xs, cs = names[TOPIC_STATE], names[TOPIC_COMMAND]
         now = ctl.run_ns()
         rogue.send(TOPIC_STATE, _raw(now, xs, [0.1] * sc.n))
-        rogue.spin_until(lambda: ctl.port.rx.offered == 1, what="valid state")
-        x1 = ctl.port.rx.poll(now)[0]
+        rogue.spin_until(lambda: ctl.state_in.rx.offered == 1, what="valid state")
+        x1 = ctl.state_in.rx.poll(now)[0]
         rogue.expect_reject(TOPIC_STATE, _raw(now - 10**6, xs, [9.0] * sc.n), "past", True)
         rogue.expect_reject(TOPIC_STATE, _raw(now + 10 * 10**9, xs, [9.0] * sc.n), "future",
                             True)
         rogue.expect_reject(TOPIC_STATE, _raw(now + 10**7, xs, [NAN] * sc.n), "nonfinite", True)
-        assert ctl.port.rx.poll(now)[0] == x1 and ctl._x_stamp == now
-        assert ctl.port.rx.offered == 1          # the rejected ones never reached the link
+        assert ctl.state_in.rx.poll(now)[0] == x1 and ctl.state_in.newest_ns == now
+        assert ctl.state_in.rx.offered == 1          # the rejected ones never reached the link
         # the actuator: same rules on /controller/command
         rogue.target = act
         rogue.send(TOPIC_COMMAND, _raw(now, cs, [0.2] * sc.m))
-        rogue.spin_until(lambda: act.port.rx.offered == 1, what="valid command")
-        assert act.port.rx.poll(now)[0] == (0.2,)
+        rogue.spin_until(lambda: act.cmd_in.rx.offered == 1, what="valid command")
+        assert act.cmd_in.rx.poll(now)[0] == (0.2,)
         rogue.expect_reject(TOPIC_COMMAND, _raw(now - 1, cs, [7.0] * sc.m), "past", True)
         rogue.expect_reject(TOPIC_COMMAND, _raw(now + 3600 * 10**9, cs, [7.0] * sc.m),
                             "future", True)
-        assert act.port.rx.poll(now)[0] == (0.2,) and act.port.rx.offered == 1
+        assert act.cmd_in.rx.poll(now)[0] == (0.2,) and act.cmd_in.rx.offered == 1
         rogue.wait_diag(f"rejected:{TOPIC_COMMAND}:future", act.rejects.counts[
             (TOPIC_COMMAND, "future")])
     finally:
@@ -291,10 +291,10 @@ def test_composed_run_with_rogue_traffic_equals_simulate_and_records_rejections(
 
     import numpy as np
 
-    from hyst_adaptive.launcher import build_composed
-    from hyst_adaptive.nodes import messages as M
-    from hyst_adaptive.recording import TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR
-    from hyst_adaptive.simulator import simulate
+    from hyst_adaptive.stack.launcher import build_composed
+    from hyst_adaptive.stack import messages as M
+    from hyst_adaptive.record import TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR
+    from hyst_adaptive.core.simulator import simulate
     sc = load_scenario(CONFIG).replace(duration=0.3)
     names = signal_names(sc.n, sc.m, sc.p)
     out = Path(tempfile.mkdtemp()) / "rogue.mcap"
@@ -339,7 +339,7 @@ def test_composed_run_with_rogue_traffic_equals_simulate_and_records_rejections(
     assert np.array_equal(np.array(rows[actuator_topic(2)])[:, 0], ref.u[:, 1])
     # the rejections are in the recording: /diagnostics of the receiving nodes
     last = {}
-    for m in read_ros2_messages(str(out), topics=[M.TOPIC_DIAGNOSTICS]):
+    for m in read_ros2_messages(str(out), topics=[R.TOPIC_DIAGNOSTICS]):
         for st in m.ros_msg.status:
             for kv in st.values:
                 if kv.key.startswith("rejected:"):

@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 import yaml
 
-from hyst_adaptive import cli
-from hyst_adaptive.config import Scenario, load_scenario
-from hyst_adaptive.hysteresis import BacklashHysteresis
-from hyst_adaptive.recording import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
+from hyst_adaptive.cli import app as cli
+from hyst_adaptive.core.config import Scenario, load_scenario
+from hyst_adaptive.core.hysteresis import BacklashHysteresis
+from hyst_adaptive.record import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
                                      TOPIC_FAULT_EVENTS, TOPIC_REFERENCE, TOPIC_STATE,
                                      TOPIC_TRACKING_ERROR, actuator_topic, read_recording,
                                      signal_names, write_simulation)
-from hyst_adaptive.simulator import DIVERGENCE_LIMIT, simulate, step_time
-from hyst_adaptive.summary import summarize
+from hyst_adaptive.core.simulator import DIVERGENCE_LIMIT, simulate
+from hyst_adaptive.core.timebase import step_time
+from hyst_adaptive.analysis.summary import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "config" / "paper_stuck.yaml"

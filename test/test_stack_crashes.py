@@ -27,13 +27,12 @@ import pytest
 pytest.importorskip("rclpy")
 
 from hyst_adaptive.analysis.core import analyze_file  # noqa: E402
-from hyst_adaptive.analysis.reader import read_columnar  # noqa: E402
-from hyst_adaptive.config import ConfigError  # noqa: E402
-from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_STATE,  # noqa: E402
+from hyst_adaptive.record import read_recording  # noqa: E402
+from hyst_adaptive.core.config import ConfigError  # noqa: E402
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_STATE,  # noqa: E402
                                      TOPIC_TRACKING_ERROR, actuator_topic)
-from stack_support import CONFIG, isolate  # noqa: E402
+from stack_support import CONFIG, isolate, tolerant_realtime_config  # noqa: E402
 
-REALTIME_CONFIG = CONFIG.parent / "paper_stuck_realtime.yaml"
 KILL_AT = 1.0             # s: the node is killed once the plant has published this sample
 RUN = 30.0                # s of scenario: far beyond the kill, so the kill always lands mid-run
 FLUSH_PERIOD = 0.25       # the recorder's default flush_period [s]
@@ -52,7 +51,7 @@ def _shm() -> set:
 def _launch_and_kill(tmp_path, mode, role):
     """Kill ``role`` with SIGKILL once the plant has published its state of t = KILL_AT (an
     event, not a wall-clock guess: the kill lands mid-run however loaded the machine is)."""
-    from hyst_adaptive.launcher import launch_stack
+    from hyst_adaptive.stack.launcher import launch_stack
     out = tmp_path / f"{mode}_{role}.mcap"
     killed: dict = {}
 
@@ -72,7 +71,7 @@ def _launch_and_kill(tmp_path, mode, role):
     if mode == "lockstep":
         res = launch_stack(CONFIG, real_time_factor=1.0, **kw)
     else:
-        res = launch_stack(REALTIME_CONFIG, mode="realtime", dt=0.002, **kw)
+        res = launch_stack(tolerant_realtime_config(tmp_path), mode="realtime", dt=0.002, **kw)
     for pid in res.pids.values():                  # nothing left running
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
@@ -100,13 +99,17 @@ def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
     res = c.res
     assert res.status == 1, res.message
     assert f"node {role} (pid {res.pids[role]}) died: killed by signal SIGKILL" in res.message
-    # the killed node's own segment (fastrtps_<16 hex>) was removed, with its lock file, and
-    # every file the launcher removed is gone; nothing it removed was there before the run
-    # unless the killed node had it open
-    own = [n for n in res.shm_removed if len(n) == len("fastrtps_") + 16]
-    assert own, res.shm_removed
+    # the killed node's own segment (fastrtps_<16 hex>, and its lock file) is gone: removed by
+    # the launcher, or by a Fast DDS participant of another process that found it orphaned;
+    # the launcher removed only files the killed node had used
+    used = set(res.shm_used[role])
+    own = {n for n in used if len(n.removesuffix("_el")) == len("fastrtps_") + 16}
+    assert own, used
+    assert not own & after, own & after
     assert not set(res.shm_removed) & after
-    rec = read_columnar(c.out)
+    assert {n.removeprefix("sem.").removesuffix("_mutex") for n in res.shm_removed} <= \
+        used | {n + "_el" for n in used} | {n.removesuffix("_el") for n in used}
+    rec = read_recording(c.out)
     r = analyze_file(c.out)
     assert r["samples"] > 50, r
     z = rec[TOPIC_TRACKING_ERROR]
@@ -149,7 +152,7 @@ def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
 
 
 def test_unwritable_output_is_refused_before_any_node_starts(tmp_path, monkeypatch):
-    from hyst_adaptive import launcher
+    from hyst_adaptive.stack import launcher
     isolate(monkeypatch)
 
     def no_start(*a, **k):
@@ -173,7 +176,7 @@ def test_unwritable_output_is_refused_before_any_node_starts(tmp_path, monkeypat
 
 
 def test_full_disk_is_refused_before_any_node_starts(tmp_path, monkeypatch):
-    from hyst_adaptive import launcher
+    from hyst_adaptive.stack import launcher
     isolate(monkeypatch)
     monkeypatch.setattr(launcher, "_launch_processes",
                         lambda *a, **k: pytest.fail("a node was started"))
@@ -196,7 +199,7 @@ def test_full_disk_is_refused_before_any_node_starts(tmp_path, monkeypatch):
 def test_full_tmpfs_is_refused(tmp_path, monkeypatch):
     """A real tiny file system (root: tmpfs of 256 KiB), skipped where mounting is not allowed."""
     import subprocess
-    from hyst_adaptive import launcher
+    from hyst_adaptive.stack import launcher
     isolate(monkeypatch)
     mnt = tmp_path / "tiny"
     mnt.mkdir()
@@ -218,7 +221,7 @@ def test_full_tmpfs_is_refused(tmp_path, monkeypatch):
 
 @pytest.mark.timeout(150)
 def test_slow_disk_drops_and_counts_without_blocking(tmp_path, monkeypatch):
-    from hyst_adaptive.launcher import launch_stack
+    from hyst_adaptive.stack.launcher import launch_stack
     isolate(monkeypatch)
     out = tmp_path / "slow.mcap"
     delay, limit, duration = 0.01, 500, 1.0
@@ -226,7 +229,7 @@ def test_slow_disk_drops_and_counts_without_blocking(tmp_path, monkeypatch):
                        summary=False, timeout=120.0, stream=sys.stderr,
                        node_params={"recorder": {"write_delay": delay, "queue_limit": limit}})
     assert res.status in (0, 3), res.message
-    rec = read_columnar(out)
+    rec = read_recording(out)
     end = rec.end
     steps = int(round(duration / 0.001))
     # writing every message at 10 ms each would take > 80 s; the loop did not wait for it

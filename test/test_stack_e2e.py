@@ -18,10 +18,11 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from hyst_adaptive.config import load_scenario  # noqa: E402
-from hyst_adaptive.recording import (TOPIC_COMMAND, TOPIC_TRACKING_ERROR,  # noqa: E402
+from hyst_adaptive.core.config import load_scenario  # noqa: E402
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_TRACKING_ERROR,  # noqa: E402
                                      actuator_topic, read_recording)
-from stack_support import CONFIG, ROOT, env_for, fresh_domain, isolate  # noqa: E402
+from stack_support import (CONFIG, ROOT, env_for, fresh_domain, isolate,  # noqa: E402
+                           tolerant_realtime_config)
 
 HYST = str(ROOT / ".venv" / "bin" / "hyst-adaptive")
 DURATION = float(os.environ.get("HYST_E2E_DURATION", "20"))
@@ -55,8 +56,8 @@ def _mcap_ros2_messages(path) -> int:
 @pytest.mark.timeout(300)
 def test_lockstep_processes_equal_simulate(tmp_path):
     """paper_stuck through 6 processes == simulate, step for step; same printed summary."""
-    from hyst_adaptive.simulator import simulate
-    from hyst_adaptive.summary import format_summary, summarize
+    from hyst_adaptive.core.simulator import simulate
+    from hyst_adaptive.analysis.summary import format_summary, summarize
     dom = fresh_domain()
     out = tmp_path / "lockstep.mcap"
     rc, stdout, stderr = _run(["launch", str(CONFIG), "--out", str(out), "--domain-id", str(dom),
@@ -94,15 +95,13 @@ def _message_count(path) -> int:
 @pytest.mark.timeout(200)
 def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
     """Realtime: refused requests change nothing; an accepted one shows up in the recording."""
-    from hyst_adaptive.cli_stack import InjectorClient
-    from hyst_adaptive.launcher import launch_stack
+    from hyst_adaptive.cli.stack import InjectorClient
+    from hyst_adaptive.stack.launcher import launch_stack
     dom = isolate(monkeypatch)
     out = tmp_path / "realtime.mcap"
     report: dict = {}
-    # The lockstep default (tanh eps 0.005) drifts and diverges under the 2-4 ms latency of a
-    # loaded 2-core machine in real time; the realtime scenario's wider layer, dead zone and sigma
-    # keep it bounded.
-    config = CONFIG.parent / "paper_stuck_realtime.yaml"
+    # the plumbing of injection, not control quality: a boundary layer no load can upset
+    config = tolerant_realtime_config(tmp_path)
 
     def cli_call():
         try:   # the CLI, as a user without ros2cli runs it: its own process, real service calls
@@ -159,7 +158,7 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
         th.join(timeout=30)
     assert not [k for k in report if k.startswith("error")], report
     assert "stopped_after" in report, res.message
-    assert res.status == 130, res.message             # stopped by the test, recording final
+    assert res.status == 130, (res.message, res.summary)   # stopped by the test, file final
     for accepted, reason in report["refused"]:
         assert not accepted and reason
     assert "already failed" in report["refused"][0][1]
@@ -195,7 +194,7 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
 
 @pytest.mark.timeout(120)
 def test_killed_node_stops_the_launch(tmp_path, monkeypatch):
-    from hyst_adaptive.launcher import launch_stack
+    from hyst_adaptive.stack.launcher import launch_stack
     isolate(monkeypatch)
     out = tmp_path / "killed.mcap"
 
@@ -227,7 +226,8 @@ def _wait_for_state(t: float, timeout: float) -> bool:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from hyst_adaptive.nodes.messages import LATEST_QOS, cdr_stamp_ns
+    from hyst_adaptive.record import cdr_stamp_ns
+    from hyst_adaptive.stack.messages import LATEST_QOS
     ctx = Context()
     rclpy.init(context=ctx)
     seen = []
@@ -277,7 +277,7 @@ def test_ctrl_c_finalizes_the_recording(tmp_path, monkeypatch):
 def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
     """Ctrl-C mid-run (the launcher's SIGINT to every node): each node stops publishing, logs
     that it stopped, and exits 0 on its own; no traceback, no FATAL line, no SIGKILL."""
-    from hyst_adaptive.launcher import launch_stack
+    from hyst_adaptive.stack.launcher import launch_stack
     isolate(monkeypatch)
     out = tmp_path / "stopped.mcap"
 
@@ -288,7 +288,8 @@ def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
         threading.Thread(target=stop, daemon=True).start()
 
     kw = dict(mode="realtime", dt=0.002) if mode == "realtime" else dict(real_time_factor=1.0)
-    res = launch_stack(CONFIG.parent / "paper_stuck_realtime.yaml", out=out, duration=RUN_RT,
+    config = tolerant_realtime_config(tmp_path) if mode == "realtime" else CONFIG
+    res = launch_stack(config, out=out, duration=RUN_RT,
                        on_running=on_running, follow_state=True, log_dir=tmp_path / "logs",
                        summary=False, **kw)
     assert res.status == 130, res.message

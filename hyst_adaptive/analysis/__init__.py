@@ -5,14 +5,14 @@ events, verdicts (bounded, Theorem 1 check), timing, comparisons, figures and re
 Importing this package is cheap: the submodules load numpy / sympy / matplotlib on use.
 """
 
-__all__ = ["read_columnar", "analyze_file", "load_run"]
+__all__ = ["read_recording", "analyze_file", "load_run"]
 
 
 def __getattr__(name):
-    if name == "read_columnar":
-        from .reader import read_columnar
-        return read_columnar
+    if name == "read_recording":
+        from hyst_adaptive.record import read_recording
+        return read_recording
     if name in ("analyze_file", "load_run"):
-        from . import core
+        from hyst_adaptive.analysis import core
         return getattr(core, name)
     raise AttributeError(name)

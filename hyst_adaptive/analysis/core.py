@@ -13,10 +13,10 @@ from typing import Callable
 
 import numpy as np
 
-from .. import metrics as M
-from ..recording import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS,
+from hyst_adaptive.analysis import metrics as M
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS,
                          TOPIC_STATE, TOPIC_TRACKING_ERROR, RecordingError, actuator_topic)
-from .reader import ColumnarRecording, read_columnar, required_topics
+from hyst_adaptive.record import Recording, read_recording, required_topics
 
 __all__ = ["SCHEMA_VERSION", "DEFAULT_BAND", "GROWTH_FACTOR", "BOUND_LIMIT", "THEOREM_RTOL",
            "THEOREM_ATOL", "RunData", "load_run", "analyze_run", "analyze_file", "BOUNDED_RULE"]
@@ -50,8 +50,8 @@ GAPS_LISTED = 20
 class RunData:
     """The signals of one recording on the controller's sample grid (see ``alignment``)."""
 
-    def __init__(self, rec: ColumnarRecording):
-        from ..config import ConfigError, Scenario
+    def __init__(self, rec: Recording):
+        from hyst_adaptive.core.config import ConfigError, Scenario
         self.rec = rec
         self.meta = rec.metadata
         try:
@@ -146,7 +146,7 @@ def missing_in_gaps(t: np.ndarray, steps: np.ndarray, dt: float) -> int:
 
 
 def load_run(path, progress: Callable[[int, int], None] | None = None) -> RunData:
-    return RunData(read_columnar(path, progress=progress))
+    return RunData(read_recording(path, progress=progress))
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -359,7 +359,7 @@ def bounded_verdict(d: RunData) -> dict:
 
 
 def theorem_check(d: RunData, rtol: float = THEOREM_RTOL, atol: float = THEOREM_ATOL):
-    from ..lyapunov import lyapunov_trace
+    from hyst_adaptive.core.lyapunov import lyapunov_trace
     sc = d.scenario
     evs = [e for e in d.events if "rho" in e and "u_stuck" in e and "actuator" in e]
     if len(evs) != len(d.events):
@@ -447,7 +447,7 @@ def theorem_check(d: RunData, rtol: float = THEOREM_RTOL, atol: float = THEOREM_
             "intervals": intervals, "violations": violations, "note": note}, tr
 
 
-def timing_report(rec: ColumnarRecording, dt: float) -> dict:
+def timing_report(rec: Recording, dt: float) -> dict:
     """Per topic: rates and periods of header.stamp (sample / sender time), MCAP log_time
     (recorder time) and publish_time; missed and duplicated steps; then the latency chain."""
     topics = {}
@@ -503,7 +503,7 @@ def _send_time(tc):
     return None, None
 
 
-def latency_report(rec: ColumnarRecording, dt: float = 0.0) -> dict:
+def latency_report(rec: Recording, dt: float = 0.0) -> dict:
     """state -> command -> output latency (README.md, "Timing").
 
     * ``matched`` (lockstep-style stamps: the command and the outputs of sample k carry the
@@ -655,7 +655,7 @@ def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = N
     r["theorem_holds"] = th.get("holds")
     r["verdicts"] = {"bounded": bv, "theorem": th}
     r["timing"] = timing_report(rec, d.dt)
-    from .links import link_report
+    from hyst_adaptive.analysis.links import link_report
     r["links"] = link_report(d)
     if keep_trace:
         r["_trace"] = trace

@@ -9,7 +9,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from ..plots import _mark_faults, plot_run  # noqa: E402
+from hyst_adaptive.analysis.plots import _mark_faults, plot_run  # noqa: E402
 
 __all__ = ["plot_recording", "plot_lyapunov", "plot_overlays", "plot_links"]
 
@@ -95,8 +95,8 @@ _STATE_COLOR = {"held": "tab:orange", "safe": "tab:red"}
 def plot_links(out_dir, d, title="") -> Path:
     """links.png: the true tracking error with the link faults shaded, and per link the
     stretches its receiver spent held or safe (from /links/events)."""
-    from ..links import link_names, stale_intervals
-    from .links import true_tracking_error
+    from hyst_adaptive.core.links import link_names, stale_intervals
+    from hyst_adaptive.analysis.links import true_tracking_error
     evs = d.rec.link_events
     names = [n for n in link_names(d.m) if any(e["link"] == n for e in evs)]
     t0, t1 = float(d.t[0]), float(d.t[-1])

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import metrics as M
-from ..links import STATES, link_names, link_receiver_role, stale_intervals
-from ..recording import TOPIC_LINK_EVENTS, TOPIC_REFERENCE
-from .core import _f
+from hyst_adaptive.analysis import metrics as M
+from hyst_adaptive.core.links import STATES, link_names, link_receiver_role, stale_intervals
+from hyst_adaptive.record import TOPIC_LINK_EVENTS, TOPIC_REFERENCE
+from hyst_adaptive.analysis.core import _f
 
 __all__ = ["link_report", "true_tracking_error", "stale_intervals"]
 

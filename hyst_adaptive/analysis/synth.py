@@ -6,17 +6,19 @@ from pathlib import Path
 
 import numpy as np
 
-from ..recording import (CLOCK, DIAGNOSTIC_ARRAY, JOINT_STATE, TOPIC_CLOCK, TOPIC_COMMAND,
-                         TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS, TOPIC_REFERENCE, TOPIC_STATE,
-                         TOPIC_TRACKING_ERROR, RecordingWriter, actuator_topic, clock_message,
-                         fault_event_message, joint_state, signal_names, time_ns, typestore)
+from hyst_adaptive.core.timebase import time_ns
+from hyst_adaptive.record import (CLOCK, DIAGNOSTIC_ARRAY, JOINT_STATE, TOPIC_CLOCK, TOPIC_COMMAND,
+                                  TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS, TOPIC_REFERENCE,
+                                  TOPIC_STATE, TOPIC_TRACKING_ERROR, RecordingWriter,
+                                  actuator_topic, clock_message, diagnostic_array,
+                                  fault_event_status, joint_state, signal_names, typestore)
 
 __all__ = ["short_scenario", "simulate_to", "write_stamped", "drop_messages"]
 
 
 def short_scenario(config="config/paper_stuck.yaml", duration=4.0, dt=0.002, faults=None,
                    **changes):
-    from ..config import load_scenario
+    from hyst_adaptive.core.config import load_scenario
     sc = load_scenario(config)
     kw = dict(duration=duration, dt=dt)
     if faults is not None:
@@ -27,8 +29,8 @@ def short_scenario(config="config/paper_stuck.yaml", duration=4.0, dt=0.002, fau
 
 def simulate_to(path, scenario):
     """Simulate ``scenario`` and write the recording; returns the SimResult."""
-    from ..recording import write_simulation
-    from ..simulator import simulate
+    from hyst_adaptive.record import write_simulation
+    from hyst_adaptive.core.simulator import simulate
     res = simulate(scenario)
     write_simulation(res, path)
     return res
@@ -94,8 +96,8 @@ def write_stamped(path, result, state_lat=1e-4, cmd_lat=3e-4, out_lat=5e-4, recv
                                                             result.uc[k]), ns, cmd_lat)
                 if _rep == 0:
                     for ev in ev_by_step.get(k, ()):
-                        put(TOPIC_FAULT_EVENTS, DIAGNOSTIC_ARRAY, fault_event_message(ns, ev),
-                            ns, cmd_lat)
+                        put(TOPIC_FAULT_EVENTS, DIAGNOSTIC_ARRAY,
+                            diagnostic_array(ns, [fault_event_status(ev)]), ns, cmd_lat)
                 for i in range(m):
                     put(actuator_topic(i + 1), JOINT_STATE,
                         joint_state(ns, ("u", "v"), (result.u[k, i], result.v[k, i])), ns,
@@ -118,10 +120,10 @@ def drop_messages(src, dst, drop: dict, close_dropped: dict | None = None):
 
     from mcap.writer import CompressionType, Writer as McapWriter
 
-    from ..recording import END_METADATA_NAME, METADATA_NAME, msgdef
-    from .reader import read_columnar, read_raw_messages
+    from hyst_adaptive.record import END_METADATA_NAME, METADATA_NAME, msgdef
+    from hyst_adaptive.record import read_recording, read_raw_messages
     raw = read_raw_messages(src)
-    end = dict(read_columnar(src).end or {})
+    end = dict(read_recording(src).end or {})
     sel = {t: (d if callable(d) else set(d).__contains__) for t, d in drop.items()}
     unknown = [t for t in sel if t not in raw.types]
     if unknown:

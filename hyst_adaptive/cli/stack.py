@@ -1,0 +1,423 @@
+"""``hyst-adaptive launch | inject | faults``: the node stack from the command line.
+
+``inject`` and ``faults`` make the same service calls as ``ros2 param set`` /
+``ros2 service call`` (see README.md, "Fault injection"), for users without ros2cli.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+__all__ = ["register", "cmd_launch", "cmd_inject", "cmd_faults", "InjectorClient", "inject",
+           "list_faults"]
+
+INJECTOR = "/fault_injector"
+_ids = __import__("itertools").count()
+
+
+def _domain(args) -> None:
+    if getattr(args, "domain_id", None) is not None:
+        if not 0 <= args.domain_id <= 232:
+            from hyst_adaptive.core.config import ConfigError
+            raise ConfigError(f"--domain-id: {args.domain_id} is outside 0..232")
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+
+
+def _node_params(items) -> dict:
+    """``--param plant.real_time_factor=1.0`` -> {"plant": {"real_time_factor": 1.0}}."""
+    from hyst_adaptive.core.config import ConfigError
+    out: dict = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        node, dot, name = key.partition(".")
+        if not sep or not dot or not name:
+            raise ConfigError(f"--param {item!r}: use NODE.NAME=VALUE, e.g. "
+                              f"plant.real_time_factor=1.0")
+        import yaml
+        out.setdefault(node, {})[name] = yaml.safe_load(text)
+    return out
+
+
+def cmd_launch(args) -> int:
+    from hyst_adaptive.stack.launcher import launch_stack
+    _domain(args)
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        from hyst_adaptive.cli.app import _check_writable
+        _check_writable(out)
+    res = launch_stack(args.config, mode=args.mode, out=out, composed=args.composed,
+                       executor=args.executor, duration=args.duration, dt=args.dt,
+                       real_time_factor=args.real_time_factor,
+                       startup_timeout=args.startup_timeout, timeout=args.timeout,
+                       node_params=_node_params(args.param), log_dir=args.log_dir)
+    if args.plots and res.out is not None and res.out.exists():
+        files = plot_recording(res.out, args.plots)
+        print(f"  plots          : {', '.join(str(f) for f in files)}")
+    if args.json and res.summary is not None:
+        s = dict(res.summary)
+        s.update(status=res.status, connect_time_s=res.connect_time, run_time_s=res.run_time,
+                 steps_per_s=(res.steps / res.run_time if res.run_time else None),
+                 recording=str(res.out), mode=args.mode, composed=args.composed)
+        Path(args.json).write_text(json.dumps(s, indent=2))
+    if res.status and res.out is not None and res.out.exists():
+        print(f"launch: recording so far: {res.out}", file=sys.stderr)
+    return res.status
+
+
+def plot_recording(path, out_dir) -> list:
+    """The paper's figures (as ``simulate --plots``) from a node-stack recording."""
+    import numpy as np
+
+    from hyst_adaptive.analysis.plots import plot_run
+    from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
+                            actuator_topic, read_recording)
+    rec = read_recording(path)
+    z, uc, est = rec[TOPIC_TRACKING_ERROR], rec[TOPIC_COMMAND], rec[TOPIC_ESTIMATES]
+    m = uc.values.shape[1]
+    outs = [rec[actuator_topic(i + 1)] for i in range(m)]
+    n = min([len(z.t), len(uc.t), len(est.t)] + [len(o.t) for o in outs])
+    u = np.column_stack([o.values[:n, 0] for o in outs])
+    v = np.column_stack([o.values[:n, 1] for o in outs])
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    name = rec.scenario_dict.get("name", "")
+    return plot_run(out_dir, z.t[:n], z.values[:n, 0], uc.values[:n], u, v, rec.events,
+                    title=f"({name}, node stack)", estimates=est.values[:n],
+                    estimate_names=est.names)
+
+
+# ----------------------------------------------------------------------------- service calls
+class InjectorClient:
+    """Service client of the fault injector (one DDS participant for several calls)."""
+
+    def __init__(self, node: str = INJECTOR, timeout: float = 10.0):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        self.target, self.timeout = node, timeout
+        self.ctx = Context()
+        rclpy.init(context=self.ctx,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f"hyst_adaptive_cli_{os.getpid()}_{next(_ids)}",
+                                      context=self.ctx, start_parameter_services=False)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._clients = {}
+
+    def _client(self, srv_type, name: str):
+        cli = self._clients.get(name)
+        if cli is None:
+            cli = self._clients[name] = self.node.create_client(srv_type, f"{self.target}/{name}")
+        if not cli.wait_for_service(timeout_sec=self.timeout):
+            raise TimeoutError(f"no {cli.srv_name} service within {self.timeout:g} s (is the "
+                               f"stack running, on ROS_DOMAIN_ID="
+                               f"{os.environ.get('ROS_DOMAIN_ID', '0')}?)")
+        return cli
+
+    def _call(self, cli, request, resend):
+        """Send; if unanswered after 2 s, ``resend()`` decides: None = send again, else result.
+
+        A client that has just discovered a service can lose the first response (the server's
+        response writer may not have matched this client's reader yet, a Fast DDS race that
+        widens on a loaded machine).
+        """
+        import time
+        end = time.monotonic() + self.timeout
+        while True:
+            fut = cli.call_async(request)
+            self.executor.spin_until_future_complete(
+                fut, timeout_sec=max(0.1, min(2.0, end - time.monotonic())))
+            if fut.done():
+                return fut.result()
+            cli.remove_pending_request(fut)
+            if time.monotonic() >= end:
+                raise TimeoutError(f"{cli.srv_name}: no response within {self.timeout:g} s")
+            done = resend()
+            if done is not None:
+                return done
+
+    def call(self, srv_type, name: str, request):
+        """An idempotent call (resent until answered or ``timeout``)."""
+        return self._call(self._client(srv_type, name), request, lambda: None)
+
+    def _matches(self, actuator, stuck, loss, repair) -> bool:
+        row = self.list_faults()["actuators"][actuator - 1]
+        if repair:
+            return row["state"] == "normal"
+        if stuck is not None:
+            return row["state"] == "stuck" and row["u_stuck"] == stuck and \
+                row["source"] == "service"
+        return row["state"] == "loss" and row["rho"] == loss and row["source"] == "service"
+
+    def inject(self, actuator: int, stuck=None, loss=None, at=None,
+               repair=False) -> tuple[bool, str]:
+        """One atomic SetParametersAtomically call: (accepted, reason).
+
+        Not idempotent: an unanswered request is resent only if it did not take effect
+        (checked with ~/list_faults)."""
+        from rcl_interfaces.msg import SetParametersResult
+        from rcl_interfaces.srv import SetParametersAtomically
+        req = SetParametersAtomically.Request()
+        req.parameters = fault_parameters(actuator, stuck, loss, at, repair)
+        cli = self._client(SetParametersAtomically, "set_parameters_atomically")
+
+        def resend():
+            if self._matches(actuator, stuck, loss, repair):
+                return SetParametersAtomically.Response(
+                    result=SetParametersResult(successful=True))
+            return None
+        resp = self._call(cli, req, resend)
+        return bool(resp.result.successful), resp.result.reason
+
+    def inject_link(self, link: str, drop: float, delay: float, duration=None,
+                    at=None) -> tuple[bool, str]:
+        """A link fault request (drop = delay = 0 clears the link): (accepted, reason)."""
+        from rcl_interfaces.msg import SetParametersResult
+        from rcl_interfaces.srv import SetParametersAtomically
+        req = SetParametersAtomically.Request()
+        req.parameters = link_parameters(link, drop, delay, duration, at)
+        cli = self._client(SetParametersAtomically, "set_parameters_atomically")
+
+        def resend():
+            rows = [r for r in self.list_faults().get("links", []) if r["link"] == link]
+            if drop == 0 and delay == 0:
+                done = not any(r["in_effect"] for r in rows)
+            else:
+                done = any(r["source"] == "service" and r.get("drop", 1.0 if r.get("outage")
+                                                            else 0.0) == drop
+                           and r.get("delay", 0.0) == delay for r in rows)
+            return (SetParametersAtomically.Response(result=SetParametersResult(successful=True))
+                    if done else None)
+        resp = self._call(cli, req, resend)
+        return bool(resp.result.successful), resp.result.reason
+
+    def list_faults(self) -> dict:
+        from std_srvs.srv import Trigger
+        return json.loads(self.call(Trigger, "list_faults", Trigger.Request()).message)
+
+    def close(self) -> None:
+        import rclpy
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def fault_parameters(actuator: int, stuck=None, loss=None, at=None, repair=False) -> list:
+    """The injector parameters of one request (see FaultInjectorNode)."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+
+    def dbl(name, v):
+        return Parameter(name=f"actuator_{actuator}.{name}", value=ParameterValue(
+            type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
+    if repair:
+        return [dbl("rho", 1.0)]
+    params = [dbl("stuck", stuck)] if stuck is not None else [dbl("rho", loss)]
+    if at is not None:
+        params.append(dbl("at", at))
+    return params
+
+
+def link_parameters(link: str, drop: float, delay: float, duration=None, at=None) -> list:
+    """The injector parameters of one link request (see FaultInjectorNode)."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+
+    def dbl(name, v):
+        return Parameter(name=f"{link}.{name}", value=ParameterValue(
+            type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
+    params = [dbl("drop", drop), dbl("delay", delay)]
+    if duration is not None:
+        params.append(dbl("duration", duration))
+    if at is not None:
+        params.append(dbl("at", at))
+    return params
+
+
+def inject(actuator: int, stuck=None, loss=None, at=None, repair=False, timeout=10.0,
+           node=INJECTOR) -> tuple[bool, str]:
+    with InjectorClient(node, timeout) as c:
+        return c.inject(actuator, stuck, loss, at, repair)
+
+
+def list_faults(timeout=10.0, node=INJECTOR) -> dict:
+    with InjectorClient(node, timeout) as c:
+        return c.list_faults()
+
+
+def _format_health(h: dict) -> str:
+    lines = [f"t = {h['t']:.4g} s ({h['mode']}); refused requests: {h['refused_requests']}"]
+    for r in h["actuators"]:
+        if r["state"] == "normal":
+            what = "normal"
+        else:
+            what = (f"stuck at {r['u_stuck']:g}" if r["state"] == "stuck"
+                    else f"partial loss rho = {r['rho']:g}")
+            what += (f" from t = {r['time']:g} s ({r['source']})"
+                     + ("" if r.get("in_effect") else "  [pending]"))
+        lines.append(f"  actuator {r['actuator']}: {what}")
+    for r in h.get("links", []):
+        what = ("outage" if r.get("outage") else
+                ", ".join(x for x in ((f"drop {r['drop']:g}" if r.get("drop") else ""),
+                                      (f"delay {r['delay'] * 1e3:g} ms" if r.get("delay")
+                                       else "")) if x))
+        span = (f"for {r['duration']:g} s" if "duration" in r else "to the end")
+        lines.append(f"  link {r['link']}: {what} from t = {r['time']:g} s {span} "
+                     f"({r['source']})" + ("  [in effect]" if r.get("in_effect") else ""))
+    return "\n".join(lines)
+
+
+def cmd_inject(args) -> int:
+    _domain(args)
+    if args.link is not None:
+        return _inject_link(args)
+    if args.actuator is None or not (args.stuck is not None or args.loss is not None
+                                     or args.repair):
+        print("hyst-adaptive inject: give --actuator I with --stuck, --loss or --repair, or "
+              "--link NAME with --drop/--delay/--outage/--clear", file=sys.stderr)
+        return 2
+    try:
+        with InjectorClient(args.node, args.timeout) as client:
+            m = len(client.list_faults()["actuators"])
+            if not 1 <= args.actuator <= m:
+                print(f"refused: actuator {args.actuator} does not exist (there are {m} "
+                      f"actuators, numbered 1..{m})", file=sys.stderr)
+                return 1
+            accepted, reason = client.inject(args.actuator, args.stuck, args.loss, args.at,
+                                             args.repair)
+            if not accepted:
+                print(f"refused: {reason}", file=sys.stderr)
+                return 1
+            row = client.list_faults()["actuators"][args.actuator - 1]
+    except TimeoutError as exc:
+        print(f"hyst-adaptive inject: {exc}", file=sys.stderr)
+        return 4
+    print(f"accepted: actuator {args.actuator} -> {row['state']}"
+          + (f" from t = {row['time']:g} s" if row["time"] is not None else ""))
+    return 0
+
+
+def _inject_link(args) -> int:
+    if args.actuator is not None or args.stuck is not None or args.loss is not None \
+            or args.repair:
+        print("hyst-adaptive inject: --link takes --drop/--delay/--outage/--clear, not actuator "
+              "options", file=sys.stderr)
+        return 2
+    if args.clear:
+        if args.drop or args.delay or args.outage is not None:
+            print("hyst-adaptive inject: --clear takes no --drop/--delay/--outage",
+                  file=sys.stderr)
+            return 2
+        drop, delay, duration = 0.0, 0.0, None
+    elif args.outage is not None:
+        if args.drop or args.delay or args.duration is not None:
+            print("hyst-adaptive inject: --outage S is a burst of S seconds: no --drop/--delay/"
+                  "--duration with it", file=sys.stderr)
+            return 2
+        drop, delay, duration = 1.0, 0.0, args.outage
+    else:
+        drop, delay, duration = args.drop or 0.0, args.delay or 0.0, args.duration
+        if drop == 0.0 and delay == 0.0:
+            print("hyst-adaptive inject: --link needs --drop P, --delay S, --outage S or "
+                  "--clear", file=sys.stderr)
+            return 2
+    try:
+        with InjectorClient(args.node, args.timeout) as client:
+            from hyst_adaptive.core.links import LinkError, link_index
+            try:
+                link_index(args.link, len(client.list_faults()["actuators"]))
+            except LinkError as exc:
+                print(f"refused: {exc}", file=sys.stderr)
+                return 1
+            accepted, reason = client.inject_link(args.link, drop, delay, duration, args.at)
+            if not accepted:
+                print(f"refused: {reason}", file=sys.stderr)
+                return 1
+            rows = [r for r in client.list_faults().get("links", []) if r["link"] == args.link]
+    except TimeoutError as exc:
+        print(f"hyst-adaptive inject: {exc}", file=sys.stderr)
+        return 4
+    if args.clear:
+        print(f"accepted: link {args.link} cleared")
+    else:
+        r = rows[-1]
+        print(f"accepted: link {args.link} -> "
+              + ("outage" if r.get("outage") else f"drop {r.get('drop', 0):g}, delay "
+                 f"{r.get('delay', 0) * 1e3:g} ms") + f" from t = {r['time']:g} s"
+              + (f" for {r['duration']:g} s" if "duration" in r else " to the end"))
+    return 0
+
+
+def cmd_faults(args) -> int:
+    _domain(args)
+    try:
+        h = list_faults(args.timeout, args.node)
+    except TimeoutError as exc:
+        print(f"hyst-adaptive faults: {exc}", file=sys.stderr)
+        return 4
+    print(json.dumps(h, indent=2) if args.json else _format_health(h))
+    return 0
+
+
+def register(sub) -> None:
+    la = sub.add_parser("launch", help="run a scenario through the ROS 2 node stack")
+    la.add_argument("config", help="scenario YAML (the same file simulate takes)")
+    la.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                    help="lockstep (default): deterministic, equals simulate; realtime: every "
+                         "node on its own wall timer")
+    la.add_argument("--out", help="MCAP recording (default bags/<scenario>_<mode>.mcap)")
+    la.add_argument("--composed", action="store_true",
+                    help="all nodes in this one process on one executor")
+    la.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
+    la.add_argument("--executor", choices=("events", "single"), default="events",
+                    help="events = rclpy.experimental.EventsExecutor (default, fastest here)")
+    la.add_argument("--duration", type=float, help="override simulation.duration [s]")
+    la.add_argument("--dt", type=float, help="override simulation.dt [s]")
+    la.add_argument("--real-time-factor", type=float, default=0.0,
+                    help="lockstep pacing (1.0 = real time); 0 = as fast as possible")
+    la.add_argument("--startup-timeout", type=float, default=30.0,
+                    help="seconds to wait until every node is connected")
+    la.add_argument("--timeout", type=float, help="give up after this many seconds in all")
+    la.add_argument("--param", action="append", metavar="NODE.NAME=VALUE",
+                    help="extra node parameter, e.g. fault_injector.allow_repair=true")
+    la.add_argument("--log-dir", help="keep each node's output here (default: a temp dir)")
+    la.add_argument("--json", metavar="FILE", help="write the summary numbers as JSON")
+    la.add_argument("--plots", metavar="DIR", help="write PNG figures (paper Figs. 1-6) here, "
+                    "from the recording")
+    la.set_defaults(func=cmd_launch)
+
+    inj = sub.add_parser("inject", help="inject an actuator or link fault into a running stack")
+    inj.add_argument("--actuator", type=int, help="actuator index (from 1)")
+    g = inj.add_mutually_exclusive_group()
+    g.add_argument("--stuck", type=float, metavar="VALUE", help="total failure: stuck at VALUE")
+    g.add_argument("--loss", type=float, metavar="RHO",
+                   help="partial loss of effectiveness: u = rho v (0 <= rho < 1)")
+    g.add_argument("--repair", action="store_true",
+                   help="test rig only: repair (needs fault_injector allow_repair:=true)")
+    inj.add_argument("--at", type=float, metavar="T", help="take effect at time T [s] "
+                     "(default: at once)")
+    inj.add_argument("--link", metavar="NAME", help="degrade a link instead: "
+                     "plant_to_controller or controller_to_actuator_<i>")
+    inj.add_argument("--drop", type=float, metavar="P", help="link: loss probability (0..1)")
+    inj.add_argument("--delay", type=float, metavar="S", help="link: added delay [s]")
+    inj.add_argument("--duration", type=float, metavar="S",
+                     help="link: fault lasts S seconds (default: to the end of the run)")
+    inj.add_argument("--outage", type=float, metavar="S", help="link: burst outage, every "
+                     "message lost for S seconds")
+    inj.add_argument("--clear", action="store_true", help="link: end its fault now")
+    inj.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
+    inj.add_argument("--node", default=INJECTOR, help="fault injector node (default %(default)s)")
+    inj.add_argument("--timeout", type=float, default=10.0)
+    inj.set_defaults(func=cmd_inject)
+
+    fa = sub.add_parser("faults", help="list the health of every actuator of a running stack")
+    fa.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
+    fa.add_argument("--node", default=INJECTOR, help="fault injector node (default %(default)s)")
+    fa.add_argument("--timeout", type=float, default=10.0)
+    fa.add_argument("--json", action="store_true", help="print the raw JSON")
+    fa.set_defaults(func=cmd_faults)

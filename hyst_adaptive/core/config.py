@@ -1,0 +1,564 @@
+"""Scenario configuration: one YAML file per scenario, validated field by field.
+
+Every dataclass validates itself in ``__post_init__`` and raises :class:`ConfigError` (a
+``ValueError``) whose message starts with the dotted path of the offending field and states the
+rule it breaks. ``Scenario.to_dict()`` gives the resolved configuration (every default filled in),
+which ``Scenario.from_dict`` reads back unchanged; recordings store it as MCAP metadata.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sympy as sp
+import yaml
+
+from hyst_adaptive.core.expressions import T, ExpressionError, parse_expression, state_symbols
+from hyst_adaptive.core.failure import Fault, FaultError, check_faults
+from hyst_adaptive.core.links import CommConfig, LinkError
+
+__all__ = [
+    "ConfigError", "PlantConfig", "ActuatorConfig", "ControllerConfig", "SignConfig",
+    "RobustConfig", "SimulationConfig", "Scenario", "load_scenario",
+]
+
+SIGN_MODES = ("sign", "tanh", "sat")
+
+
+#: highest plant order accepted (the design for n = 5 already takes a minute to derive)
+MAX_ORDER = 10
+
+
+class ConfigError(ValueError):
+    """A scenario field is missing, malformed or breaks a rule of the paper."""
+
+
+# ----------------------------------------------------------------------------- field helpers
+def _number(value, where: str, *, positive=False, nonneg=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"{where}: must be a number, got {value!r}")
+    try:
+        value = float(value)
+    except OverflowError:             # an int beyond the float range
+        raise ConfigError(f"{where}: {value!r} is not finite (too large for a float)") from None
+    if not math.isfinite(value):
+        raise ConfigError(f"{where}: {value!r} is not finite (NaN/inf are not allowed)")
+    if positive and value <= 0:
+        raise ConfigError(f"{where}: must be > 0, got {value:g}")
+    if nonneg and value < 0:
+        raise ConfigError(f"{where}: must be >= 0, got {value:g}")
+    return value
+
+
+def _vector(value, where: str, length: int | None = None, **kw) -> tuple[float, ...]:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = [value]
+    if not isinstance(value, (list, tuple, np.ndarray)):
+        raise ConfigError(f"{where}: must be a list of numbers, got {value!r}")
+    if length is not None and len(value) != length:
+        raise ConfigError(f"{where}: must have {length} entries, got {len(value)}")
+    return tuple(_number(v, f"{where}[{k}]", **kw) for k, v in enumerate(value))
+
+
+def _gain_matrix(value, where: str, dim: int) -> tuple[tuple[float, ...], ...]:
+    """A positive scalar (times identity) or a symmetric positive definite dim x dim matrix."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        g = _number(value, where, positive=True)
+        return tuple(tuple(g if r == c else 0.0 for c in range(dim)) for r in range(dim))
+    if not isinstance(value, (list, tuple)) or len(value) != dim:
+        raise ConfigError(f"{where}: must be a positive number or a {dim}x{dim} matrix")
+    rows = tuple(_vector(r, f"{where}[{k}]", dim) for k, r in enumerate(value))
+    mat = np.array(rows)
+    if not np.allclose(mat, mat.T, rtol=0, atol=1e-12):
+        raise ConfigError(f"{where}: matrix must be symmetric")
+    if np.min(np.linalg.eigvalsh(mat)) <= 0:
+        raise ConfigError(f"{where}: matrix must be positive definite")
+    return rows
+
+
+def _check_keys(data: dict, allowed: set[str], where: str, required: set[str] = frozenset()):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: must be a mapping, got {type(data).__name__}")
+    unknown = set(data) - allowed
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {', '.join(sorted(map(str, unknown)))} "
+                          f"(allowed: {', '.join(sorted(allowed))})")
+    missing = required - set(data)
+    if missing:
+        raise ConfigError(f"{where}: missing required field(s) {', '.join(sorted(missing))}")
+
+
+def _expr(text, where, allowed, smooth=False) -> sp.Expr:
+    try:
+        return parse_expression(text, allowed, where, smooth=smooth)
+    except ExpressionError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _expr_text(value) -> str:
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+# ----------------------------------------------------------------------------- plant (eq. 1)
+@dataclass
+class PlantConfig:
+    """Plant (eq. 1): order n, p unknown parameters, m actuators.
+
+    ``phi[i-1]`` is phi_i (p expressions in x1..xi; phi_n may use all of x), ``phi0`` is phi_0(x),
+    ``beta[j]`` is beta_{j+1}(x), ``delta`` the known bound of |eta|. ``theta``, ``b``,
+    ``disturbance`` (d̄̄(t)) and ``eta`` (η(x, t)) are the true values, hidden from the controller.
+    """
+
+    n: int
+    phi: list
+    beta: list
+    theta: tuple
+    b: tuple
+    x0: tuple
+    phi0: Any = "0"
+    delta: Any = "0"
+    disturbance: Any = "0"
+    eta: Any = "0"
+
+    def __post_init__(self):
+        w = "plant"
+        if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
+            raise ConfigError(f"{w}.n: plant order must be an integer >= 1, got {self.n!r}")
+        if self.n > MAX_ORDER:
+            # the symbolic design grows explosively with n (README: n <= 4 is practical)
+            raise ConfigError(f"{w}.n: plant order {self.n} is above the supported maximum "
+                              f"{MAX_ORDER}")
+        n = self.n
+        xs = state_symbols(n)
+        self.theta = _vector(self.theta, f"{w}.theta")
+        if len(self.theta) < 1:
+            raise ConfigError(f"{w}.theta: needs at least one unknown parameter")
+        p = len(self.theta)
+        if not isinstance(self.phi, (list, tuple)) or len(self.phi) != n:
+            raise ConfigError(f"{w}.phi: must list n = {n} rows phi_1..phi_n, "
+                              f"got {self.phi!r}")
+        self.phi = [list(r) if isinstance(r, (list, tuple)) else [r] for r in self.phi]
+        self.phi_expr = []
+        for i, row in enumerate(self.phi, start=1):
+            if len(row) != p:
+                raise ConfigError(f"{w}.phi[{i - 1}]: phi_{i} must have p = {p} entries "
+                                  f"(the length of plant.theta), got {len(row)}")
+            # strict-feedback form: phi_i may depend on x1..xi only (phi_n on all of x)
+            allowed = xs[:i]
+            exprs = []
+            for j, txt in enumerate(row):
+                where = f"{w}.phi[{i - 1}][{j}]"
+                try:
+                    e = parse_expression(txt, xs, where, smooth=True)
+                except ExpressionError as exc:
+                    raise ConfigError(str(exc)) from None
+                bad = sorted((s for s in e.free_symbols if s not in allowed), key=str)
+                if bad:
+                    raise ConfigError(
+                        f"{where}: phi_{i} depends on {', '.join(map(str, bad))}, but in "
+                        f"strict-feedback form (eq. 1) phi_{i} may only use x1..x{i}")
+                exprs.append(e)
+            self.phi_expr.append(exprs)
+        if not isinstance(self.beta, (list, tuple)) or len(self.beta) < 1:
+            raise ConfigError(f"{w}.beta: must list one function beta_i(x) per actuator (m >= 1)")
+        self.beta = list(self.beta)
+        m = len(self.beta)
+        self.beta_expr = [_expr(b, f"{w}.beta[{k}]", xs, smooth=True)
+                          for k, b in enumerate(self.beta)]
+        self.b = _vector(self.b, f"{w}.b", m)
+        self.x0 = _vector(self.x0, f"{w}.x0", n)
+        self.phi0_expr = _expr(self.phi0, f"{w}.phi0", xs, smooth=True)
+        self.delta_expr = _expr(self.delta, f"{w}.delta", xs)
+        dv = complex(self.delta_expr.subs(dict(zip(xs, self.x0))).evalf())
+        if dv.imag != 0 or not dv.real >= 0:
+            raise ConfigError(f"{w}.delta: delta(x0) = {dv.real:g}; delta(x) bounds |eta| and must "
+                              f"be >= 0")
+        self.disturbance_expr = _expr(self.disturbance, f"{w}.disturbance", [T])
+        self.eta_expr = _expr(self.eta, f"{w}.eta", xs + [T])
+        x0 = dict(zip(xs, self.x0))
+        for k, be in enumerate(self.beta_expr):
+            val = complex(be.subs(x0).evalf())
+            if val.imag != 0 or not math.isfinite(val.real):
+                raise ConfigError(f"{w}.beta[{k}]: beta_{k + 1}(x0) = {val} is not a finite real "
+                                  f"number")
+            if val.real == 0:
+                raise ConfigError(f"{w}.beta[{k}]: beta_{k + 1}(x0) = {val.real:g}; "
+                                  f"beta_i(x) must be nonzero (Assumption 2)")
+
+    @property
+    def p(self) -> int:
+        return len(self.theta)
+
+    @property
+    def m(self) -> int:
+        return len(self.beta)
+
+    def to_dict(self) -> dict:
+        return {"n": self.n, "phi0": _expr_text(self.phi0),
+                "phi": [[_expr_text(e) for e in row] for row in self.phi],
+                "beta": [_expr_text(b) for b in self.beta], "delta": _expr_text(self.delta),
+                "theta": list(self.theta), "b": list(self.b),
+                "disturbance": _expr_text(self.disturbance), "eta": _expr_text(self.eta),
+                "x0": list(self.x0)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PlantConfig":
+        _check_keys(d, {"n", "phi0", "phi", "beta", "delta", "theta", "b", "disturbance",
+                        "eta", "x0"}, "plant", {"n", "phi", "beta", "theta", "b", "x0"})
+        return cls(**d)
+
+
+# ----------------------------------------------------------------------------- actuators (eq. 2)
+@dataclass
+class ActuatorConfig:
+    """Backlash-like hysteresis (eq. 2): dv/dt = alpha |du_c/dt| (c u_c - v) + B1 du_c/dt."""
+
+    alpha: float
+    c: float
+    B1: float
+    uc0: float = 0.0
+    v0: float | None = None
+    index: int = 1
+
+    def __post_init__(self):
+        w = f"actuators[{self.index - 1}]"
+        self.alpha = _number(self.alpha, f"{w}.alpha", positive=True)
+        self.c = _number(self.c, f"{w}.c", positive=True)
+        self.B1 = _number(self.B1, f"{w}.B1")
+        if self.c <= self.B1:
+            raise ConfigError(f"{w}.c: c = {self.c:g} must be greater than B1 = {self.B1:g} "
+                              f"(eq. 2 requires c > B1)")
+        self.uc0 = _number(self.uc0, f"{w}.uc0")
+        self.v0 = self.c * self.uc0 if self.v0 is None else _number(self.v0, f"{w}.v0")
+
+    def to_dict(self) -> dict:
+        return {"alpha": self.alpha, "c": self.c, "B1": self.B1, "uc0": self.uc0, "v0": self.v0}
+
+
+# ----------------------------------------------------------------------------- controller (Sect. III)
+@dataclass
+class SignConfig:
+    """How sign(z_n) in eq. (23) is realised.
+
+    ``sign``: the paper-exact discontinuous sign. ``tanh``: tanh(z_n / epsilon). ``sat``:
+    saturation z_n / epsilon clipped to [-1, 1]. The smooth forms trade the ideal switching that
+    the theorem assumes for a boundary layer of width ~epsilon (no chattering in a sampled loop).
+    """
+
+    mode: str = "tanh"
+    epsilon: float = 0.005
+
+    def __post_init__(self):
+        if self.mode not in SIGN_MODES:
+            raise ConfigError(f"controller.sign.mode: must be one of {', '.join(SIGN_MODES)}, "
+                              f"got {self.mode!r}")
+        self.epsilon = _number(self.epsilon, "controller.sign.epsilon", positive=True)
+
+    def to_dict(self):
+        return {"mode": self.mode, "epsilon": self.epsilon}
+
+
+@dataclass
+class RobustConfig:
+    """Robust modifications of the update laws (28); all zero/None reproduces the paper.
+
+    The default dead zone (2.5e-3, above the steady |z_n| inside the default tanh boundary layer at
+    dt = 1 ms) stops the slow kappa_hat drift that a sampled loop otherwise accumulates.
+
+    ``dead_zone``: no adaptation while |z_n| <= dead_zone. ``sigma``: leakage -sigma*Gamma_k*kappa_hat
+    on the kappa update. ``kappa_max``: projection of kappa_hat onto the ball ||kappa_hat|| <= kappa_max.
+    """
+
+    dead_zone: float = 0.0025
+    sigma: float = 0.0
+    kappa_max: float | None = None
+
+    def __post_init__(self):
+        self.dead_zone = _number(self.dead_zone, "controller.robust.dead_zone", nonneg=True)
+        self.sigma = _number(self.sigma, "controller.robust.sigma", nonneg=True)
+        if self.kappa_max is not None:
+            self.kappa_max = _number(self.kappa_max, "controller.robust.kappa_max", positive=True)
+
+    def to_dict(self):
+        return {"dead_zone": self.dead_zone, "sigma": self.sigma, "kappa_max": self.kappa_max}
+
+
+@dataclass
+class ControllerConfig:
+    """Adaptive backstepping controller: gains, adaptation gains, bounds and initial estimates.
+
+    ``h_n`` is an expression in x, or ``{"auto": true, "epsilon": eps}`` for eq. (22).
+    ``b_min`` / ``b_max`` are the per-actuator bounds b_imin / b_imax of Assumption 2.
+    """
+
+    K: tuple
+    b_min: tuple
+    b_max: tuple
+    Gamma: Any = 1.0
+    Gamma_kappa: Any = 1.0
+    Gamma_b: float = 1.0
+    eta_d: float = 1.0
+    h_n: Any = None
+    theta_hat0: tuple | None = None
+    kappa_hat0: tuple | None = None
+    D_hat0: float = 0.0
+    b_hat0: float | None = None
+    sign: SignConfig = field(default_factory=SignConfig)
+    robust: RobustConfig = field(default_factory=RobustConfig)
+
+    def bind(self, plant: PlantConfig):
+        """Validate against the plant (vector lengths, bounds) and resolve defaults."""
+        w = "controller"
+        n, p, m = plant.n, plant.p, plant.m
+        self.K = _vector(self.K, f"{w}.K", n, positive=True)
+        self.Gamma = _gain_matrix(self.Gamma, f"{w}.Gamma", p)
+        self.Gamma_kappa = _gain_matrix(self.Gamma_kappa, f"{w}.Gamma_kappa", m + 1)
+        self.Gamma_b = _number(self.Gamma_b, f"{w}.Gamma_b", positive=True)
+        self.eta_d = _number(self.eta_d, f"{w}.eta_d", positive=True)
+        self.b_min = _vector(self.b_min, f"{w}.b_min", m)
+        self.b_max = _vector(self.b_max, f"{w}.b_max", m)
+        for i, (lo, hi) in enumerate(zip(self.b_min, self.b_max)):
+            if lo <= 0:
+                raise ConfigError(f"{w}.b_min[{i}]: b_{i + 1}min = {lo:g} must be > 0 "
+                                  f"(Assumption 2: the interval must not include zero)")
+            if lo > hi:
+                raise ConfigError(f"{w}.b_min[{i}]: b_{i + 1}min = {lo:g} exceeds "
+                                  f"b_{i + 1}max = {hi:g}")
+        xs = state_symbols(n)
+        if self.h_n is None:
+            self.h_n = {"auto": True, "epsilon": 0.01}
+        if isinstance(self.h_n, dict):
+            _check_keys(self.h_n, {"auto", "epsilon"}, f"{w}.h_n")
+            if self.h_n.get("auto", True) is not True:
+                raise ConfigError(f"{w}.h_n: give an expression, or {{auto: true, epsilon: e}}")
+            eps = _number(self.h_n.get("epsilon", 0.01), f"{w}.h_n.epsilon", positive=True)
+            self.h_n = {"auto": True, "epsilon": eps}
+            beta = sum(be ** 2 for be in plant.beta_expr) / 2   # beta(x), eq. (19)
+            self.h_n_expr = sp.sqrt(((self.b_bounds[1] - self.b_bounds[0]) * beta
+                                     + plant.delta_expr) ** 2 + eps)  # eq. (22)
+        else:
+            self.h_n_expr = _expr(self.h_n, f"{w}.h_n", xs, smooth=True)
+            # complex(): float() raises TypeError when h_n(x0) is complex or undefined
+            hv = complex(self.h_n_expr.subs(dict(zip(xs, plant.x0))).evalf())
+            if not (hv.imag == 0 and hv.real > 0):
+                shown = f"{hv.real:g}" if hv.imag == 0 else f"{hv:g}"
+                raise ConfigError(f"{w}.h_n: h_n(x0) = {shown} must be > 0 (eq. 22)")
+        self.theta_hat0 = _vector(self.theta_hat0 if self.theta_hat0 is not None else [0.0] * p,
+                                  f"{w}.theta_hat0", p)
+        self.kappa_hat0 = _vector(self.kappa_hat0 if self.kappa_hat0 is not None
+                                  else [0.0] * (m + 1), f"{w}.kappa_hat0", m + 1)
+        self.D_hat0 = _number(self.D_hat0, f"{w}.D_hat0", nonneg=True)
+        lo, hi = self.b_bounds
+        if self.b_hat0 is None:
+            self.b_hat0 = lo
+        self.b_hat0 = _number(self.b_hat0, f"{w}.b_hat0")
+        if not lo <= self.b_hat0 <= hi:
+            raise ConfigError(f"{w}.b_hat0: {self.b_hat0:g} is outside the projection interval "
+                              f"[b_min, b_max] = [{lo:g}, {hi:g}] (b_min = min b_imin^2, "
+                              f"b_max = max b_imax^2)")
+        if self.sign is None:
+            self.sign = SignConfig()
+        if not isinstance(self.sign, SignConfig):   # a mapping, or _check_keys says what's wrong
+            _check_keys(self.sign, {"mode", "epsilon"}, f"{w}.sign")
+            self.sign = SignConfig(**self.sign)
+        if self.robust is None:
+            self.robust = RobustConfig()
+        if not isinstance(self.robust, RobustConfig):
+            _check_keys(self.robust, {"dead_zone", "sigma", "kappa_max"}, f"{w}.robust")
+            self.robust = RobustConfig(**self.robust)
+        return self
+
+    @property
+    def b_bounds(self) -> tuple[float, float]:
+        """[b_min, b_max] for b = max |b_i|^2 (after eq. 20)."""
+        return min(v * v for v in self.b_min), max(v * v for v in self.b_max)
+
+    def to_dict(self) -> dict:
+        return {"K": list(self.K), "Gamma": [list(r) for r in self.Gamma],
+                "Gamma_kappa": [list(r) for r in self.Gamma_kappa], "Gamma_b": self.Gamma_b,
+                "eta_d": self.eta_d, "b_min": list(self.b_min), "b_max": list(self.b_max),
+                "h_n": dict(self.h_n) if isinstance(self.h_n, dict) else _expr_text(self.h_n),
+                "theta_hat0": list(self.theta_hat0), "kappa_hat0": list(self.kappa_hat0),
+                "D_hat0": self.D_hat0, "b_hat0": self.b_hat0, "sign": self.sign.to_dict(),
+                "robust": self.robust.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ControllerConfig":
+        _check_keys(d, {"K", "Gamma", "Gamma_kappa", "Gamma_b", "eta_d", "b_min", "b_max", "h_n",
+                        "theta_hat0", "kappa_hat0", "D_hat0", "b_hat0", "sign", "robust"},
+                    "controller", {"K", "b_min", "b_max"})
+        return cls(**d)
+
+
+# ----------------------------------------------------------------------------- simulation
+@dataclass
+class SimulationConfig:
+    dt: float = 0.001
+    duration: float = 20.0
+    integrator: str = "rk4"
+    substeps: int = 1
+
+    def __post_init__(self):
+        w = "simulation"
+        self.dt = _number(self.dt, f"{w}.dt", positive=True)
+        self.duration = _number(self.duration, f"{w}.duration", positive=True)
+        if self.dt > self.duration:
+            raise ConfigError(f"{w}.dt: dt = {self.dt:g} is longer than the duration "
+                              f"{self.duration:g}")
+        ratio = self.duration / self.dt
+        if abs(ratio - round(ratio)) > 1e-6 * max(1.0, ratio):
+            raise ConfigError(f"{w}.duration: {self.duration:g} s is not a whole number of steps of "
+                              f"dt = {self.dt:g} s (the run ends at a sample t_N = N dt)")
+        if self.integrator != "rk4":
+            raise ConfigError(f"{w}.integrator: only 'rk4' is available, got {self.integrator!r}")
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ConfigError(f"{w}.substeps: must be an integer >= 1, got {self.substeps!r}")
+
+    @property
+    def steps(self) -> int:
+        """Number of control periods; the run covers t_0 = 0 .. t_steps = steps * dt."""
+        return int(round(self.duration / self.dt))
+
+    def to_dict(self):
+        return {"dt": self.dt, "duration": self.duration, "integrator": self.integrator,
+                "substeps": self.substeps}
+
+
+# ----------------------------------------------------------------------------- scenario
+def _fault_from_dict(d, k: int) -> Fault:
+    w = f"faults[{k}]"
+    _check_keys(d, {"actuator", "time", "stuck", "rho"}, w, {"actuator", "time"})
+    if ("stuck" in d) == ("rho" in d):
+        raise ConfigError(f"{w}: give exactly one of 'stuck' (total loss, stuck value u_k) or "
+                          f"'rho' (partial loss, 0 <= rho < 1)")
+    act = d["actuator"]
+    if isinstance(act, bool) or not isinstance(act, int):
+        raise ConfigError(f"{w}.actuator: must be an integer index starting at 1, got {act!r}")
+    t = _number(d["time"], f"{w}.time", nonneg=True)
+    try:
+        if "stuck" in d:
+            return Fault.stuck(act, t, _number(d["stuck"], f"{w}.stuck"))
+        return Fault.loss(act, t, _number(d["rho"], f"{w}.rho"))
+    except FaultError as exc:
+        raise ConfigError(f"{w}: {exc}") from None
+
+
+def _fault_to_dict(f: Fault) -> dict:
+    d = {"actuator": f.actuator, "time": f.time}
+    d.update({"stuck": f.u_stuck} if f.total else {"rho": f.rho})
+    return d
+
+
+@dataclass
+class Scenario:
+    plant: PlantConfig
+    actuators: list
+    controller: ControllerConfig
+    reference: Any = "0"
+    faults: list = field(default_factory=list)
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    name: str = "scenario"
+    description: str = ""
+    #: links, their faults and the stale-input policy as written (``comm``: resolved)
+    communication: CommConfig = field(default_factory=CommConfig)
+
+    def __post_init__(self):
+        m = self.plant.m
+        if len(self.actuators) != m:
+            raise ConfigError(f"actuators: {len(self.actuators)} actuators listed, but plant.beta "
+                              f"and plant.b describe m = {m}")
+        self.controller.bind(self.plant)
+        self.reference_expr = _expr(self.reference, "reference", [T], smooth=True)
+        try:
+            check_faults(self.faults, m)
+        except FaultError as exc:
+            raise ConfigError(str(exc)) from None
+        try:
+            self.comm = self.communication.bind(m, self.simulation.dt)
+        except LinkError as exc:
+            raise ConfigError(str(exc)) from None
+
+    @property
+    def n(self):
+        return self.plant.n
+
+    @property
+    def m(self):
+        return self.plant.m
+
+    @property
+    def p(self):
+        return self.plant.p
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Scenario":
+        data = copy.deepcopy(data)
+        _check_keys(data, {"name", "description", "plant", "actuators", "controller",
+                           "reference", "faults", "simulation", "communication"}, "scenario",
+                    {"plant", "actuators", "controller"})
+        plant = PlantConfig.from_dict(data["plant"])
+        acts = data["actuators"]
+        if not isinstance(acts, list) or not acts:
+            raise ConfigError("actuators: must be a non-empty list (m >= 1)")
+        actuators = []
+        for k, a in enumerate(acts):
+            _check_keys(a, {"alpha", "c", "B1", "uc0", "v0"}, f"actuators[{k}]",
+                        {"alpha", "c", "B1"})
+            actuators.append(ActuatorConfig(index=k + 1, **a))
+        controller = ControllerConfig.from_dict(data["controller"])
+        faults = data.get("faults") or []
+        if not isinstance(faults, list):
+            raise ConfigError("faults: must be a list")
+        faults = [_fault_from_dict(f, k) for k, f in enumerate(faults)]
+        try:
+            comm = CommConfig.from_dict(data.get("communication"))
+        except LinkError as exc:
+            raise ConfigError(str(exc)) from None
+        sim = data.get("simulation") or {}
+        _check_keys(sim, {"dt", "duration", "integrator", "substeps"}, "simulation")
+        return cls(plant=plant, actuators=actuators, controller=controller,
+                   reference=data.get("reference", "0"), faults=faults,
+                   simulation=SimulationConfig(**sim), name=str(data.get("name", "scenario")),
+                   description=str(data.get("description", "")), communication=comm)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "description": self.description,
+                "plant": self.plant.to_dict(),
+                "actuators": [a.to_dict() for a in self.actuators],
+                "controller": self.controller.to_dict(),
+                "reference": _expr_text(self.reference),
+                "faults": [_fault_to_dict(f) for f in self.faults],
+                "simulation": self.simulation.to_dict(),
+                "communication": self.communication.to_dict()}
+
+    def replace(self, **changes) -> "Scenario":
+        """A validated copy with top-level sections or simulation fields changed.
+
+        ``replace(dt=1e-4, duration=1000)`` changes the simulation; other keys replace whole
+        sections of the dict form (e.g. ``faults=[...]``)."""
+        d = self.to_dict()
+        for key in ("dt", "duration", "substeps"):
+            if key in changes:
+                d["simulation"][key] = changes.pop(key)
+        d.update(changes)
+        return Scenario.from_dict(d)
+
+
+def load_scenario(path) -> Scenario:
+    """Read and validate a scenario YAML file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read scenario {path}: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a scenario must be a YAML mapping")
+    return Scenario.from_dict(data)

@@ -1,0 +1,180 @@
+"""Closed-loop simulation in one process, with exactly the node stack's discretization.
+
+At each sample t_k = k dt (k = 0..N, N = duration/dt):
+  1. the reference r_k = (y_r, y_r', ..., y_r^(n)) at t_k and the plant state x_k are sampled;
+  2. the controller computes u_c(k) from (x_k, r_k) and its estimates, which it then advances
+     over the period by forward Euler of (28);
+  3. faults due at t_k take effect; each actuator moves its hysteresis from u_c(k-1) to u_c(k)
+     (eq. 2, exact) and outputs u_k = rho v_k + u_stuck (eq. 4);
+  4. the plant is integrated from t_k to t_{k+1} with u_k held (RK4, ``substeps`` sub-steps).
+The node stack runs the same four steps in four processes; this module is its reference.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from hyst_adaptive.core.actuator import HystereticActuator
+from hyst_adaptive.core.config import Scenario
+from hyst_adaptive.core.controller import AdaptiveController
+from hyst_adaptive.core.faultplan import FaultPlan
+from hyst_adaptive.core.links import LinkSet, actuator_input, controller_response
+from hyst_adaptive.core.plant import StrictFeedbackPlant
+from hyst_adaptive.core.reference import Reference
+from hyst_adaptive.core.timebase import step_time, time_ns
+
+__all__ = ["ClosedLoop", "SimResult", "simulate", "DIVERGENCE_LIMIT"]
+
+#: A state or command beyond this magnitude counts as unbounded and stops the run.
+DIVERGENCE_LIMIT = 1e6
+
+
+@dataclass
+class SimResult:
+    scenario: Scenario
+    t: np.ndarray          # (N+1,)
+    x: np.ndarray          # (N+1, n)
+    r: np.ndarray          # (N+1, n+1) reference y_r^(0..n)
+    z: np.ndarray          # (N+1, n)
+    uc: np.ndarray         # (N+1, m)
+    u: np.ndarray          # (N+1, m)
+    v: np.ndarray          # (N+1, m)
+    estimates: np.ndarray  # (N+1, p + m + 3) after the update of each sample
+    alpha: np.ndarray      # (N+1,) final virtual control
+    projection: np.ndarray  # (N+1,) bool: b_hat projection active
+    estimate_names: list
+    events: list = field(default_factory=list)
+    #: link fault start/end and receiver state changes (links.link_*_event), by time
+    link_events: list = field(default_factory=list)
+    diverged_at: float | None = None
+    wall_time: float = 0.0
+
+    @property
+    def samples(self) -> int:
+        return len(self.t)
+
+
+class ClosedLoop:
+    """The four parts of the loop wired together, advanced one sample at a time."""
+
+    def __init__(self, scenario: Scenario, controller: AdaptiveController | None = None):
+        self.scenario = scenario
+        self.plant = StrictFeedbackPlant(scenario.plant)
+        self.reference = Reference(scenario.reference_expr, scenario.n)
+        self.controller = controller or AdaptiveController(scenario)
+        self.actuators = [HystereticActuator(a, i + 1) for i, a in enumerate(scenario.actuators)]
+        # the same plan (and activation rule: first t_k >= t_f) as the fault injector node
+        self.faults = FaultPlan(scenario.m, scenario.simulation.dt, scenario.faults)
+        self.x = np.array(scenario.plant.x0, dtype=float)
+        self.dt = scenario.simulation.dt
+        self.substeps = scenario.simulation.substeps
+
+
+def _bounded(x, uc, ctrl) -> bool:
+    # abs(nan) < L is False, so this also catches NaN
+    return (all(abs(v) < DIVERGENCE_LIMIT for v in x) and all(abs(v) < DIVERGENCE_LIMIT for v in uc)
+            and all(abs(v) < DIVERGENCE_LIMIT for v in ctrl.estimates()))
+
+
+def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = None,
+             progress_every: float = 0.5) -> SimResult:
+    """Run the scenario to its duration; stops early (``diverged_at``) if anything blows up."""
+    loop = ClosedLoop(scenario)
+    sim = scenario.simulation
+    n, m = scenario.n, scenario.m
+    N = sim.steps
+    dt = sim.dt
+    ctrl, plant, acts, ref = loop.controller, loop.plant, loop.actuators, loop.reference
+    q = len(ctrl.estimates())
+    T = np.empty(N + 1)
+    X = np.empty((N + 1, n))
+    R = np.empty((N + 1, n + 1))
+    Z = np.empty((N + 1, n))
+    UC = np.empty((N + 1, m))
+    U = np.empty((N + 1, m))
+    V = np.empty((N + 1, m))
+    EST = np.empty((N + 1, q))
+    ALPHA = np.empty(N + 1)
+    PROJ = np.zeros(N + 1, dtype=bool)
+    events = []
+    x = list(loop.x)
+    diverged = None
+    wall0 = _time.perf_counter()
+    next_report = wall0 + progress_every
+    last = N
+    comm = scenario.comm
+    # links only where the scenario degrades one: a healthy link delivers every sample at once
+    links = LinkSet(comm, m, x, [a.uc0 for a in scenario.actuators]) if comm.faults else None
+    uc_sent = None
+    for k in range(N + 1):
+        t = step_time(k, dt)
+        r = ref(t)
+        try:
+            if links is None:
+                s = ctrl.step(x, r, dt)
+            else:
+                ns = time_ns(t)
+                links.faults_at(t)
+                links.state_rx.offer(ns, x, ns)
+                xv, st, _ = links.state_rx.poll(ns)
+                s, uc_sent = controller_response(ctrl, xv, st, r, dt, comm.safe_command)
+        except (OverflowError, ZeroDivisionError, ValueError):  # the law itself blew up here
+            T[k], X[k], R[k] = t, x, r
+            Z[k] = UC[k] = U[k] = V[k] = ALPHA[k] = math.nan
+            EST[k] = ctrl.estimates()
+            diverged = t
+            last = k
+            break
+        for e in loop.faults.due_at_step(k):
+            acts[e.actuator - 1].fail(e.fault)
+            events.append(e.event())
+        T[k] = t
+        X[k] = x
+        R[k] = r
+        Z[k] = s.z
+        ALPHA[k] = s.alpha
+        if links is None:
+            UC[k] = s.uc
+            for i, a in enumerate(acts):
+                U[k, i], V[k, i] = (a.step(s.uc[i]) if math.isfinite(s.uc[i])
+                                    else (math.nan, math.nan))
+        else:
+            UC[k] = uc_sent
+            for i, a in enumerate(acts):
+                rx = links.command_rx[i]
+                rx.offer(ns, (uc_sent[i],), ns)
+                (uv,), st, _ = rx.poll(ns)
+                uv = actuator_input(uv, st, comm.safe_command[i])
+                U[k, i], V[k, i] = a.step(uv) if math.isfinite(uv) else (math.nan, math.nan)
+        EST[k] = ctrl.estimates()
+        PROJ[k] = ctrl.projection_active
+        if not _bounded(x, UC[k], ctrl):
+            diverged = t
+            last = k
+            break
+        if k < N:
+            try:
+                x = plant.step(t, x, U[k], dt, loop.substeps)
+            except (OverflowError, ZeroDivisionError, ValueError):  # math range/domain: blew up
+                diverged = t
+                last = k
+                break
+        if progress is not None and (k & 1023) == 0:
+            now = _time.perf_counter()
+            if now >= next_report:
+                progress(k, N)
+                next_report = now + progress_every
+    if progress is not None:
+        progress(last, N)
+    sl = slice(0, last + 1)
+    return SimResult(scenario=scenario, t=T[sl], x=X[sl], r=R[sl], z=Z[sl], uc=UC[sl], u=U[sl],
+                     v=V[sl], estimates=EST[sl], alpha=ALPHA[sl], projection=PROJ[sl],
+                     estimate_names=ctrl.estimate_names(), events=events,
+                     link_events=[] if links is None else sorted(
+                         links.events + links.state_events(), key=lambda e: e["t"]),
+                     diverged_at=diverged,
+                     wall_time=_time.perf_counter() - wall0)

@@ -1,0 +1,110 @@
+"""Topic names, message types, signal names and QoS of the recording format (version 1).
+
+One message per topic per control period, stamped with the sample time t_k. Vector topics are
+``sensor_msgs/msg/JointState`` with the values in ``position`` under fixed names; ``velocity``
+and ``effort`` are empty (docs/recording.md has the table).
+
+The QoS of each topic is plain data here (``Qos``), so that the node stack builds its rclpy
+profiles from it and a recording can say what the publishers offered.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = [
+    "FORMAT_VERSION", "METADATA_NAME", "END_METADATA_NAME",
+    "TOPIC_CLOCK", "TOPIC_REFERENCE", "TOPIC_STATE", "TOPIC_TRACKING_ERROR", "TOPIC_COMMAND",
+    "TOPIC_ESTIMATES", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "TOPIC_PLAN", "TOPIC_START",
+    "TOPIC_DIAGNOSTICS", "EVENT_TOPICS", "JOINT_STATE", "CLOCK", "DIAGNOSTIC_ARRAY",
+    "actuator_topic", "signal_names", "required_topics", "Qos", "STEP_QOS", "LOCKSTEP_QOS",
+    "LATEST_QOS", "LATCHED_QOS", "EVENTS_QOS", "DIAG_QOS", "step_qos",
+]
+
+FORMAT_VERSION = "1"
+#: MCAP metadata record with the resolved scenario (JSON) and the run's settings
+METADATA_NAME = "hyst_adaptive"
+#: MCAP metadata record written on a clean finish (a file without it was cut off)
+END_METADATA_NAME = "hyst_adaptive.end"
+
+TOPIC_CLOCK = "/clock"
+TOPIC_REFERENCE = "/reference"
+TOPIC_STATE = "/plant/state"
+TOPIC_TRACKING_ERROR = "/controller/tracking_error"
+TOPIC_COMMAND = "/controller/command"
+TOPIC_ESTIMATES = "/controller/estimates"
+#: fault events: one status per failure (or test-rig repair) taking effect
+TOPIC_FAULT_EVENTS = "/faults/events"
+#: link fault start/end (injector) and receiver state changes (fresh / held / safe)
+TOPIC_LINK_EVENTS = "/links/events"
+#: the injector's cumulative fault plan (every accepted fault + the lockstep release horizon)
+TOPIC_PLAN = "/faults/plan"
+#: the run start: rosgraph_msgs/Clock whose value is the wall (system) time of t = 0
+TOPIC_START = "/stack/start"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+#: topics whose messages are events, not samples of the loop
+EVENT_TOPICS = frozenset({TOPIC_FAULT_EVENTS, TOPIC_DIAGNOSTICS, TOPIC_PLAN, TOPIC_START,
+                          TOPIC_LINK_EVENTS})
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+CLOCK = "rosgraph_msgs/msg/Clock"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
+
+
+def actuator_topic(i: int) -> str:
+    """/actuator_<i>/output, i from 1."""
+    return f"/actuator_{i}/output"
+
+
+def signal_names(n: int, m: int, p: int) -> dict[str, list[str]]:
+    """The JointState names of each vector topic for a plant of order n, m actuators, p params."""
+    names = {
+        TOPIC_REFERENCE: ["y_r"] + [f"y_r_d{k}" for k in range(1, n + 1)],
+        TOPIC_STATE: [f"x{i}" for i in range(1, n + 1)],
+        TOPIC_TRACKING_ERROR: [f"z{i}" for i in range(1, n + 1)],
+        TOPIC_COMMAND: [f"uc{i}" for i in range(1, m + 1)],
+        TOPIC_ESTIMATES: ([f"theta_hat_{j}" for j in range(1, p + 1)] + ["kappa_hat_1"]
+                          + [f"kappa_hat_2_{i}" for i in range(1, m + 1)] + ["D_hat", "b_hat"]),
+    }
+    for i in range(1, m + 1):
+        names[actuator_topic(i)] = ["u", "v"]
+    return names
+
+
+def required_topics(m: int) -> list[str]:
+    """The topics the control analysis needs for m actuators."""
+    return ([TOPIC_TRACKING_ERROR, TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_STATE]
+            + [actuator_topic(i) for i in range(1, m + 1)])
+
+
+# ----------------------------------------------------------------------------- QoS
+@dataclass(frozen=True)
+class Qos:
+    """A QoS profile as data: reliability, durability, history and depth (rosbag2's words)."""
+
+    reliability: str = "reliable"        # reliable | best_effort
+    durability: str = "volatile"         # volatile | transient_local
+    history: str = "keep_last"           # keep_last | keep_all
+    depth: int = 10
+
+
+#: Step-by-step data: reliable and deep, so neither the lockstep chain nor the recorder loses
+#: a message (depth 10 dropped messages at 1 kHz on this machine; 1000 dropped none).
+STEP_QOS = Qos(depth=1000)
+#: Lockstep: keep everything. The recorder is not part of the lockstep chain, so the chain can
+#: run ahead of it; with keep_last(1000) a starved recorder lost a block of samples here.
+#: keep_all on writer and reader makes a lagging recorder throttle the chain instead.
+LOCKSTEP_QOS = Qos(history="keep_all", depth=1000)
+#: Real-time consumers want only the newest sample: best effort, depth 1 (the sensor-data
+#: pattern). A reliable depth-1 reader stalled here for >1 s under CPU starvation (Fast DDS
+#: repairing old samples) while the recorder kept receiving; best effort never waits.
+LATEST_QOS = Qos(reliability="best_effort", depth=1)
+#: State that late joiners must see (fault plan, run start).
+LATCHED_QOS = Qos(durability="transient_local", depth=1)
+#: Accepted fault and link events: latched too, so a late `ros2 topic echo` still sees them.
+EVENTS_QOS = Qos(durability="transient_local", depth=100)
+DIAG_QOS = Qos(depth=100)
+
+
+def step_qos(lockstep: bool) -> Qos:
+    """Per-sample topics: keep_all in lockstep, deep keep_last (never blocking) in realtime."""
+    return LOCKSTEP_QOS if lockstep else STEP_QOS

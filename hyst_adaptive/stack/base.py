@@ -1,0 +1,411 @@
+"""What every node of the stack shares: scenario parameters, time mode, readiness, diagnostics.
+
+Each node declares ``scenario`` (the YAML that ``hyst-adaptive simulate`` takes) plus a few
+overridable parameters, loads the scenario with the core's ``load_scenario`` and reports its
+state on ``/diagnostics`` (``waiting`` until every topic it needs is matched, then ``ready``,
+``running`` once the plant has started the run, ``finished``). The plant starts the run when
+every node of the stack reports ready (the start barrier), by publishing ``/stack/start``.
+"""
+from __future__ import annotations
+
+import faulthandler
+import signal
+import sys
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.signals import SignalHandlerOptions
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from hyst_adaptive import record as R
+from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario
+from hyst_adaptive.core.timebase import step_time, time_ns
+from hyst_adaptive.stack import messages as M
+from hyst_adaptive.stack.params import EXECUTORS, MODES, declare, ok, refuse
+
+__all__ = ["StackNode", "make_executor", "run_node", "OK", "WARN", "ERROR", "STALE"]
+
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+_NS = 1_000_000_000
+
+
+def make_executor(kind: str = "events", context=None):
+    """``events``: rclpy.experimental.EventsExecutor (measured fastest here and correct with sim
+    time); ``single``: SingleThreadedExecutor."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if kind == "single":
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {kind!r}")
+
+
+def resolve_scenario(scenario: Scenario, dt: float, duration: float) -> Scenario:
+    changes = {}
+    if dt > 0 and dt != scenario.simulation.dt:
+        changes["dt"] = dt
+    if duration > 0 and duration != scenario.simulation.duration:
+        changes["duration"] = duration
+    return scenario.replace(**changes) if changes else scenario
+
+
+class StackNode(Node):
+    """Base class: common parameters, scenario, time mode, readiness and diagnostics."""
+
+    #: key of this node in the stack (DiagnosticStatus.hardware_id), e.g. "plant", "actuator_2"
+    role = "node"
+
+    def __init__(self, node_name: str, *, scenario: Scenario | None = None, context=None,
+                 namespace: str | None = None, parameter_overrides=None, cli_args=None):
+        super().__init__(node_name, context=context, namespace=namespace,
+                         parameter_overrides=parameter_overrides, cli_args=cli_args)
+        self.scenario_path = declare(
+            self, "scenario", "", "Scenario YAML file, the same file `hyst-adaptive simulate` "
+            "takes (plant, actuators, controller, reference, faults, simulation).", read_only=True)
+        self.mode = declare(
+            self, "mode", "lockstep", "lockstep: deterministic, sim time owned by the plant, "
+            "equals `simulate` step for step; realtime: every node on its own wall timer.",
+            read_only=True, choices=MODES)
+        dt = declare(self, "dt", 0.0, "Control period [s]; 0 keeps the scenario's simulation.dt.",
+                     read_only=True, lo=0.0, hi=1.0)
+        duration = declare(self, "duration", 0.0, "Run duration [s]; 0 keeps the scenario's "
+                           "simulation.duration.", read_only=True, lo=0.0, hi=1e7)
+        self.executor_kind = declare(
+            self, "executor", "events", "Executor used by this node's process: events "
+            "(rclpy.experimental.EventsExecutor, fastest here) or single "
+            "(SingleThreadedExecutor).", read_only=True, choices=EXECUTORS)
+        self.startup_timeout = declare(
+            self, "startup_timeout", 30.0, "Seconds to wait for the other nodes of the stack "
+            "before reporting an error (the plant then exits with status 3).", lo=0.5, hi=3600.0)
+        self.diagnostics_period = declare(
+            self, "diagnostics_period", 1.0, "Seconds between /diagnostics reports while running "
+            "(changes of state are reported at once).", lo=0.05, hi=60.0)
+        for name, value, allowed in (("mode", self.mode, MODES),
+                                     ("executor", self.executor_kind, EXECUTORS)):
+            if value not in allowed:
+                raise ConfigError(f"parameter {name}: must be one of {', '.join(allowed)}, "
+                                  f"got {value!r}")
+        if scenario is None:
+            if not self.scenario_path:
+                raise ConfigError("parameter scenario: give the scenario YAML, e.g. "
+                                  "--ros-args -p scenario:=config/paper_stuck.yaml")
+            scenario = load_scenario(self.scenario_path)
+        self.scenario = resolve_scenario(scenario, dt, duration)
+        self.dt = self.scenario.simulation.dt
+        self.steps = self.scenario.simulation.steps          # N: samples k = 0..N
+        self.duration = self.scenario.simulation.duration
+        self.dt_ns = int(round(self.dt * 1e9))
+        self.lockstep = self.mode == "lockstep"
+        if self.lockstep:
+            self.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_pub = self.create_publisher(DiagnosticArray, R.TOPIC_DIAGNOSTICS, M.DIAG_QOS)
+        self.state = "waiting"
+        self.level = OK
+        self.detail = "starting"
+        self.epoch_ns: int | None = None       # realtime: wall (system) time of t = 0
+        self.started = False
+        self.done = Future()                   # set by nodes that finish on their own
+        self._created = time.monotonic()
+        self._last_diag = 0.0
+        self._last_sent = None
+        #: the input that drives this node (``drive``), if any
+        self.driven = None
+        self.rejects = None                    # set by checks_inputs
+        self.future_ns = None
+        # realtime bookkeeping of the timer nodes (begin_tick)
+        self._timer = None
+        self.ticks = 0
+        self.missed = 0
+        self.finished = False
+        self._start_sub = self.create_subscription(ClockMsg, R.TOPIC_START, self._on_start_msg,
+                                                   M.LATCHED_QOS)
+        self._wall_timer = self.create_timer(0.05, self._wall_tick, clock=self._wall)
+
+    # ------------------------------------------------------------------ parameters
+    def _on_set_parameters(self, params):
+        for p in params:
+            reason = self.validate_parameter(p.name, p.value)
+            if reason:
+                return refuse(reason)
+        for p in params:
+            self.apply_parameter(p.name, p.value)
+        return ok()
+
+    def validate_parameter(self, name, value) -> str | None:
+        """Reason to refuse ``name = value``, or None. Read-only ones rclpy refuses itself."""
+        return None
+
+    def apply_parameter(self, name, value) -> None:
+        if name == "startup_timeout":
+            self.startup_timeout = value
+        elif name == "diagnostics_period":
+            self.diagnostics_period = value
+        elif name == "future_limit":
+            self.future_ns = int(round(value * 1e9))
+
+    # ------------------------------------------------------------------ time
+    def wall_ns(self) -> int:
+        return time.time_ns()
+
+    def run_ns(self) -> int:
+        """Realtime: nanoseconds since the run's t = 0 (negative before it)."""
+        return time.time_ns() - (self.epoch_ns or 0)
+
+    def begin_tick(self):
+        """Realtime timer bookkeeping shared by the timer nodes: counts ticks and missed periods
+        (a gap of g nominal periods counts g - 1) and the largest period error. Returns
+        (run_ns, monotonic_ns), or None before t = 0 or after the run."""
+        now = self.run_ns()
+        if now < 0 or self.finished:
+            return None
+        mono = time.monotonic_ns()
+        last = getattr(self, "_last_tick_ns", None)
+        if last is not None:
+            period = mono - last
+            self.max_period_error = max(getattr(self, "max_period_error", 0.0),
+                                        abs(period - self.dt_ns) * 1e-9)
+            if period > 1.5 * self.dt_ns:
+                self.missed += int(round(period / self.dt_ns)) - 1
+        self._last_tick_ns = mono
+        self.ticks += 1
+        return now, mono
+
+    def step_of(self, ns: int) -> int:
+        """The sample index k of a lockstep stamp t_k = k dt."""
+        return int(round(ns / self.dt_ns))
+
+    def step_ns(self, k: int) -> int:
+        return time_ns(step_time(k, self.dt))
+
+    # ------------------------------------------------------------------ readiness
+    def missing(self) -> list[str]:
+        """What this node still waits for (topics not matched yet); empty when connected."""
+        return []
+
+    def extra_values(self) -> dict:
+        return {}
+
+    def _on_start_msg(self, msg: ClockMsg) -> None:
+        if self.started:
+            return
+        self.epoch_ns = msg.clock.sec * _NS + msg.clock.nanosec
+        self.started = True
+        self.set_state("running", OK, "run started")
+        self.on_start()
+
+    def on_start(self) -> None:
+        """Called once when the run starts: in realtime, arms the wall timer of the node's
+        driven input."""
+        if not self.lockstep and self.driven is not None:
+            self._timer = self.create_timer(self.dt, self.driven.tick, clock=self._wall)
+
+    # ------------------------------------------------------------------ the driving input
+    def drive(self, topic: str, names, link: str, initial, on_sample, *, select=None):
+        """Make ``topic`` this node's driving input (``inputs.DrivenInput``): ``on_sample(ns, t,
+        h, value, state)`` runs once per sample in lockstep and once per tick in realtime."""
+        from hyst_adaptive.stack.inputs import DrivenInput
+        self.checks_inputs()
+        self.driven = DrivenInput(self, topic, names, link, initial, on_sample, select=select)
+        return self.driven
+
+    def checks_inputs(self) -> None:
+        """This node validates inputs (``accept``): the ``future_limit`` parameter and the
+        counts of refused inputs (reported on /diagnostics)."""
+        if self.rejects is None:
+            self.future_ns = M.declare_future_limit(self)
+            self.rejects = M.RejectCounter(self)
+
+    def on_plan(self, plan) -> None:
+        """A new fault plan (core ``FaultPlan``) arrived on the driving input's subscription."""
+
+    def report_link(self, level: int, detail: str) -> None:
+        """The driving input's link changed state (fresh / held / safe): report it, unless the
+        node has something more important to say."""
+        if level != self.level or detail.split(" (")[0] != self.detail.split(" (")[0]:
+            self.set_state(self.state, level, detail)
+
+    def finish_run(self) -> None:
+        """Realtime: the run's duration is reached; no more ticks."""
+        self.finished = True
+        if self._timer is not None:
+            self._timer.cancel()
+        self.set_state("finished", self.level, self.detail)
+
+    def accept(self, check, topic: str, data: bytes, *, expected_step: int | None = None,
+               newest_ns: int | None = None):
+        """Decode and validate one input (messages.decode_checked): lockstep checks the step,
+        realtime the stamp against ``newest_ns`` and the future limit. A rejected message is
+        counted (RejectCounter) and None is returned; otherwise (ns, values)."""
+        try:
+            if self.lockstep:
+                return R.decode_checked(check, data, expected_step=expected_step,
+                                        dt_ns=self.dt_ns)
+            return R.decode_checked(check, data, newest_ns=newest_ns, now_ns=self.run_ns(),
+                                    future_ns=self.future_ns)
+        except R.RejectedInput as exc:
+            self.rejects.reject(topic, exc)
+            return None
+
+    def set_state(self, state: str, level: int = OK, detail: str = "") -> None:
+        changed = (state, level, detail) != (self.state, self.level, self.detail)
+        new_state = state != self.state
+        self.state, self.level, self.detail = state, level, detail
+        if changed:
+            self.publish_diagnostics()
+        if new_state:          # one log line per change of state (a hand-started node talks)
+            text = f"{state}: {detail}" if detail else state
+            # rclpy ties a severity to its call site: one call per severity
+            if level == ERROR:
+                self.get_logger().error(text)
+            elif level == WARN:
+                self.get_logger().warning(text)
+            else:
+                self.get_logger().info(text)
+
+    def stop_watchdog(self) -> float:
+        """Seconds this node may take to stop after a signal (see ``STOP_WATCHDOG``)."""
+        return STOP_WATCHDOG
+
+    def request_stop(self, reason: str) -> None:
+        """Stop now (SIGINT/SIGTERM): no timer fires again, and ``done`` completes, so the spin
+        loop returns while the context is still valid (nothing publishes into a dead context)."""
+        self.get_logger().info(f"{reason}: stopping")
+        self.finished = True
+        for timer in list(self.timers):
+            timer.cancel()
+        if not self.done.done():
+            self.done.set_result(0)
+
+    def _wall_tick(self) -> None:
+        now = time.monotonic()
+        if self.state in ("waiting", "ready"):
+            miss = self.missing()
+            if miss:
+                waited = now - self._created
+                if waited > self.startup_timeout:
+                    self.set_state("waiting", ERROR, f"not connected after {waited:.0f} s: "
+                                   + ", ".join(miss))
+                else:
+                    self.set_state("waiting", OK, "waiting for " + ", ".join(miss))
+            elif self.state == "waiting":
+                self.set_state("ready", OK, "connected")
+            self.on_waiting()
+            period = 0.1                           # the start barrier listens for these
+        else:
+            period = self.diagnostics_period
+        if now - self._last_diag >= period:
+            self.publish_diagnostics()
+
+    def on_waiting(self) -> None:
+        """Called every 50 ms of wall time until the run starts."""
+
+    def diagnostic_status(self) -> DiagnosticStatus:
+        values = {"state": self.state, "mode": self.mode}
+        values.update(self.extra_values())
+        if self.driven is not None:
+            if not self.lockstep:
+                values.update(ticks=self.ticks, missed_periods=self.missed)
+            values.update(self.driven.values())
+        if self.rejects is not None:
+            values.update(self.rejects.values())
+        return M.status(self.get_fully_qualified_name(), self.role, self.level, self.detail,
+                        values)
+
+    def publish_diagnostics(self, extra: list | None = None) -> None:
+        self._last_diag = time.monotonic()
+        arr = DiagnosticArray()
+        M.set_time(arr.header.stamp, self.get_clock().now().nanoseconds)
+        arr.status = [self.diagnostic_status()] + list(extra or [])
+        try:
+            self._diag_pub.publish(arr)
+        except Exception:  # context already shut down while stopping
+            pass
+
+    def close(self) -> None:
+        """Release files etc. before destroy_node (the recorder finalizes its MCAP here)."""
+
+
+def quiet_gc() -> None:
+    """Move everything allocated so far (sympy's expression graphs, lambdified code) out of the
+    garbage collector's view: a full collection over it stalled a 1 kHz loop for ~30 ms."""
+    import gc
+    gc.collect()
+    gc.freeze()
+
+
+#: seconds a node may take to stop after SIGINT/SIGTERM before it dumps its threads' stacks to
+#: its log and exits with status 1 (the launcher waits 10 s before it sends SIGTERM); the
+#: recorder allows for its drain and close (``StackNode.stop_watchdog``)
+STOP_WATCHDOG = 4.0
+
+
+class _StopSignals:
+    """SIGINT/SIGTERM handlers for a node process (rclpy's own handler is off).
+
+    rclpy's handler shuts the context down at once, under a running timer callback, which then
+    fails to publish ("publisher's context is invalid"). Here a signal only asks the node to stop:
+    its timers are cancelled and ``done`` is completed, the spin loop returns, and the context is
+    shut down after the node is destroyed. A second signal, or one during construction, raises
+    KeyboardInterrupt; a stop that hangs is ended by the watchdog (stack dump in the log)."""
+
+    def __init__(self):
+        self.node = None
+        self.signum = None
+        self._previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT,
+                                                                      signal.SIGTERM)}
+
+    def _handle(self, signum, frame) -> None:
+        first = self.signum is None
+        self.signum = signum
+        if self.node is None or not first:
+            raise KeyboardInterrupt
+        faulthandler.dump_traceback_later(self.node.stop_watchdog(), exit=True)
+        self.node.request_stop(f"{signal.Signals(signum).name} received")
+
+    def restore(self) -> None:
+        # the watchdog stays armed through interpreter exit (Fast DDS teardown runs there)
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+
+
+def run_node(factory, args=None) -> int:
+    """The Jazzy main pattern for one node in its own process; returns the exit status."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = _StopSignals()
+    node = None
+    status = 0
+    try:
+        node = factory()
+        stop.node = node
+        quiet_gc()
+        executor = make_executor(node.executor_kind)
+        executor.add_node(node)
+        # rclpy 7.1.6's EventsExecutor livelocks in spin_until_future_complete without a
+        # timeout (no callback ever runs, SIGINT is never seen): always give one.
+        while not node.done.done():
+            executor.spin_until_future_complete(node.done, timeout_sec=0.5)
+        status = int(node.done.result() or 0)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ConfigError, ParameterException) as exc:
+        print(f"[{getattr(factory, '__name__', 'node')}] configuration error: {exc}",
+              file=sys.stderr)
+        status = 2
+    finally:
+        if node is not None:
+            node.close()
+            if stop.signum is not None:
+                node.get_logger().info("stopped")
+            node.destroy_node()
+        rclpy.try_shutdown()
+        stop.restore()
+    return status

@@ -1,0 +1,126 @@
+"""controller_node: reference, adaptive control law (27) and update laws (28).
+
+For each sample of /plant/state (lockstep: sample k at t_k = k dt; realtime: each tick of its
+wall timer, with the newest state) it evaluates the core's ``AdaptiveController`` with the
+reference r(t) and publishes /controller/command, /controller/estimates, /reference and
+/controller/tracking_error, all stamped with the sample.
+
+The state arrives through the link ``plant_to_controller`` (inputs.DrivenInput): the faults the
+injector puts on it (drop, delay, outage) apply there, and so does the stale-input policy of the
+scenario's ``communication`` section: a fresh state is used and adapted on; a held one (older
+than ``stale_after``) still drives the law, adaptation frozen; past ``stale_after + hold_for``
+the controller commands ``safe_command`` (core ``links.controller_response``).
+"""
+from __future__ import annotations
+
+import math
+import sys
+
+from sensor_msgs.msg import JointState
+
+from hyst_adaptive import record as R
+from hyst_adaptive.core.controller import AdaptiveController, ControlSample
+from hyst_adaptive.core.links import controller_response
+from hyst_adaptive.core.reference import Reference
+from hyst_adaptive.stack import messages as M
+from hyst_adaptive.stack.base import ERROR, StackNode, run_node
+
+__all__ = ["ControllerNode", "main"]
+
+
+def _finite(values) -> bool:
+    return all(map(math.isfinite, values))
+
+
+class ControllerNode(StackNode):
+    role = "controller"
+
+    def __init__(self, **kw):
+        super().__init__("controller", **kw)
+        sc = self.scenario
+        self.ctrl = AdaptiveController(sc)
+        self.ref = Reference(sc.reference_expr, sc.n)
+        self.m = sc.m
+        names = R.signal_names(sc.n, sc.m, sc.p)
+        self._cmd = R.JointStateEncoder(names[R.TOPIC_COMMAND])
+        self._est = R.JointStateEncoder(names[R.TOPIC_ESTIMATES])
+        self._ref = R.JointStateEncoder(names[R.TOPIC_REFERENCE])
+        self._z = R.JointStateEncoder(names[R.TOPIC_TRACKING_ERROR])
+        qos = M.step_qos(self.lockstep)
+        self.cmd_pub = self.create_publisher(JointState, R.TOPIC_COMMAND, qos)
+        self.est_pub = self.create_publisher(JointState, R.TOPIC_ESTIMATES, qos)
+        self.ref_pub = self.create_publisher(JointState, R.TOPIC_REFERENCE, qos)
+        self.z_pub = self.create_publisher(JointState, R.TOPIC_TRACKING_ERROR, qos)
+        self.state_in = self.drive(R.TOPIC_STATE, names[R.TOPIC_STATE], "plant_to_controller",
+                                   sc.plant.x0, self._on_sample)
+        self.blown_up_at = None         # sample time where the law's output was not finite
+        self.blown_up_step = None
+
+    @property
+    def samples(self) -> int:
+        return self.state_in.samples
+
+    def missing(self) -> list[str]:
+        miss = []
+        need = self.m + (1 if self.lockstep else 0)        # the actuators (+ the plant)
+        if self.cmd_pub.get_subscription_count() < need:
+            miss.append(f"{need} subscribers of {R.TOPIC_COMMAND}")
+        if self.lockstep and self.est_pub.get_subscription_count() < 1:
+            miss.append(f"subscriber of {R.TOPIC_ESTIMATES}")
+        return self.state_in.missing() + miss
+
+    def _on_sample(self, ns: int, t: float, h: float, x, state: str) -> None:
+        r = self.ref(t)
+        try:
+            s, uc = controller_response(self.ctrl, x, state, r, h,
+                                        self.state_in.comm.safe_command)
+        except (OverflowError, ZeroDivisionError, ValueError):
+            s = self._blown_up(t)
+            uc = s.uc
+        else:
+            if not (_finite(uc) and _finite(self.ctrl.estimates())):
+                self._report_blow_up(t)     # overflowed to inf/NaN without raising
+        self.cmd_pub.publish(self._cmd.encode(ns, uc))
+        self.est_pub.publish(self._est.encode(ns, self.ctrl.estimates()))
+        self.ref_pub.publish(self._ref.encode(ns, r))
+        self.z_pub.publish(self._z.encode(ns, s.z))
+        if self.blown_up_at is not None and not self.lockstep and not self.finished:
+            self.finish_run()               # realtime: nothing sensible to compute any more
+
+    def _blown_up(self, t: float) -> ControlSample:
+        """The law itself overflowed at this sample: publish NaN (recorded, refused by the
+        receivers) and report the blow-up, on which the plant stops the run as diverged,
+        exactly as ``simulate`` records it."""
+        nan = math.nan
+        self._report_blow_up(t)
+        return ControlSample(uc=[nan] * self.m, z=[nan] * self.scenario.n, alpha=nan,
+                             omega=[], tau=[], beta=nan, h_n=nan)
+
+    def _report_blow_up(self, t: float) -> None:
+        """The law's output is not finite at t: the receivers refuse a NaN/inf command (rogue
+        input rule), so the verdict goes on /diagnostics (``blown_up_step``/``blown_up_at``),
+        where the plant stops the run as diverged, as ``simulate`` does at this sample."""
+        if self.blown_up_at is None:
+            self.blown_up_at = t
+            self.blown_up_step = self.samples - 1 if self.lockstep else None
+            self.set_state(self.state, ERROR, f"control law blew up at t = {t:.6g} s")
+
+    def report_link(self, level: int, detail: str) -> None:
+        if self.blown_up_at is None:
+            super().report_link(level, detail)
+
+    def extra_values(self) -> dict:
+        v = {"samples": self.samples}
+        if self.blown_up_at is not None:
+            v["blown_up_at"] = repr(self.blown_up_at)
+            if self.blown_up_step is not None:
+                v["blown_up_step"] = self.blown_up_step
+        return v
+
+
+def main(args=None):
+    sys.exit(run_node(ControllerNode, args))
+
+
+if __name__ == "__main__":
+    main()

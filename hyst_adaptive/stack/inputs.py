@@ -1,0 +1,170 @@
+"""The input that drives a node: the controller's state, an actuator's command.
+
+A ``DrivenInput`` owns everything between the topic and the node's own work, the same in both
+modes, so that a node writes only what it does with a sample (``on_sample``):
+
+* the subscription and the one input check (record.cdr ``InputCheck``: names, finite values,
+  well-formed; lockstep: the expected step; realtime: stamp order and the future limit);
+* the link the input arrives through (core ``LinkReceiver``): the injector's drop/delay/outage
+  faults and the stale-input policy (fresh / held / safe) of the scenario's ``communication``
+  section, with the ``stale_after`` / ``hold_for`` overrides; link state changes go to
+  /links/events and to the node's /diagnostics (``node.report_link``);
+* the fault plan on /faults/plan: its link faults, and in lockstep its release horizon: a
+  sample beyond the horizon waits until the injector releases it, so a fault requested at
+  runtime lands on the same sample in every node (``node.on_plan(plan)`` for the rest of it);
+* the triggering: lockstep calls ``on_sample`` once per sample k in order, at t_k = k dt with
+  h = dt; realtime calls it on every tick of the node's wall timer with the value in use then
+  and h = the time since the previous tick (at most 10 dt), and ends the node's run at the
+  scenario's duration.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+from diagnostic_msgs.msg import DiagnosticArray
+from sensor_msgs.msg import JointState
+
+from hyst_adaptive import record as R
+from hyst_adaptive.core.links import (STATE_LEVEL, LinkReceiver, link_index, link_receiver_role,
+                                      link_state_event)
+from hyst_adaptive.stack import messages as M
+from hyst_adaptive.stack.params import declare
+
+__all__ = ["DrivenInput"]
+
+
+class DrivenInput:
+    """``on_sample(ns, t, h, value, state)``: ``value`` is the tuple in use at stamp ``ns``
+    (``select(values)`` of the newest accepted message, held or replaced by the stale policy),
+    ``state`` its link state (fresh / held / safe)."""
+
+    def __init__(self, node, topic: str, names, link: str, initial,
+                 on_sample: Callable, *, select: Callable | None = None):
+        self.node = node
+        self.topic = topic
+        self.link = link
+        self.on_sample = on_sample
+        self.select = select or tuple
+        self.check = R.InputCheck(topic, names)
+        sc = node.scenario
+        comm = sc.comm
+        stale = declare(node, "stale_after", -1.0, "Age [s] beyond which an input on this node's "
+                        "link is stale: held (the controller freezes adaptation); -1 = the "
+                        "scenario's communication.stale_after (default 3 dt).", read_only=True,
+                        lo=-1.0, hi=3600.0)
+        hold = declare(node, "hold_for", -1.0, "Seconds a stale input is held before the safe "
+                       "command (communication.safe_command) applies; -1 = the scenario's "
+                       "communication.hold_for.", read_only=True, lo=-1.0, hi=3600.0)
+        changes = {}
+        if stale >= 0:
+            changes["stale_after"] = stale
+        if hold >= 0:
+            changes["hold_for"] = hold
+        self.comm = dataclasses.replace(comm, **changes) if changes else comm
+        self.rx = LinkReceiver(link, link_index(link, sc.m), self.comm, initial,
+                               comm.link_faults(link))
+        self.role = link_receiver_role(link)
+        self.horizon = -1
+        self.plan_seen = False
+        self._published = 0
+        self.next_step = 0                 # lockstep: the only step accepted next
+        self.newest_ns = None              # realtime: stamp of the newest accepted message
+        self._pending = None               # lockstep: a sample beyond the plan's horizon
+        self._last_t = None                # realtime: time of the previous tick
+        self.samples = 0
+        lockstep = node.lockstep
+        self.sub = node.create_subscription(
+            JointState, topic, self._on_lockstep if lockstep else self._on_realtime,
+            M.step_qos(True) if lockstep else M.LATEST_QOS, raw=True)
+        self.events_pub = node.create_publisher(DiagnosticArray, R.TOPIC_LINK_EVENTS,
+                                                M.EVENTS_QOS)
+        self.plan_sub = node.create_subscription(DiagnosticArray, R.TOPIC_PLAN, self._on_plan,
+                                                 M.LATCHED_QOS)
+
+    def missing(self) -> list[str]:
+        miss = [] if self.sub.get_publisher_count() else [f"publisher of {self.topic}"]
+        return miss + ([] if self.plan_seen else [f"fault plan on {R.TOPIC_PLAN}"])
+
+    # ------------------------------------------------------------------ the plan
+    def _on_plan(self, msg: DiagnosticArray) -> None:
+        plan, links = R.plan_from_statuses(M.statuses_of(msg), self.node.scenario.m,
+                                           self.node.dt)
+        self.rx.set_faults(f for f in links if f.link == self.link)
+        self.horizon = plan.horizon
+        self.plan_seen = True
+        self.node.on_plan(plan)
+        if self._pending is not None and self.node.step_of(self._pending[0]) <= self.horizon:
+            pending, self._pending = self._pending, None
+            self._sample(*pending)
+
+    # ------------------------------------------------------------------ lockstep
+    def _on_lockstep(self, data: bytes) -> None:
+        # the chain is strict: sample k+1 comes only after the answer to sample k
+        got = self.node.accept(self.check, self.topic, data, expected_step=self.next_step)
+        if got is None:
+            return
+        self.next_step += 1
+        ns, values = got
+        if self.node.step_of(ns) > self.horizon:
+            self._pending = (ns, values)     # a fault may still land here: wait for the plan
+            return
+        self._sample(ns, values)
+
+    def _sample(self, ns: int, values) -> None:
+        node = self.node
+        t = node.step_of(ns) * node.dt        # t_k exactly as simulate computes it
+        self.rx.offer(ns, self.select(values), ns)   # sample t_k arrives at t_k
+        value, state, _age = self.poll(ns)
+        self.samples += 1
+        self.on_sample(ns, t, node.dt, value, state)
+
+    # ------------------------------------------------------------------ realtime
+    def _on_realtime(self, data: bytes) -> None:
+        got = self.node.accept(self.check, self.topic, data, newest_ns=self.newest_ns)
+        if got is None:
+            return
+        ns, values = got
+        self.newest_ns = ns
+        self.rx.offer(ns, self.select(values), self.node.run_ns())
+
+    def tick(self) -> None:
+        """One tick of the node's wall timer (realtime)."""
+        node = self.node
+        tick = node.begin_tick()
+        if tick is None:
+            return
+        now, _mono = tick
+        t = now * 1e-9
+        value, state, _age = self.poll(now)
+        h = node.dt if self._last_t is None else min(t - self._last_t, 10 * node.dt)
+        self.samples += 1
+        self.on_sample(now, t, h, value, state)
+        self._last_t = t
+        if t >= node.duration and not node.finished:
+            node.finish_run()
+
+    # ------------------------------------------------------------------ the link
+    def poll(self, now_ns: int):
+        """The value in use at ``now_ns`` (``LinkReceiver.poll``); publishes state changes."""
+        out = self.rx.poll(now_ns)
+        if len(self.rx.transitions) != self._published:
+            for ns, state, age in self.rx.transitions[self._published:]:
+                ev = link_state_event(self.link, ns * 1e-9, state, age, self.role)
+                self.events_pub.publish(M.diag_array(ns, [R.link_event_status(ev)]))
+            self._published = len(self.rx.transitions)
+            state, age = out[1], out[2]
+            what = {"fresh": "fresh", "held": "held, adaptation frozen" if self.role ==
+                    "controller" else "held", "safe": "too old: safe command"}[state]
+            self.node.report_link(STATE_LEVEL[state], f"link {self.link} {what} "
+                                  f"(input {age * 1e3:.1f} ms old)")
+        return out
+
+    def values(self) -> dict:
+        rx = self.rx
+        v = {"link": self.link, "link_state": rx.state,
+             "link_stale_after": repr(self.comm.stale_after),
+             "link_hold_for": repr(self.comm.hold_for), "horizon_step": self.horizon}
+        v.update({f"link_{k}": n for k, n in rx.counts().items()})
+        v.update({f"link_time_{s}": f"{t:.6f}" for s, t in rx.time_in.items()})
+        return v

@@ -1,0 +1,709 @@
+"""Launch the node stack: every node its own OS process (as ``ros2 launch`` would), or composed.
+
+``launch_stack`` starts plant, controller, one actuator per actuator of the scenario, fault
+injector and recorder with the venv's interpreter, each with ``--ros-args --params-file`` (one
+generated parameter file, ``/**`` for the common parameters) and its own name/namespace. It
+watches /diagnostics until every node is connected (the plant's start barrier, with a timeout),
+follows the run, and stops everything with SIGINT (then SIGTERM, then SIGKILL, each after a
+timeout) once the recorder has closed the file. If a node dies, the others are stopped, the node
+and its exit status are named and the status is non-zero; the recorder finalizes the MCAP on
+SIGINT, so the file written so far stays readable. If the recorder cannot write (disk full, I/O
+error: its ERROR report on /diagnostics, or its exit status 4), the run is stopped with status
+``WRITE_FAILED`` (4) and the recorder's message (file, errno text, records lost).
+
+Before any node starts, ``check_output`` refuses an output that cannot be written (directory
+missing, a path component that is a file, a read-only or otherwise unwritable directory, checked
+by creating a probe file) or a file system with less free space than the estimated recording
+(``estimate_recording_bytes``: (6 + m) messages of 48 B per step; measured 32-41 B), naming the
+path and the reason.
+
+``composed=True`` creates the same node objects in this process on one executor.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from hyst_adaptive import record as R
+from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario
+from hyst_adaptive.record.writer import WRITE_FAILED, check_output, estimate_recording_bytes
+
+
+__all__ = ["NodeSpec", "LaunchResult", "launch_stack", "node_specs", "describe_exit",
+           "summary_from_recording", "check_output", "estimate_recording_bytes"]
+
+NODE_MODULES = {
+    "plant": "hyst_adaptive.stack.plant_node",
+    "controller": "hyst_adaptive.stack.controller_node",
+    "actuator": "hyst_adaptive.stack.actuator_node",
+    "fault_injector": "hyst_adaptive.stack.fault_injector_node",
+    "recorder": "hyst_adaptive.stack.recorder_node",
+}
+
+
+@dataclass
+class NodeSpec:
+    role: str                  # "plant", "actuator_2", ...
+    module: str
+    namespace: str = "/"
+    params: dict = field(default_factory=dict)
+
+    def argv(self, python: str, params_file: str) -> list[str]:
+        args = [python, "-m", self.module, "--ros-args", "--params-file", params_file]
+        if self.namespace != "/":
+            args += ["-r", f"__ns:={self.namespace}"]
+        for k, v in self.params.items():
+            args += ["-p", f"{k}:={_param_text(v)}"]
+        return args
+
+
+@dataclass
+class LaunchResult:
+    status: int
+    out: Path | None
+    summary: dict | None = None
+    message: str = ""
+    wall_time: float = 0.0
+    #: seconds from the launch until the run started (the plant's /stack/start)
+    connect_time: float | None = None
+    #: seconds from the start of the run until it ended (the plant finished, or it was stopped)
+    run_time: float | None = None
+    steps: int = 0
+    pids: dict = field(default_factory=dict)
+    logs: Path | None = None
+    #: Fast DDS shared-memory files of killed nodes that the launcher removed
+    shm_removed: list = field(default_factory=list)
+    #: the /dev/shm files each node had mapped or open while it ran, by role
+    shm_used: dict = field(default_factory=dict)
+    #: each process's exit status once stopped (negative: killed by that signal)
+    exit_codes: dict = field(default_factory=dict)
+    _stop: threading.Event = field(default_factory=threading.Event, repr=False)
+    _progress: threading.Condition = field(default_factory=threading.Condition, repr=False)
+    #: stamp [s] of the newest /plant/state seen (only with ``follow_state``)
+    latest_stamp: float | None = None
+
+    def request_stop(self) -> None:
+        """Stop the run now, as Ctrl-C does (status 130; the recording is finalized). Safe to
+        call from any thread, e.g. an ``on_running`` helper thread."""
+        self._stop.set()
+        with self._progress:
+            self._progress.notify_all()
+
+    def wait_for_sample(self, t: float, timeout: float) -> bool:
+        """Block until the plant has published its state for sample time >= ``t`` [s] (lockstep:
+        sim time; realtime: run time), the run has ended, or ``timeout`` s passed; True if the
+        sample was seen. Needs ``launch_stack(..., follow_state=True)``."""
+        end = time.monotonic() + timeout
+        with self._progress:
+            while (self.latest_stamp is None or self.latest_stamp < t) and not self._stop.is_set():
+                left = end - time.monotonic()
+                if left <= 0 or self._ended:
+                    break
+                self._progress.wait(min(left, 0.1))
+            return self.latest_stamp is not None and self.latest_stamp >= t
+
+    _ended: bool = False
+
+    def _seen(self, stamp: float) -> None:
+        with self._progress:
+            self.latest_stamp = stamp
+            self._progress.notify_all()
+
+    def _end(self) -> None:
+        with self._progress:
+            self._ended = True
+            self._progress.notify_all()
+
+
+def _param_text(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def node_specs(scenario: Scenario, out: Path, node_params: dict | None = None) -> list[NodeSpec]:
+    """The processes of one stack: plant, controller, m actuators, fault injector, recorder."""
+    node_params = node_params or {}
+    specs = [NodeSpec("plant", NODE_MODULES["plant"]),
+             NodeSpec("controller", NODE_MODULES["controller"])]
+    for i in range(1, scenario.m + 1):
+        specs.append(NodeSpec(f"actuator_{i}", NODE_MODULES["actuator"], f"/actuator_{i}",
+                              {"index": i}))
+    specs.append(NodeSpec("fault_injector", NODE_MODULES["fault_injector"]))
+    specs.append(NodeSpec("recorder", NODE_MODULES["recorder"], params={"output": str(out)}))
+    for s in specs:
+        key = "actuator" if s.role.startswith("actuator_") else s.role
+        s.params.update(node_params.get(key, {}))
+        s.params.update(node_params.get(s.role, {}))
+    return specs
+
+
+def describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit status {code}"
+
+
+def _pdeathsig():
+    """Child setup: own process group; SIGINT if the launcher itself dies (Linux)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGINT)       # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def summary_from_recording(path, duration=None) -> dict:
+    from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
+                            read_recording)
+    from hyst_adaptive.analysis.summary import summarize
+    rec = read_recording(path)
+    z = rec[TOPIC_TRACKING_ERROR]
+    uc = rec[TOPIC_COMMAND]
+    est = rec[TOPIC_ESTIMATES]
+    n = min(len(z.t), len(uc.t), len(est.t))
+    end = rec.end or {}
+    div = end.get("diverged_at")
+    div = None if div in (None, "None", "none", "") else float(div)
+    s = summarize(z.t[:n], z.values[:n, 0], uc.values[:n], est.values[:n], est.names,
+                  rec.events, div, duration)
+    s["recording_complete"] = end.get("complete")
+    return s
+
+
+class _Monitor:
+    """A small rclpy node in the launcher's process: the run's start (the plant's latched
+    /stack/start, seen the moment it is published, not on the next periodic report), node states
+    on /diagnostics (a change of state is published at once), and optionally every /plant/state
+    stamp (``follow``: best effort, so it never slows the loop)."""
+
+    def __init__(self, context, res: LaunchResult, follow: bool = False):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.node import Node
+        from rosgraph_msgs.msg import Clock as ClockMsg
+
+        from hyst_adaptive.stack import messages as M
+        self.res = res
+        self.node = Node("launch_monitor", context=context, start_parameter_services=False)
+        self.states: dict[str, dict] = {}
+        self.started_at: float | None = None      # perf_counter when /stack/start arrived
+        self.finished_at: float | None = None     # ... when the plant reported "finished"
+        self.sub = self.node.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS,
+                                                 self._cb, M.DIAG_QOS)
+        self.start_sub = self.node.create_subscription(ClockMsg, R.TOPIC_START, self._on_start,
+                                                       M.LATCHED_QOS)
+        self.state_sub = None
+        if follow:
+            from hyst_adaptive.record import TOPIC_STATE
+            from sensor_msgs.msg import JointState
+            stamp = R.cdr_stamp_ns
+            self.state_sub = self.node.create_subscription(
+                JointState, TOPIC_STATE, lambda data: res._seen(stamp(data) * 1e-9),
+                M.LATEST_QOS, raw=True)
+
+    def _on_start(self, msg) -> None:
+        if self.started_at is None:
+            self.started_at = time.perf_counter()
+
+    def _cb(self, msg) -> None:
+        from hyst_adaptive.stack.messages import level_of, values_of
+        for st in msg.status:
+            v = values_of(st)
+            if "state" in v:
+                v["_level"] = level_of(st)
+                v["_message"] = st.message
+                self.states[st.hardware_id] = v
+                if (st.hardware_id == "plant" and v["state"] == "finished"
+                        and self.finished_at is None):
+                    self.finished_at = time.perf_counter()
+
+
+def _log(stream, text):
+    if stream is not None:
+        stream.write(text + "\n")
+        stream.flush()
+
+
+def _last_line(path: Path, text: str) -> str:
+    """The last line of a node's log containing ``text``, from ``text``'s sentence on."""
+    try:
+        data = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    for ln in reversed(data):
+        if text in ln:
+            i = ln.find("recording ")
+            return ln[i:].strip() if i >= 0 else ln.strip()
+    return ""
+
+
+def _tail(path: Path, lines: int = 12) -> str:
+    try:
+        data = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return "\n".join("      " + ln for ln in data[-lines:])
+
+
+def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = False,
+                 domain_id: int | None = None, executor: str = "events",
+                 duration: float | None = None, dt: float | None = None,
+                 real_time_factor: float = 0.0, startup_timeout: float = 30.0,
+                 timeout: float | None = None, node_params: dict | None = None,
+                 log_dir=None, stream="stderr", on_running=None,
+                 summary: bool = True, follow_state: bool = False) -> LaunchResult:
+    """Run one scenario through the node stack and return the result (status 0 = complete).
+
+    ``on_running(result)`` is called the moment the run starts (the plant's /stack/start);
+    with ``follow_state`` the launcher also follows /plant/state, so a helper thread can wait
+    for a given sample (``result.wait_for_sample``) and act there, and ``result.request_stop()``
+    ends the run as Ctrl-C does.
+    """
+    if stream == "stderr":                     # looked up now: the CLI may have wrapped it
+        stream = sys.stderr
+    config = Path(config).resolve()
+    scenario = load_scenario(config)
+    if dt or duration:
+        scenario = scenario.replace(**{k: v for k, v in (("dt", dt), ("duration", duration)) if v})
+    if mode not in ("lockstep", "realtime"):
+        raise ConfigError(f"--mode: must be lockstep or realtime, got {mode!r}")
+    if out is None:
+        out = Path("bags") / f"{scenario.name}_{mode}.mcap"
+    out = check_output(out, estimate_recording_bytes(scenario))   # before any node starts
+    if domain_id is not None:
+        if not 0 <= int(domain_id) <= 232:
+            raise ConfigError(f"--domain-id: {domain_id} is outside 0..232")
+        os.environ["ROS_DOMAIN_ID"] = str(int(domain_id))
+    common = {"scenario": str(config), "mode": mode, "executor": executor,
+              "dt": float(scenario.simulation.dt), "duration": float(scenario.simulation.duration),
+              "startup_timeout": float(startup_timeout)}
+    node_params = {k: dict(v) for k, v in (node_params or {}).items()}
+    if real_time_factor:
+        node_params.setdefault("plant", {})["real_time_factor"] = float(real_time_factor)
+    if timeout is None:
+        timeout = startup_timeout + (scenario.simulation.duration * 3 + 60 if mode == "realtime"
+                                     or real_time_factor else 3600.0)
+    run = _launch_composed if composed else _launch_processes
+    return run(scenario, config, out, common, node_params, timeout, stream, log_dir, on_running,
+               summary, follow_state)
+
+
+def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) -> LaunchResult:
+    from hyst_adaptive.analysis.summary import format_summary
+    if res.out is None or not res.out.exists():
+        return res
+    try:
+        s = summary_from_recording(res.out, scenario.simulation.duration)
+    except Exception as exc:       # a recording cut short may hold too little to summarize
+        _log(stream, f"launch: cannot summarize {res.out}: {exc}")
+        return res
+    res.summary = s
+    res.steps = s["samples"] - 1
+    if summary:
+        if "realtime" in title:
+            head = f"{scenario.name} ({s['samples']} controller samples in real time) [{title}]"
+        else:
+            rate = res.steps / res.run_time if res.run_time else 0.0
+            head = (f"{scenario.name} ({res.steps} steps in {res.run_time or 0:.2f} s, "
+                    f"{rate:,.0f} steps/s) [{title}]")
+        print(format_summary(s, head))
+        print(f"  recording      : {res.out}")
+    if res.status == 0 and not s["bounded"]:
+        res.status = 3
+    return res
+
+
+def _launch_processes(scenario, config, out, common, node_params, timeout, stream, log_dir,
+                      on_running, summary, follow_state) -> LaunchResult:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    t0 = time.perf_counter()
+    specs = node_specs(scenario, out, node_params)
+    logs = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="hyst_adaptive_launch_"))
+    logs.mkdir(parents=True, exist_ok=True)
+    params_file = logs / "params.yaml"
+    params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": common}}))
+    res = LaunchResult(status=1, out=out, logs=logs)
+    procs: dict[str, subprocess.Popen] = {}
+    errs: dict[str, Path] = {}
+    shm = _ShmFiles()
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    monitor = None
+    previous = None
+    ex = SingleThreadedExecutor(context=ctx)
+
+    def ended(status: int, message: str = "") -> None:
+        res.status = status
+        if message:
+            res.message = message
+            _log(stream, message)
+    try:
+        monitor = _Monitor(ctx, res, follow_state)
+        ex.add_node(monitor.node)
+        for s in specs:
+            errs[s.role] = logs / f"{s.role}.log"
+            with open(errs[s.role], "wb") as fh:
+                procs[s.role] = subprocess.Popen(
+                    s.argv(sys.executable, str(params_file)), stdout=fh, stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_pdeathsig)
+        res.pids = {r: p.pid for r, p in procs.items()}
+        _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(procs)} processes "
+                     f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')}, logs {logs})")
+        deadline = time.monotonic() + timeout
+        last_report = last_shm = time.monotonic()
+        previous = _catch_sigint(res.request_stop)
+        announced = False
+        while True:
+            ex.spin_once(timeout_sec=0.02)
+            if res._stop.is_set():
+                raise KeyboardInterrupt
+            plant = monitor.states.get("plant", {})
+            if monitor.started_at is not None and not announced:
+                announced = True
+                res.connect_time = monitor.started_at - t0
+                shm.note(procs)
+                _log(stream, f"launch: all {len(procs)} nodes connected after "
+                             f"{res.connect_time:.2f} s; running")
+                if on_running is not None:
+                    on_running(res)
+            dead = [(r, p.returncode) for r, p in procs.items() if p.poll() is not None]
+            if ("recorder", 0) in dead:
+                ended(0)
+                break
+            # the recorder could not write (disk full, I/O error): it says so on /diagnostics
+            # (state "failed", ERROR) and then exits with WRITE_FAILED; either ends the run
+            recorder = monitor.states.get("recorder", {})
+            if recorder.get("state") == "failed" or ("recorder", WRITE_FAILED) in dead:
+                why = (recorder.get("_message") if recorder.get("state") == "failed"
+                       else _last_line(errs["recorder"], "write failed")
+                       or f"recorder (pid {procs['recorder'].pid}) exited with "
+                          f"{describe_exit(WRITE_FAILED)}: writing the recording failed "
+                          f"(see {errs['recorder']})")
+                ended(WRITE_FAILED, f"launch: {why}")
+                break
+            if dead:
+                role, code = dead[0]
+                tail = _tail(errs[role])
+                if role == "plant" and code == 3:
+                    msg = (f"launch: start barrier failed: "
+                           f"{plant.get('_message') or 'nodes not connected'}")
+                else:
+                    msg = (f"launch: node {role} (pid {procs[role].pid}) died: "
+                           f"{describe_exit(code)}; stopping the others")
+                ended(1, msg)
+                if tail:
+                    _log(stream, f"    last output of {role}:\n{tail}")
+                break
+            now = time.monotonic()
+            if now > deadline:
+                waiting = [f"{r}: {v.get('_message')}" for r, v in monitor.states.items()
+                           if v.get("state") != "running"]
+                ended(124, f"launch: timed out after {timeout:.0f} s"
+                      + (f" ({'; '.join(waiting)})" if waiting else ""))
+                break
+            if announced and now - last_shm > 2.0:
+                last_shm = now
+                shm.note(procs)
+            if now - last_report > 2.0 and stream is not None:
+                last_report = now
+                if not announced:
+                    waiting = sorted(r for r, v in monitor.states.items()
+                                     if v.get("state") == "waiting")
+                    unseen = [s.role for s in specs if s.role not in monitor.states]
+                    _log(stream, "launch: waiting for " + ", ".join(waiting + unseen)
+                         if waiting or unseen else "launch: waiting for the start barrier")
+                elif plant.get("step"):
+                    _log(stream, f"launch: step {plant.get('step')}/{plant.get('steps')}"
+                                 + (f" ({plant['steps_per_s']} steps/s)"
+                                    if "steps_per_s" in plant else ""))
+    except KeyboardInterrupt:
+        ended(130, "launch: interrupted; stopping the nodes (the recording is finalized)")
+    finally:
+        stopped = time.perf_counter()
+        res._end()
+        _restore_sigint(previous)
+        codes = res.exit_codes = _stop_all(procs, stream)
+        if monitor is not None:
+            _set_run_time(res, monitor.started_at, monitor.finished_at, stopped)
+            monitor.node.destroy_node()
+        ex.shutdown()
+        rclpy.try_shutdown(context=ctx)
+        # after our own participant is gone too (it maps the nodes' segments to read them)
+        res.shm_removed = shm.remove_orphans(procs, codes)
+        res.shm_used = {role: sorted(names) for role, names in shm.used.items()}
+        if res.shm_removed:
+            _log(stream, f"launch: removed {len(res.shm_removed)} shared-memory file(s) of "
+                         f"killed node(s) from /dev/shm")
+        for role, code in codes.items():
+            if code not in (0, None) and res.status == 0 and role != "recorder":
+                _log(stream, f"launch: {role} exited with {describe_exit(code)} while stopping")
+    res.wall_time = time.perf_counter() - t0
+    return _finish_result(res, scenario, stream, f"node stack, {common['mode']}, "
+                          f"{len(procs)} processes", summary)
+
+
+def _set_run_time(res: LaunchResult, started, finished, stopped) -> None:
+    """Run time: from the start of the run to the plant's end (or to the stop, for a run that
+    ended early), so that steps/s is right for a run that stopped early too."""
+    if started is None:
+        return
+    end = finished if finished is not None and finished >= started else stopped
+    res.run_time = max(end - started, 0.0)
+
+
+class _ShmFiles:
+    """Fast DDS shared-memory files (/dev/shm) that the launched nodes use, so that those of a
+    node killed by a signal (which cannot clean up) are removed afterwards.
+
+    Only files that one of our PIDs had mapped or open (read from /proc/<pid>/maps and fd while
+    it ran) are candidates, and only those that no live process uses any more are removed, with
+    their lock (``_el``) and mutex (``sem.*_mutex``) companions: nothing of anyone else's."""
+
+    ROOT = Path("/dev/shm")
+
+    def __init__(self):
+        self.used: dict[str, set[str]] = {}
+
+    def note(self, procs: dict) -> None:
+        for role, p in procs.items():
+            if p.poll() is None:
+                self.used.setdefault(role, set()).update(_shm_names(p.pid))
+
+    def remove_orphans(self, procs: dict, codes: dict) -> list[str]:
+        killed = [r for r, c in codes.items() if c is not None and c < 0]
+        names: set[str] = set()
+        for role in killed:
+            for name in self.used.get(role, ()):
+                base = name[:-3] if name.endswith("_el") else name
+                if base.startswith("fastrtps_"):
+                    names.update((base, base + "_el", f"sem.{base}_mutex"))
+        names = {n for n in names if (self.ROOT / n).exists()}
+        if not names:
+            return []
+        busy = _shm_in_use(exclude=os.getpid())
+        mine = _shm_names(os.getpid())
+        # Fast DDS keeps the segments it has read from mapped for the life of this process,
+        # after its participant is gone; a killed node's own segment (random name, written only
+        # by that node) is never opened again, so our stale mapping does not keep it. Port
+        # segments are opened by number, and one we still map stays.
+        busy |= {n for n in mine if not _participant_segment(n)}
+        removed = []
+        for n in sorted(names - busy):
+            try:
+                (self.ROOT / n).unlink()
+                removed.append(n)
+            except OSError:
+                pass
+        return removed
+
+
+def _shm_names(pid: int) -> set[str]:
+    """Names of the /dev/shm files process ``pid`` has mapped or open ({} if it is gone)."""
+    out = set()
+    try:
+        with open(f"/proc/{pid}/maps") as fh:
+            for line in fh:
+                i = line.find("/dev/shm/")
+                if i >= 0:
+                    out.add(line[i + 9:].strip().removesuffix(" (deleted)"))
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            try:
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if target.startswith("/dev/shm/"):
+                out.add(target[9:])
+    except OSError:
+        pass
+    return out
+
+
+def _shm_in_use(exclude: int | None = None) -> set[str]:
+    """Every /dev/shm file some live process on this machine (but ``exclude``) has mapped or
+    open."""
+    busy = set()
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and int(entry) != exclude:
+            busy |= _shm_names(int(entry))
+    return busy
+
+
+def _participant_segment(name: str) -> bool:
+    """fastrtps_<16 hex digits>[_el] (a participant's own segment), not fastrtps_port<N>."""
+    base = name.removeprefix("sem.").removesuffix("_mutex").removesuffix("_el")
+    tail = base.removeprefix("fastrtps_")
+    return tail != base and len(tail) == 16 and all(c in "0123456789abcdef" for c in tail)
+
+
+def _catch_sigint(action):
+    """Ctrl-C runs ``action`` instead of raising inside an executor (main thread only)."""
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGINT, lambda signum, frame: action())
+
+
+def _restore_sigint(previous) -> None:
+    if previous is not None:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _stop_all(procs: dict, stream, grace: float = 10.0) -> dict:
+    """SIGINT every child still running, then SIGTERM, then SIGKILL (only our own PIDs)."""
+    for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+        alive = [p for p in procs.values() if p.poll() is None]
+        if not alive:
+            break
+        if sig != signal.SIGINT:
+            _log(stream, f"launch: {len(alive)} node(s) did not stop; sending {sig.name}")
+        for p in alive:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        end = time.monotonic() + wait
+        for p in alive:
+            try:
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    return {r: p.poll() for r, p in procs.items()}
+
+
+def build_composed(scenario, config, out, common, node_params, context):
+    """The stack's node objects, all in this process (sharing one loaded scenario)."""
+    from rclpy.parameter import Parameter
+
+    from hyst_adaptive.stack.actuator_node import ActuatorNode
+    from hyst_adaptive.stack.controller_node import ControllerNode
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
+    from hyst_adaptive.stack.plant_node import PlantNode
+    from hyst_adaptive.stack.recorder_node import RecorderNode
+
+    def overrides(role, extra=None):
+        p = dict(common)
+        key = "actuator" if role.startswith("actuator_") else role
+        p.update(node_params.get(key, {}))
+        p.update(node_params.get(role, {}))
+        p.update(extra or {})
+        return [Parameter(k, value=v) for k, v in p.items()]
+
+    nodes = [PlantNode(scenario=scenario, context=context, parameter_overrides=overrides("plant")),
+             ControllerNode(scenario=scenario, context=context,
+                            parameter_overrides=overrides("controller"))]
+    for i in range(1, scenario.m + 1):
+        nodes.append(ActuatorNode(index=i, scenario=scenario, context=context,
+                                  parameter_overrides=overrides(f"actuator_{i}", {"index": i})))
+    nodes.append(FaultInjectorNode(scenario=scenario, context=context,
+                                   parameter_overrides=overrides("fault_injector")))
+    nodes.append(RecorderNode(scenario=scenario, context=context,
+                              parameter_overrides=overrides("recorder", {"output": str(out)})))
+    return nodes
+
+
+def _launch_composed(scenario, config, out, common, node_params, timeout, stream, log_dir,
+                     on_running, summary, follow_state) -> LaunchResult:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.task import Future
+
+    from hyst_adaptive.stack.base import make_executor, quiet_gc
+    t0 = time.perf_counter()
+    res = LaunchResult(status=1, out=out)
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    nodes = []
+    executor = None
+    monitor = None
+    stopped = None
+    try:
+        nodes = build_composed(scenario, config, out, common, node_params, ctx)
+        monitor = _Monitor(ctx, res, follow_state)
+        quiet_gc()
+        plant, recorder = nodes[0], nodes[-1]
+        executor = make_executor(common["executor"], context=ctx)
+        for n in nodes + [monitor.node]:
+            executor.add_node(n)
+        _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(nodes)} nodes composed in "
+                     f"one process on one {type(executor).__name__} "
+                     f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')})")
+        stop = Future()
+
+        def finish(why):
+            if not stop.done():
+                stop.set_result(why)
+        plant.done.add_done_callback(lambda f: finish(("plant", f.result())))
+        recorder.done.add_done_callback(lambda f: finish(("recorder", f.result())))
+        # Ctrl-C (or request_stop): a KeyboardInterrupt raised inside a callback run by the
+        # EventsExecutor's C++ loop comes out as a pybind11 RuntimeError (seen here), so it only
+        # sets a flag and the loops below end within 0.05-0.5 s.
+        previous = _catch_sigint(res.request_stop)
+        try:
+            deadline = time.monotonic() + timeout
+            while (not plant.started and not stop.done() and not res._stop.is_set()
+                   and time.monotonic() < deadline):
+                executor.spin_once(timeout_sec=0.05)
+            if plant.started and not stop.done():
+                started = monitor.started_at or time.perf_counter()
+                res.connect_time = started - t0
+                _log(stream, f"launch: connected after {res.connect_time:.2f} s; running")
+                if on_running is not None:
+                    on_running(res)
+            while not stop.done() and not res._stop.is_set() and time.monotonic() < deadline:
+                executor.spin_until_future_complete(
+                    stop, timeout_sec=max(0.0, min(0.5, deadline - time.monotonic())))
+        finally:
+            _restore_sigint(previous)
+            stopped = time.perf_counter()
+        if res._stop.is_set():
+            raise KeyboardInterrupt
+        if stop.done() and stop.result() == ("recorder", WRITE_FAILED):
+            res.message = f"launch: {recorder.failure or recorder.detail}"
+            res.status = WRITE_FAILED
+        elif stop.done() and stop.result()[0] == "recorder":
+            res.status = 0
+        elif stop.done():
+            res.message = f"launch: start barrier failed: {plant.detail}"
+            res.status = 1
+        else:
+            res.message = f"launch: timed out after {timeout:.0f} s"
+            res.status = 124
+        if res.message:
+            _log(stream, res.message)
+    except KeyboardInterrupt:
+        res.status = 130
+        res.message = "launch: interrupted; the recording is finalized"
+        _log(stream, res.message)
+    finally:
+        res._end()
+        if monitor is not None:
+            _set_run_time(res, monitor.started_at, monitor.finished_at,
+                          stopped or time.perf_counter())
+        for n in nodes:
+            n.close()
+        if executor is not None:
+            executor.shutdown()
+        for n in nodes + ([monitor.node] if monitor is not None else []):
+            n.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    res.wall_time = time.perf_counter() - t0
+    return _finish_result(res, scenario, stream, f"node stack, {common['mode']}, composed",
+                          summary)

@@ -7,7 +7,7 @@ temporary file. It measures, in this process with every import done beforehand:
 
 * decode : the mcap reader with mcap_ros2's DecoderFactory, iterating
            ``iter_decoded_messages()`` over all messages (every message decoded, nothing else);
-* analyze: ``hyst_adaptive.analysis.core.analyze_file`` (read + every metric, verdict and timing
+* analyze: ``hyst_adaptive.analysis.analyze.analyze_file`` (read + every metric, verdict and timing
            number that ``analyze --json`` writes; no plots);
 
 and, as separate processes (interpreter start and imports included), ``hyst-adaptive analyze
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
         write_simulation(simulate(load_scenario(ROOT / "config" / "paper_stuck.yaml")), bag)
     # warm every import (sympy, rosbags, mcap_ros2) so that only the work is timed
     import mcap_ros2.decoder  # noqa: F401
-    from hyst_adaptive.analysis.core import analyze_file
+    from hyst_adaptive.analysis.analyze import analyze_file
     from hyst_adaptive.record import read_recording
     from hyst_adaptive.core.config import Scenario  # noqa: F401
 

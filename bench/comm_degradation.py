@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hyst_adaptive.analysis import analyze_file  # noqa: E402
-from hyst_adaptive.analysis.core import load_run  # noqa: E402
+from hyst_adaptive.analysis.analyze import load_run  # noqa: E402
 from hyst_adaptive.analysis.links import true_tracking_error  # noqa: E402
 from hyst_adaptive.core.config import load_scenario  # noqa: E402
 from hyst_adaptive.record import write_simulation  # noqa: E402

@@ -1,4 +1,4 @@
-"""Paper-exact sign(z_n) vs the shipped default, at dt = 1 ms and 0.1 ms (README results table).
+"""Paper-exact sign(z_n) vs the shipped default, at dt = 1 ms and 0.1 ms (docs/results.md, "Sign modes").
 
 Usage: .venv/bin/python bench/sign_modes.py [--long SECONDS] [--only-long]
 Prints a Markdown table measured by `simulate` on the shipped scenarios; with --long also runs the
@@ -19,6 +19,7 @@ sys.path.insert(0, str(ROOT))
 
 from hyst_adaptive.core.config import Scenario, load_scenario  # noqa: E402
 from hyst_adaptive.core.simulator import simulate  # noqa: E402
+from hyst_adaptive.analysis.run import RunData  # noqa: E402
 from hyst_adaptive.analysis.summary import summarize  # noqa: E402
 
 
@@ -26,8 +27,7 @@ def row(label, sc: Scenario):
     t0 = time.perf_counter()
     res = simulate(sc)
     wall = time.perf_counter() - t0
-    s = summarize(res.t, res.z[:, 0], res.uc, res.estimates, res.estimate_names, res.events,
-                  res.diverged_at, sc.simulation.duration)
+    s = summarize(RunData.from_simulation(res))
     p = sc.p
     est = res.estimates
     last = res.t >= res.t[-1] * 0.75

@@ -8,7 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from hyst_adaptive.analysis.core import analyze_file, load_run, analyze_run
+from hyst_adaptive.analysis.analyze import analyze_file, analyze_run
+
+from hyst_adaptive.analysis.run import load_run
 from hyst_adaptive.analysis.report import format_run, write_report
 from hyst_adaptive.analysis.synth import drop_messages, short_scenario, simulate_to
 from hyst_adaptive.cli import main

@@ -7,12 +7,13 @@ import warnings
 import numpy as np
 import pytest
 
-from hyst_adaptive.analysis.core import SCHEMA_VERSION, analyze_file
+from hyst_adaptive.analysis.analyze import SCHEMA_VERSION, analyze_file
 from hyst_adaptive.record import read_recording
 from hyst_adaptive.analysis.synth import short_scenario, simulate_to
 from hyst_adaptive.cli import main
 from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_STATE,
                                      TOPIC_TRACKING_ERROR, actuator_topic, write_simulation)
+from hyst_adaptive.analysis.run import RunData
 from hyst_adaptive.analysis.summary import summarize
 
 
@@ -26,8 +27,7 @@ def run(tmp_path_factory):
 
 
 def _summary(res):
-    return summarize(res.t, res.z[:, 0], res.uc, res.estimates, res.estimate_names, res.events,
-                     res.diverged_at, res.scenario.simulation.duration)
+    return summarize(RunData.from_simulation(res))
 
 
 def test_analyze_json_matches_simulator_summary(run, capsys):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer as McapWriter
 
-from hyst_adaptive.analysis.core import analyze_file
+from hyst_adaptive.analysis.analyze import analyze_file
 from hyst_adaptive.record import read_recording, read_raw_messages
 from hyst_adaptive.analysis.synth import short_scenario, simulate_to
 from hyst_adaptive.record import (END_METADATA_NAME, JOINT_STATE, METADATA_NAME,

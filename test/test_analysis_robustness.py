@@ -6,7 +6,7 @@ import os
 import pytest
 from mcap.writer import Writer as McapWriter
 
-from hyst_adaptive.analysis.core import analyze_file
+from hyst_adaptive.analysis.analyze import analyze_file
 from hyst_adaptive.record import read_recording
 from hyst_adaptive.analysis.synth import short_scenario, simulate_to, write_stamped
 from hyst_adaptive.cli import main

@@ -1,7 +1,7 @@
 """Timing analysis on recordings with wall-clock publish/receive stamps (realtime-like)."""
 import pytest
 
-from hyst_adaptive.analysis.core import analyze_file
+from hyst_adaptive.analysis.analyze import analyze_file
 from hyst_adaptive.analysis.synth import short_scenario, write_stamped
 from hyst_adaptive.record import TOPIC_COMMAND, TOPIC_STATE
 from hyst_adaptive.core.simulator import simulate

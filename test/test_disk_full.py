@@ -238,7 +238,7 @@ def _fill(directory) -> int:
 @pytest.mark.timeout(150)
 def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
     pytest.importorskip("rclpy")
-    from hyst_adaptive.analysis.core import analyze_file
+    from hyst_adaptive.analysis.analyze import analyze_file
     from hyst_adaptive.stack.launcher import WRITE_FAILED, estimate_recording_bytes, launch_stack
     from hyst_adaptive.core.config import load_scenario
 

@@ -277,7 +277,7 @@ def test_faults_listing_shows_links():
 
 def test_analysis_reports_stale_time_per_link_and_draws_it(tmp_path):
     from hyst_adaptive.analysis import analyze_file
-    from hyst_adaptive.analysis.core import load_run
+    from hyst_adaptive.analysis.run import load_run
     from hyst_adaptive.analysis.figures import plot_recording
     from hyst_adaptive.record import write_simulation
     sc = _short(hold_for=0.05, faults=[{"link": "plant_to_controller", "time": 1.0,

@@ -380,7 +380,7 @@ def _udp_rtt_ms(hosts: Hosts, src: str, dst: str, n: int = 10) -> float:
 
 @pytest.mark.timeout(120)
 def test_realtime_link_delay_shows_in_latency(netns_ok, tmp_path):
-    from hyst_adaptive.analysis.core import analyze_file
+    from hyst_adaptive.analysis.analyze import analyze_file
     duration = 2.5
     sc = load_scenario(REALTIME)
     hosts = Hosts(_roles(sc), delayed="plant")

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import pytest
 
@@ -186,7 +185,7 @@ def test_refusal_reason_reaches_a_service_client(ctx, scenario):
     from rclpy.executors import SingleThreadedExecutor
     from std_srvs.srv import Trigger
 
-    from hyst_adaptive.cli.stack import fault_parameters
+    from hyst_adaptive.stack.client import fault_parameters
     from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
     import json
     inj = FaultInjectorNode(scenario=scenario, context=ctx, parameter_overrides=_common())

@@ -227,7 +227,6 @@ def test_fault_requests_are_accepted_or_refused_with_the_rule(m, requests, now):
 
 # ----------------------------------------------------------------------------- messages
 rclpy = pytest.importorskip("rclpy")
-from hyst_adaptive.stack import messages as M  # noqa: E402
 from hyst_adaptive.record import JointStateEncoder  # noqa: E402
 
 NAMES = ["theta_hat_1", "kappa_hat_1", "kappa_hat_2_1", "kappa_hat_2_2", "D_hat", "b_hat"]

@@ -188,7 +188,6 @@ def test_controller_rejects_rogue_states_lockstep(ctx):
 
 
 def test_actuator_rejects_rogue_commands_lockstep(ctx):
-    from hyst_adaptive.stack import messages as M
     from hyst_adaptive.stack.actuator_node import ActuatorNode
     sc = _scenario()
     act = ActuatorNode(index=1, scenario=sc, context=ctx,

@@ -15,6 +15,7 @@ from hyst_adaptive.record import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
                                      signal_names, write_simulation)
 from hyst_adaptive.core.simulator import DIVERGENCE_LIMIT, simulate
 from hyst_adaptive.core.timebase import step_time
+from hyst_adaptive.analysis.run import RunData
 from hyst_adaptive.analysis.summary import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -224,8 +225,7 @@ def test_divergence_is_reported_not_raised(changes, dt):
         assert np.all(np.abs(arr) < DIVERGENCE_LIMIT)
     assert np.max(np.abs(res.x)) > 10 * np.max(np.abs(res.x[0])) or \
         np.max(np.abs(res.uc)) > 1e3                          # it really was running away
-    summ = summarize(res.t, res.z[:, 0], res.uc, res.estimates, res.estimate_names, res.events,
-                     res.diverged_at, sc.simulation.duration)
+    summ = summarize(RunData.from_simulation(res))
     assert summ["bounded"] is False and summ["complete"] is False
     assert summ["diverged_at"] == res.diverged_at
 
@@ -244,8 +244,7 @@ def test_divergence_inside_the_control_law_is_reported(tmp_path):
     assert res.diverged_at == 0.0
     assert res.samples == 1 and res.x[0, 0] == -400.0
     assert np.all(np.isnan(res.uc[-1]))                     # no command could be computed
-    summ = summarize(res.t, res.z[:, 0], res.uc, res.estimates, res.estimate_names, res.events,
-                     res.diverged_at, sc.simulation.duration)
+    summ = summarize(RunData.from_simulation(res))
     assert summ["bounded"] is False and summ["diverged_at"] == 0.0
     path = tmp_path / "overflow.mcap"
     write_simulation(res, path)

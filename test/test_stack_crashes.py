@@ -26,7 +26,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from hyst_adaptive.analysis.core import analyze_file  # noqa: E402
+from hyst_adaptive.analysis.analyze import analyze_file  # noqa: E402
 from hyst_adaptive.record import read_recording  # noqa: E402
 from hyst_adaptive.core.config import ConfigError  # noqa: E402
 from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_STATE,  # noqa: E402

@@ -57,6 +57,7 @@ def _mcap_ros2_messages(path) -> int:
 def test_lockstep_processes_equal_simulate(tmp_path):
     """paper_stuck through 6 processes == simulate, step for step; same printed summary."""
     from hyst_adaptive.core.simulator import simulate
+    from hyst_adaptive.analysis.run import RunData
     from hyst_adaptive.analysis.summary import format_summary, summarize
     dom = fresh_domain()
     out = tmp_path / "lockstep.mcap"
@@ -78,8 +79,7 @@ def test_lockstep_processes_equal_simulate(tmp_path):
         [(e["step"], e["actuator"], e["kind"], e["value"]) for e in ref.events]
     assert rec.end["complete"] == "true"
     # the same summary as simulate (title line aside)
-    s = summarize(ref.t, ref.z[:, 0], ref.uc, ref.estimates, ref.estimate_names, ref.events,
-                  ref.diverged_at, sc.simulation.duration)
+    s = summarize(RunData.from_simulation(ref))
     want = format_summary(s).splitlines()
     got = [ln for ln in stdout.splitlines() if ln.startswith("  ") and "recording" not in ln]
     assert got == want
@@ -95,7 +95,7 @@ def _message_count(path) -> int:
 @pytest.mark.timeout(200)
 def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
     """Realtime: refused requests change nothing; an accepted one shows up in the recording."""
-    from hyst_adaptive.cli.stack import InjectorClient
+    from hyst_adaptive.stack.client import InjectorClient
     from hyst_adaptive.stack.launcher import launch_stack
     dom = isolate(monkeypatch)
     out = tmp_path / "realtime.mcap"

@@ -1,18 +1,19 @@
-"""Analysis of recordings (issue 4): columnar MCAP reader, control metrics aligned to fault
-events, verdicts (bounded, Theorem 1 check), timing, comparisons, figures and reports.
+"""Analysis of runs: loading a run (from a recording or from ``simulate``), control metrics
+aligned to fault events, the one "bounded" verdict, the Theorem 1 check, timing, drops,
+comparisons, figures and reports (docs/analysis.md). Never imports rclpy.
 
-``hyst-adaptive analyze`` (cli_analysis.py) is the command line; README.md ("Analysing recordings") the manual.
-Importing this package is cheap: the submodules load numpy / sympy / matplotlib on use.
+``hyst-adaptive analyze`` (cli/analysis.py) is the command line. Importing this package is
+cheap: the submodules load numpy / sympy / matplotlib on use.
 """
 
-__all__ = ["read_recording", "analyze_file", "load_run"]
+__all__ = ["analyze_file", "load_run"]
 
 
 def __getattr__(name):
-    if name == "read_recording":
-        from hyst_adaptive.record import read_recording
-        return read_recording
-    if name in ("analyze_file", "load_run"):
-        from hyst_adaptive.analysis import core
-        return getattr(core, name)
+    if name == "analyze_file":
+        from hyst_adaptive.analysis.analyze import analyze_file
+        return analyze_file
+    if name == "load_run":
+        from hyst_adaptive.analysis.run import load_run
+        return load_run
     raise AttributeError(name)

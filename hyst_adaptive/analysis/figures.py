@@ -9,7 +9,7 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from hyst_adaptive.analysis.plots import _mark_faults, plot_run  # noqa: E402
+from hyst_adaptive.analysis.plots import mark_faults, plot_run  # noqa: E402
 
 __all__ = ["plot_recording", "plot_lyapunov", "plot_overlays", "plot_links"]
 
@@ -64,7 +64,7 @@ def plot_lyapunov(out_dir, t, trace, events=(), title="", gap_steps=()) -> Path:
             ax.axvspan(t[i], t[i + 1], color="0.85", lw=0)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
-        _mark_faults(ax, events)
+        mark_faults(ax, events)
     axes[0].set_title(f"Lyapunov function {title}".strip())
     axes[-1].set_xlabel("t [s]")
     fig.tight_layout()
@@ -147,7 +147,7 @@ def plot_overlays(out_dir, runs, labels, traces=None) -> list[tuple[Path, str]]:
     fig, ax = plt.subplots(figsize=(7, 3.4))
     for d, lab in zip(runs, labels):
         ax.plot(d.t, d.z1, lw=0.9, label=lab)
-    _mark_faults(ax, _all_events(runs))
+    mark_faults(ax, _all_events(runs))
     ax.set_xlabel("t [s]")
     ax.set_ylabel("z1")
     ax.grid(alpha=0.3)
@@ -166,7 +166,7 @@ def plot_overlays(out_dir, runs, labels, traces=None) -> list[tuple[Path, str]]:
                     axes[i, 0].plot(d.t, data[:, i], lw=0.9, label=lab)
             axes[i, 0].set_ylabel(f"{what}{i + 1}")
             axes[i, 0].grid(alpha=0.3)
-            _mark_faults(axes[i, 0], _all_events(runs))
+            mark_faults(axes[i, 0], _all_events(runs))
         axes[0, 0].legend(fontsize=8)
         axes[-1, 0].set_xlabel("t [s]")
         axes[0, 0].set_title(f"{what}_i, all runs")

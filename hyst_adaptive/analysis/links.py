@@ -12,7 +12,7 @@ import numpy as np
 from hyst_adaptive.analysis import metrics as M
 from hyst_adaptive.core.links import STATES, link_names, link_receiver_role, stale_intervals
 from hyst_adaptive.record import TOPIC_LINK_EVENTS, TOPIC_REFERENCE
-from hyst_adaptive.analysis.core import _f
+from hyst_adaptive.analysis.metrics import json_float
 
 __all__ = ["link_report", "true_tracking_error", "stale_intervals"]
 
@@ -36,7 +36,7 @@ def _rms(e: np.ndarray) -> float:
 
 
 def link_report(d) -> dict:
-    """The ``links`` section of the analysis (README, "Analysing recordings")."""
+    """The ``links`` section of the analysis (docs/communication.md, "Links in the analysis")."""
     rec = d.rec
     events = list(getattr(rec, "link_events", []) or [])
     recorded = TOPIC_LINK_EVENTS in rec.topics
@@ -77,20 +77,20 @@ def link_report(d) -> dict:
             longest = max(longest, run_end - run_start)
         for f in faults:
             a, b = f["start"], t_end if f["end"] is None else f["end"]
-            f["time_stale_s"] = _f(sum(max(0.0, min(b, y) - max(a, x)) for x, y, _s in iv))
+            f["time_stale_s"] = json_float(sum(max(0.0, min(b, y) - max(a, x)) for x, y, _s in iv))
         out["links"][link] = {
             "receiver": link_receiver_role(link), "faults": faults,
-            "time_held_s": _f(time_in["held"]), "time_safe_s": _f(time_in["safe"]),
-            "time_stale_s": _f(stale),
-            "stale_fraction": _f(stale / span) if span > 0 else None,
-            "stale_episodes": int(episodes), "longest_stale_s": _f(longest),
+            "time_held_s": json_float(time_in["held"]), "time_safe_s": json_float(time_in["safe"]),
+            "time_stale_s": json_float(stale),
+            "stale_fraction": json_float(stale / span) if span > 0 else None,
+            "stale_episodes": int(episodes), "longest_stale_s": json_float(longest),
             "state_changes": len(states)}
     if e is not None:
         q = t >= t0 + 0.75 * span
         out["true_tracking"] = {
             "definition": "x1 - y_r from /plant/state and /reference on the controller's grid",
-            "rms": _f(_rms(e)), "rms_last_quarter": _f(_rms(e[q])),
-            "max_abs": _f(np.nanmax(np.abs(e))) if e.size else None,
-            "rms_during_link_faults": _f(_rms(e[in_fault])) if in_fault.any() else None,
-            "rms_outside_link_faults": _f(_rms(e[~in_fault])) if (~in_fault).any() else None}
+            "rms": json_float(_rms(e)), "rms_last_quarter": json_float(_rms(e[q])),
+            "max_abs": json_float(np.nanmax(np.abs(e))) if e.size else None,
+            "rms_during_link_faults": json_float(_rms(e[in_fault])) if in_fault.any() else None,
+            "rms_outside_link_faults": json_float(_rms(e[~in_fault])) if (~in_fault).any() else None}
     return out

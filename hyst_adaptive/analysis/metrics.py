@@ -1,6 +1,8 @@
 """Control metrics on sampled signals (plain numpy; shared by simulate and the analysis)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["rms", "iae", "ise", "max_abs", "total_variation_per_s", "last_fraction",
@@ -134,3 +136,34 @@ def growth_check(t, signals: dict, t_start: float, factor: float = GROWTH_FACTOR
             if hi_last > factor * hi_early + floor:
                 growing[name] = ratios[name]
     return {"checked": checked, "growing": growing, "ratios": ratios}
+
+
+def json_float(x):
+    """A float for JSON, or None (NaN and inf are not JSON numbers)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def distribution(a: np.ndarray) -> dict:
+    """p50, p99, max, min and mean of ``a`` for JSON (all None when it is empty)."""
+    if a.size == 0:
+        return {"p50": None, "p99": None, "max": None, "min": None, "mean": None}
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": json_float(p50), "p99": json_float(p99), "max": json_float(a.max()),
+            "min": json_float(a.min()), "mean": json_float(a.mean())}
+
+
+def total_variation_rate(y, t, dt: float, gap_factor: float = 1.5) -> float:
+    """Total variation per second over the consecutive samples only: a step across a gap
+    (dropped samples) neither counts its jump nor its time, so drops do not lower the rate."""
+    t = np.asarray(t, dtype=float)
+    steps = (np.nonzero(np.diff(t) > gap_factor * dt)[0] if t.size > 1 and dt > 0
+             else np.zeros(0, dtype=np.int64))
+    if steps.size == 0:
+        return total_variation_per_s(y, t)
+    ok = np.ones(t.size - 1, dtype=bool)
+    ok[steps] = False
+    span = float(np.sum(np.diff(t)[ok]))
+    return float(np.sum(np.abs(np.diff(y))[ok]) / span) if span > 0 else 0.0

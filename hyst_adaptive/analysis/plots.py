@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 __all__ = ["plot_run"]
 
 
-def _mark_faults(ax, events):
+def mark_faults(ax, events):
     for ev in events:
         label = (f"a{ev['actuator']} stuck {ev['value']:g}" if ev["kind"] == "stuck"
                  else f"a{ev['actuator']} rho={ev['value']:g}")
@@ -41,7 +41,7 @@ def plot_run(out_dir, t, z1, uc, u, v=None, events=(), title="", estimates=None,
     ax.set_ylabel("z1 = y - y_r")
     ax.set_title(f"Tracking error {title}".strip())
     ax.grid(alpha=0.3)
-    _mark_faults(ax, events)
+    mark_faults(ax, events)
     fig.tight_layout()
     files.append(out / "tracking_error.png")
     fig.savefig(files[-1], dpi=110)
@@ -60,7 +60,7 @@ def plot_run(out_dir, t, z1, uc, u, v=None, events=(), title="", estimates=None,
             ax.set_ylabel(f"{ylabel}{i + 1}")
             ax.grid(alpha=0.3)
             ax.legend(loc="upper right", fontsize=8)
-            _mark_faults(ax, events)
+            mark_faults(ax, events)
         axes[0, 0].set_title(f"{what} {title}".strip())
         axes[-1, 0].set_xlabel("t [s]")
         fig.tight_layout()
@@ -77,7 +77,7 @@ def plot_run(out_dir, t, z1, uc, u, v=None, events=(), title="", estimates=None,
             axes[j, 0].plot(t, est[:, j], lw=1)
             axes[j, 0].set_ylabel(nm, fontsize=8)
             axes[j, 0].grid(alpha=0.3)
-            _mark_faults(axes[j, 0], events)
+            mark_faults(axes[j, 0], events)
         axes[0, 0].set_title(f"Estimates {title}".strip())
         axes[-1, 0].set_xlabel("t [s]")
         fig.tight_layout()
@@ -85,3 +85,23 @@ def plot_run(out_dir, t, z1, uc, u, v=None, events=(), title="", estimates=None,
         fig.savefig(files[-1], dpi=100)
         plt.close(fig)
     return files
+
+
+def plot_recording(path, out_dir) -> list:
+    """The paper's figures (as ``simulate --plots``) from a node-stack recording."""
+    import numpy as np
+
+    from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
+                            actuator_topic, read_recording)
+    rec = read_recording(path)
+    z, uc, est = rec[TOPIC_TRACKING_ERROR], rec[TOPIC_COMMAND], rec[TOPIC_ESTIMATES]
+    m = uc.values.shape[1]
+    outs = [rec[actuator_topic(i + 1)] for i in range(m)]
+    n = min([len(z.t), len(uc.t), len(est.t)] + [len(o.t) for o in outs])
+    u = np.column_stack([o.values[:n, 0] for o in outs])
+    v = np.column_stack([o.values[:n, 1] for o in outs])
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    name = rec.scenario_dict.get("name", "")
+    return plot_run(out_dir, z.t[:n], z.values[:n, 0], uc.values[:n], u, v, rec.events,
+                    title=f"({name}, node stack)", estimates=est.values[:n],
+                    estimate_names=est.names)

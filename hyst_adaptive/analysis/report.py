@@ -97,9 +97,9 @@ def comparison_rows(runs: list) -> list[tuple[str, list]]:
     for k in range(nf):
         rows.append((f"fault {k + 1}", [_fault_label(r["faults"][k]) if k < len(r["faults"])
                                         else "-" for r in runs]))
-        rows.append((f"  max |z1| after", [r["faults"][k]["max_abs_z1_window"]
+        rows.append(("  max |z1| after", [r["faults"][k]["max_abs_z1_window"]
                                            if k < len(r["faults"]) else None for r in runs]))
-        rows.append((f"  recovery [s] (band)", [
+        rows.append(("  recovery [s] (band)", [
             (("never" if r["faults"][k]["recovery_time"] is None else fmt(r["faults"][k]["recovery_time"])) + f" ({r['band']:g})")
             if k < len(r["faults"]) else "-" for r in runs]))
     for i in range(m):

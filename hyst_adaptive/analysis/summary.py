@@ -1,47 +1,60 @@
-"""The run summary printed by ``simulate`` (and later by ``launch``)."""
+"""The run summary: the headline numbers and the verdict, one code for every way a run is made.
+
+``summarize(run)`` takes a ``RunData`` (``RunData.from_simulation`` for ``simulate``,
+``load_run`` for a recording from ``launch`` or any other source) and returns the numbers that
+``simulate`` and ``launch`` print and ``analyze`` reports: RMS and max |z1| over the run and its
+last quarter, total variation of each u_ci per second, max |z1| after each fault, the final
+estimates, and the "bounded" verdict (``verdict.bounded_verdict``).
+"""
 from __future__ import annotations
 
 import numpy as np
 
-from hyst_adaptive.analysis.metrics import (fault_windows, growth_check, last_fraction, max_abs, rms,
-                      total_variation_per_s)
+from hyst_adaptive.analysis.metrics import (fault_windows, last_fraction, max_abs, rms,
+                                            total_variation_rate)
+from hyst_adaptive.analysis.run import GAP_FACTOR, RunData
+from hyst_adaptive.analysis.verdict import bounded_verdict
+from hyst_adaptive.record import TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR
 
 __all__ = ["summarize", "format_summary"]
 
 
-def summarize(t, z1, uc, estimates, estimate_names, events, diverged_at=None,
-              duration=None) -> dict:
-    """Numbers for the summary of one run (all plain floats / lists, JSON-ready)."""
-    t = np.asarray(t, dtype=float)
-    z1 = np.asarray(z1, dtype=float)
-    uc = np.asarray(uc, dtype=float).reshape(len(t), -1)
-    last = last_fraction(t)
+def summarize(d: RunData) -> dict:
+    """Numbers for the summary of one run (all plain floats / lists, JSON-ready, but for the
+    ``verdict`` dict). Each signal's numbers come from its own topic's samples."""
+    tz, zz = d.own[TOPIC_TRACKING_ERROR]
+    z1 = zz[:, 0]
+    tu, uc = d.own[TOPIC_COMMAND]
+    _te, est = d.own[TOPIC_ESTIMATES]
+    last, last_u = last_fraction(tz), last_fraction(tu)
     faults = []
-    for (t0, t1), ev in zip(fault_windows(float(t[-1]), [e["t"] for e in events]),
-                            sorted(events, key=lambda e: e["t"])):
-        sel = (t >= t0) & (t <= t1)
+    for (t0, t1), ev in zip(fault_windows(float(tz[-1]), [e["t"] for e in d.events]),
+                            d.events):
+        sel = (tz >= t0) & (tz <= t1)
         faults.append({"t": float(ev["t"]), "actuator": int(ev["actuator"]), "kind": ev["kind"],
                        "value": float(ev["value"]), "source": ev.get("source", "schedule"),
                        "max_abs_z1_after": max_abs(z1[sel]) if sel.any() else None})
-    est = np.asarray(estimates, dtype=float)
-    finite = bool(np.all(np.isfinite(z1)) and np.all(np.isfinite(uc)) and np.all(np.isfinite(est)))
-    # same growth rule as `analyze` (metrics.growth_check), on the signals simulate has
-    signals = {"z1": z1, **{f"uc{i + 1}": uc[:, i] for i in range(uc.shape[1])},
-               **{nm: est[:, j] for j, nm in enumerate(estimate_names)}}
-    growth = growth_check(t, signals, max([e["t"] for e in events], default=float(t[0])))
+    verdict = bounded_verdict(d)
+    duration = d.scenario.simulation.duration
+    diverged_at = verdict["diverged_at"]
+    t_end = float(d.t[-1])
     return {
-        "t_end": float(t[-1]), "samples": int(len(t)),
-        "complete": bool(diverged_at is None and (duration is None or t[-1] >= duration - 1e-9)),
-        "bounded": bool(diverged_at is None and finite and not growth["growing"]),
-        "finite_and_below_limit": bool(diverged_at is None and finite),
-        "growing": sorted(growth["growing"]), "diverged_at": diverged_at,
-        "rms_z1": rms(z1, t), "max_abs_z1": max_abs(z1),
-        "rms_z1_last25": rms(z1[last], t[last]), "max_abs_z1_last25": max_abs(z1[last]),
-        "tv_uc_per_s": [total_variation_per_s(uc[:, i], t) for i in range(uc.shape[1])],
-        "tv_uc_per_s_last25": [total_variation_per_s(uc[last, i], t[last])
+        "t_end": t_end, "samples": int(d.t.size),
+        "complete": bool(diverged_at is None and not verdict["marked_diverged"]
+                         and d.t_last_controller >= duration - 1e-9),
+        "bounded": verdict["bounded"],
+        "finite_and_below_limit": verdict["finite_and_below_limit"],
+        "growing": sorted(verdict["growing"]), "diverged_at": diverged_at,
+        "rms_z1": rms(z1, tz), "max_abs_z1": max_abs(z1),
+        "rms_z1_last25": rms(z1[last], tz[last]), "max_abs_z1_last25": max_abs(z1[last]),
+        "tv_uc_per_s": [total_variation_rate(uc[:, i], tu, d.dt, GAP_FACTOR)
+                        for i in range(uc.shape[1])],
+        "tv_uc_per_s_last25": [total_variation_rate(uc[last_u, i], tu[last_u], d.dt, GAP_FACTOR)
                                for i in range(uc.shape[1])],
         "faults": faults,
-        "final_estimates": dict(zip(estimate_names, est[-1].tolist())) if len(est) else {},
+        "final_estimates": dict(zip(d.estimate_names, np.asarray(est[-1]).tolist()))
+        if len(est) else {},
+        "verdict": verdict,
     }
 
 
@@ -63,7 +76,8 @@ def format_summary(s: dict, title: str = "") -> str:
     tvq = "  ".join(f"uc{i + 1} {v:.3g}" for i, v in enumerate(s["tv_uc_per_s_last25"]))
     lines.append(f"  TV(uc)/s       : {tv}   (last 25%: {tvq})")
     for f in s["faults"]:
-        what = f"stuck at {f['value']:g}" if f["kind"] == "stuck" else f"rho = {f['value']:g}"
+        what = (f"stuck at {f['value']:g}" if f["kind"] == "stuck" else
+                "repaired (test rig)" if f["kind"] == "repair" else f"rho = {f['value']:g}")
         mz = "n/a" if f["max_abs_z1_after"] is None else f"{f['max_abs_z1_after']:.3e}"
         lines.append(f"  fault t={f['t']:<7.4g}: actuator {f['actuator']} {what} ({f['source']});"
                      f" max |z1| after: {mz}")

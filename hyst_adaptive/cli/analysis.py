@@ -48,7 +48,7 @@ def _json_default(o):
 
 def analysis_document(runs: list, band: float, window) -> dict:
     from hyst_adaptive import __version__
-    from hyst_adaptive.analysis.core import SCHEMA_VERSION
+    from hyst_adaptive.analysis.analyze import SCHEMA_VERSION
     from hyst_adaptive.analysis.report import comparison_rows
     doc = {"schema_version": SCHEMA_VERSION, "tool": "hyst-adaptive analyze",
            "tool_version": __version__,
@@ -61,7 +61,7 @@ def analysis_document(runs: list, band: float, window) -> dict:
 
 
 def cmd_analyze(args) -> int:
-    from hyst_adaptive.analysis.core import analyze_file
+    from hyst_adaptive.analysis.analyze import analyze_file
     from hyst_adaptive.analysis.report import format_comparison, format_run, write_report
     from hyst_adaptive.record import RecordingError
     if args.band is not None and not args.band > 0:
@@ -85,7 +85,7 @@ def cmd_analyze(args) -> int:
         print("hyst-adaptive: error: --report must end in .md or .html", file=sys.stderr)
         return 2
     band = args.band
-    from hyst_adaptive.analysis.core import DEFAULT_BAND
+    from hyst_adaptive.analysis.analyze import DEFAULT_BAND
     band = DEFAULT_BAND if band is None else band
     want_plots = bool(args.plots or args.report)
     runs, datas, traces = [], [], []
@@ -151,7 +151,6 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from hyst_adaptive.record import RecordingError
     try:
         from hyst_adaptive.stack.replay import replay
     except ImportError as exc:
@@ -165,9 +164,6 @@ def cmd_replay(args) -> int:
                        clock=not args.no_clock, wait_subscribers=args.wait_subscribers,
                        wait_timeout=args.wait_timeout, start=args.start,
                        verbose=not args.quiet)
-    except RecordingError as exc:
-        print(f"hyst-adaptive: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("hyst-adaptive: replay interrupted", file=sys.stderr)
         return 130

@@ -51,6 +51,7 @@ def _load(path, dt=None, duration=None):
 def cmd_simulate(args) -> int:
     from hyst_adaptive.record import write_simulation
     from hyst_adaptive.core.simulator import simulate
+    from hyst_adaptive.analysis.run import RunData
     from hyst_adaptive.analysis.summary import format_summary, summarize
     sc = _load(args.config, args.dt, args.duration)
     out = Path(args.out) if args.out else None
@@ -61,8 +62,7 @@ def cmd_simulate(args) -> int:
           + (f" (epsilon {sc.controller.sign.epsilon:g})" if sc.controller.sign.mode != "sign"
              else ""), file=sys.stderr)
     res = simulate(sc, progress=_progress() if not args.quiet else None)
-    summ = summarize(res.t, res.z[:, 0], res.uc, res.estimates, res.estimate_names, res.events,
-                     res.diverged_at, sc.simulation.duration)
+    summ = summarize(RunData.from_simulation(res))
     if res.link_events:
         from hyst_adaptive.core.links import link_summary
         summ["links"] = link_summary(res.link_events, float(res.t[0]), float(res.t[-1]))
@@ -94,7 +94,7 @@ def cmd_check(args) -> int:
 
 def _check_writable(path: Path) -> None:
     """Directory exists, is writable (checked by creating a probe file), not a directory."""
-    from hyst_adaptive.stack.launcher import check_output
+    from hyst_adaptive.record import check_output
     check_output(path)
 
 
@@ -176,9 +176,10 @@ def main(argv=None) -> int:
     _guard_pipes()
     args = build_parser().parse_args(argv)
     from hyst_adaptive.core.config import ConfigError
+    from hyst_adaptive.record import RecordingError
     try:
         return args.func(args)
-    except ConfigError as exc:
+    except (ConfigError, RecordingError) as exc:       # bad input: named, exit status 2
         print(f"hyst-adaptive: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,7 +1,7 @@
 """``hyst-adaptive launch | inject | faults``: the node stack from the command line.
 
 ``inject`` and ``faults`` make the same service calls as ``ros2 param set`` /
-``ros2 service call`` (see README.md, "Fault injection"), for users without ros2cli.
+``ros2 service call`` (docs/node_stack.md, "Fault injection"), for users without ros2cli.
 """
 from __future__ import annotations
 
@@ -10,11 +10,10 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["register", "cmd_launch", "cmd_inject", "cmd_faults", "InjectorClient", "inject",
-           "list_faults"]
+from hyst_adaptive.stack.client import INJECTOR, InjectorClient, list_faults
 
-INJECTOR = "/fault_injector"
-_ids = __import__("itertools").count()
+__all__ = ["register", "cmd_launch", "cmd_inject", "cmd_faults"]
+
 
 
 def _domain(args) -> None:
@@ -43,16 +42,14 @@ def _node_params(items) -> dict:
 def cmd_launch(args) -> int:
     from hyst_adaptive.stack.launcher import launch_stack
     _domain(args)
-    out = Path(args.out) if args.out else None
-    if out is not None:
-        from hyst_adaptive.cli.app import _check_writable
-        _check_writable(out)
+    out = Path(args.out) if args.out else None      # checked by launch_stack before any node
     res = launch_stack(args.config, mode=args.mode, out=out, composed=args.composed,
                        executor=args.executor, duration=args.duration, dt=args.dt,
                        real_time_factor=args.real_time_factor,
                        startup_timeout=args.startup_timeout, timeout=args.timeout,
                        node_params=_node_params(args.param), log_dir=args.log_dir)
     if args.plots and res.out is not None and res.out.exists():
+        from hyst_adaptive.analysis.plots import plot_recording
         files = plot_recording(res.out, args.plots)
         print(f"  plots          : {', '.join(str(f) for f in files)}")
     if args.json and res.summary is not None:
@@ -64,190 +61,6 @@ def cmd_launch(args) -> int:
     if res.status and res.out is not None and res.out.exists():
         print(f"launch: recording so far: {res.out}", file=sys.stderr)
     return res.status
-
-
-def plot_recording(path, out_dir) -> list:
-    """The paper's figures (as ``simulate --plots``) from a node-stack recording."""
-    import numpy as np
-
-    from hyst_adaptive.analysis.plots import plot_run
-    from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
-                            actuator_topic, read_recording)
-    rec = read_recording(path)
-    z, uc, est = rec[TOPIC_TRACKING_ERROR], rec[TOPIC_COMMAND], rec[TOPIC_ESTIMATES]
-    m = uc.values.shape[1]
-    outs = [rec[actuator_topic(i + 1)] for i in range(m)]
-    n = min([len(z.t), len(uc.t), len(est.t)] + [len(o.t) for o in outs])
-    u = np.column_stack([o.values[:n, 0] for o in outs])
-    v = np.column_stack([o.values[:n, 1] for o in outs])
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    name = rec.scenario_dict.get("name", "")
-    return plot_run(out_dir, z.t[:n], z.values[:n, 0], uc.values[:n], u, v, rec.events,
-                    title=f"({name}, node stack)", estimates=est.values[:n],
-                    estimate_names=est.names)
-
-
-# ----------------------------------------------------------------------------- service calls
-class InjectorClient:
-    """Service client of the fault injector (one DDS participant for several calls)."""
-
-    def __init__(self, node: str = INJECTOR, timeout: float = 10.0):
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        self.target, self.timeout = node, timeout
-        self.ctx = Context()
-        rclpy.init(context=self.ctx,
-                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(f"hyst_adaptive_cli_{os.getpid()}_{next(_ids)}",
-                                      context=self.ctx, start_parameter_services=False)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-        self._clients = {}
-
-    def _client(self, srv_type, name: str):
-        cli = self._clients.get(name)
-        if cli is None:
-            cli = self._clients[name] = self.node.create_client(srv_type, f"{self.target}/{name}")
-        if not cli.wait_for_service(timeout_sec=self.timeout):
-            raise TimeoutError(f"no {cli.srv_name} service within {self.timeout:g} s (is the "
-                               f"stack running, on ROS_DOMAIN_ID="
-                               f"{os.environ.get('ROS_DOMAIN_ID', '0')}?)")
-        return cli
-
-    def _call(self, cli, request, resend):
-        """Send; if unanswered after 2 s, ``resend()`` decides: None = send again, else result.
-
-        A client that has just discovered a service can lose the first response (the server's
-        response writer may not have matched this client's reader yet, a Fast DDS race that
-        widens on a loaded machine).
-        """
-        import time
-        end = time.monotonic() + self.timeout
-        while True:
-            fut = cli.call_async(request)
-            self.executor.spin_until_future_complete(
-                fut, timeout_sec=max(0.1, min(2.0, end - time.monotonic())))
-            if fut.done():
-                return fut.result()
-            cli.remove_pending_request(fut)
-            if time.monotonic() >= end:
-                raise TimeoutError(f"{cli.srv_name}: no response within {self.timeout:g} s")
-            done = resend()
-            if done is not None:
-                return done
-
-    def call(self, srv_type, name: str, request):
-        """An idempotent call (resent until answered or ``timeout``)."""
-        return self._call(self._client(srv_type, name), request, lambda: None)
-
-    def _matches(self, actuator, stuck, loss, repair) -> bool:
-        row = self.list_faults()["actuators"][actuator - 1]
-        if repair:
-            return row["state"] == "normal"
-        if stuck is not None:
-            return row["state"] == "stuck" and row["u_stuck"] == stuck and \
-                row["source"] == "service"
-        return row["state"] == "loss" and row["rho"] == loss and row["source"] == "service"
-
-    def inject(self, actuator: int, stuck=None, loss=None, at=None,
-               repair=False) -> tuple[bool, str]:
-        """One atomic SetParametersAtomically call: (accepted, reason).
-
-        Not idempotent: an unanswered request is resent only if it did not take effect
-        (checked with ~/list_faults)."""
-        from rcl_interfaces.msg import SetParametersResult
-        from rcl_interfaces.srv import SetParametersAtomically
-        req = SetParametersAtomically.Request()
-        req.parameters = fault_parameters(actuator, stuck, loss, at, repair)
-        cli = self._client(SetParametersAtomically, "set_parameters_atomically")
-
-        def resend():
-            if self._matches(actuator, stuck, loss, repair):
-                return SetParametersAtomically.Response(
-                    result=SetParametersResult(successful=True))
-            return None
-        resp = self._call(cli, req, resend)
-        return bool(resp.result.successful), resp.result.reason
-
-    def inject_link(self, link: str, drop: float, delay: float, duration=None,
-                    at=None) -> tuple[bool, str]:
-        """A link fault request (drop = delay = 0 clears the link): (accepted, reason)."""
-        from rcl_interfaces.msg import SetParametersResult
-        from rcl_interfaces.srv import SetParametersAtomically
-        req = SetParametersAtomically.Request()
-        req.parameters = link_parameters(link, drop, delay, duration, at)
-        cli = self._client(SetParametersAtomically, "set_parameters_atomically")
-
-        def resend():
-            rows = [r for r in self.list_faults().get("links", []) if r["link"] == link]
-            if drop == 0 and delay == 0:
-                done = not any(r["in_effect"] for r in rows)
-            else:
-                done = any(r["source"] == "service" and r.get("drop", 1.0 if r.get("outage")
-                                                            else 0.0) == drop
-                           and r.get("delay", 0.0) == delay for r in rows)
-            return (SetParametersAtomically.Response(result=SetParametersResult(successful=True))
-                    if done else None)
-        resp = self._call(cli, req, resend)
-        return bool(resp.result.successful), resp.result.reason
-
-    def list_faults(self) -> dict:
-        from std_srvs.srv import Trigger
-        return json.loads(self.call(Trigger, "list_faults", Trigger.Request()).message)
-
-    def close(self) -> None:
-        import rclpy
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-def fault_parameters(actuator: int, stuck=None, loss=None, at=None, repair=False) -> list:
-    """The injector parameters of one request (see FaultInjectorNode)."""
-    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-
-    def dbl(name, v):
-        return Parameter(name=f"actuator_{actuator}.{name}", value=ParameterValue(
-            type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
-    if repair:
-        return [dbl("rho", 1.0)]
-    params = [dbl("stuck", stuck)] if stuck is not None else [dbl("rho", loss)]
-    if at is not None:
-        params.append(dbl("at", at))
-    return params
-
-
-def link_parameters(link: str, drop: float, delay: float, duration=None, at=None) -> list:
-    """The injector parameters of one link request (see FaultInjectorNode)."""
-    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-
-    def dbl(name, v):
-        return Parameter(name=f"{link}.{name}", value=ParameterValue(
-            type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
-    params = [dbl("drop", drop), dbl("delay", delay)]
-    if duration is not None:
-        params.append(dbl("duration", duration))
-    if at is not None:
-        params.append(dbl("at", at))
-    return params
-
-
-def inject(actuator: int, stuck=None, loss=None, at=None, repair=False, timeout=10.0,
-           node=INJECTOR) -> tuple[bool, str]:
-    with InjectorClient(node, timeout) as c:
-        return c.inject(actuator, stuck, loss, at, repair)
-
-
-def list_faults(timeout=10.0, node=INJECTOR) -> dict:
-    with InjectorClient(node, timeout) as c:
-        return c.list_faults()
 
 
 def _format_health(h: dict) -> str:

@@ -129,7 +129,7 @@ class PlantConfig:
         if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
             raise ConfigError(f"{w}.n: plant order must be an integer >= 1, got {self.n!r}")
         if self.n > MAX_ORDER:
-            # the symbolic design grows explosively with n (README: n <= 4 is practical)
+            # the symbolic design grows explosively with n (docs/results.md, "Symbolic design compile times": n <= 4 is practical)
             raise ConfigError(f"{w}.n: plant order {self.n} is above the supported maximum "
                               f"{MAX_ORDER}")
         n = self.n

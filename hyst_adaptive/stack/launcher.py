@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -169,21 +168,14 @@ def _pdeathsig():
         pass
 
 
-def summary_from_recording(path, duration=None) -> dict:
-    from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
-                            read_recording)
+def summary_from_recording(path) -> dict:
+    """The run summary (analysis ``summarize``: the same numbers and verdict as ``simulate``
+    and ``analyze``) of a recording."""
+    from hyst_adaptive.analysis.run import load_run
     from hyst_adaptive.analysis.summary import summarize
-    rec = read_recording(path)
-    z = rec[TOPIC_TRACKING_ERROR]
-    uc = rec[TOPIC_COMMAND]
-    est = rec[TOPIC_ESTIMATES]
-    n = min(len(z.t), len(uc.t), len(est.t))
-    end = rec.end or {}
-    div = end.get("diverged_at")
-    div = None if div in (None, "None", "none", "") else float(div)
-    s = summarize(z.t[:n], z.values[:n, 0], uc.values[:n], est.values[:n], est.names,
-                  rec.events, div, duration)
-    s["recording_complete"] = end.get("complete")
+    d = load_run(path)
+    s = summarize(d)
+    s["recording_complete"] = (d.end or {}).get("complete")
     return s
 
 
@@ -309,7 +301,7 @@ def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) ->
     if res.out is None or not res.out.exists():
         return res
     try:
-        s = summary_from_recording(res.out, scenario.simulation.duration)
+        s = summary_from_recording(res.out)
     except Exception as exc:       # a recording cut short may hold too little to summarize
         _log(stream, f"launch: cannot summarize {res.out}: {exc}")
         return res

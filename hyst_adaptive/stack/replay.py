@@ -12,7 +12,6 @@ with rclpy's best-effort time-source subscription).
 """
 from __future__ import annotations
 
-import importlib
 import sys
 import threading
 import time
@@ -21,30 +20,34 @@ from pathlib import Path
 import rclpy
 from rclpy.context import Context
 from rclpy.duration import Duration
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from hyst_adaptive.record import read_raw_messages
-from hyst_adaptive.record import CLOCK, TOPIC_CLOCK, TOPIC_FAULT_EVENTS, RecordingError
+from hyst_adaptive import record as R
+from hyst_adaptive.record import (CLOCK, TOPIC_CLOCK, TOPIC_FAULT_EVENTS, RecordingError,
+                                  read_raw_messages)
+from hyst_adaptive.stack import messages as M
 
 __all__ = ["replay", "message_class"]
 
-DATA_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
-EVENTS_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                        history=HistoryPolicy.KEEP_LAST)
-CLOCK_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+#: the stack's own profiles: data reliable keep-last 1000, fault events transient-local (late
+#: joiners still see the faults), /clock reliable keep-last 1000 (compatible with rclpy's
+#: best-effort time-source subscription)
+DATA_QOS = M.STEP_QOS
+EVENTS_QOS = M.EVENTS_QOS
+CLOCK_QOS = M.STEP_QOS
 
 
 def message_class(datatype: str):
-    """'sensor_msgs/msg/JointState' -> sensor_msgs.msg.JointState (rclpy)."""
+    """The rclpy class of a type of the recording format ('sensor_msgs/msg/JointState' ->
+    sensor_msgs.msg.JointState); another type is refused with the reason."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    known = {R.JOINT_STATE: JointState, R.CLOCK: Clock, R.DIAGNOSTIC_ARRAY: DiagnosticArray}
     try:
-        pkg, kind, name = datatype.split("/")
-        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
-    except (ValueError, ImportError, AttributeError):
-        raise RecordingError(f"message type {datatype!r} is not available in this ROS "
-                             f"installation") from None
+        return known[datatype]
+    except KeyError:
+        raise RecordingError(f"message type {datatype!r} is not one of the recording format's "
+                             f"({', '.join(sorted(known))})") from None
 
 
 def _clock_bytes(ns: int) -> bytes:

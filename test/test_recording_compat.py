@@ -1,0 +1,59 @@
+"""Recordings are format version 1 both ways: a file written before the package was split into
+layers (test/data/paper_stuck_links_v1_pre_layers.mcap: ``simulate`` of paper_stuck_links at
+dt = 10 ms for 6 s, by the pre-layers code) reads the same today, and today's writer writes the
+same run again, message for message."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hyst_adaptive.core.config import Scenario
+from hyst_adaptive.core.simulator import simulate
+from hyst_adaptive.core.timebase import time_ns
+from hyst_adaptive.record import read_recording, write_simulation
+
+OLD = Path(__file__).parent / "data" / "paper_stuck_links_v1_pre_layers.mcap"
+
+
+@pytest.fixture(scope="module")
+def old():
+    return read_recording(OLD)
+
+
+def test_pre_layers_recording_reads_the_same(old):
+    assert old.metadata["format_version"] == "1" and old.end["complete"] == "true"
+    res = simulate(Scenario.from_dict(old.scenario_dict))
+    # the same run again: every signal to the bit, every event (the math did not move)
+    for topic, want in (("/plant/state", res.x), ("/controller/tracking_error", res.z),
+                        ("/controller/command", res.uc), ("/controller/estimates", res.estimates),
+                        ("/reference", res.r)):
+        np.testing.assert_array_equal(old[topic].values, want, err_msg=topic)
+    for i in range(res.scenario.m):
+        np.testing.assert_array_equal(old[f"/actuator_{i + 1}/output"].values,
+                                      np.column_stack([res.u[:, i], res.v[:, i]]))
+    np.testing.assert_array_equal(old["/clock"].stamp_ns, [time_ns(t) for t in res.t])
+    keys = ("t", "step", "actuator", "kind", "value", "rho", "u_stuck", "source")
+    assert [tuple(e[k] for k in keys) for e in old.events] == \
+        [tuple(e[k] for k in keys) for e in res.events] == [(2.0, 200, 2, "stuck", 4.5, 0.0,
+                                                              4.5, "schedule")]
+    assert len(old.link_events) == len(res.link_events) == 37
+    for got, want in zip(old.link_events, res.link_events):
+        for k, v in want.items():
+            assert got[k] == (pytest.approx(v, abs=1e-9) if isinstance(v, float) else v), k
+
+
+def test_todays_writer_writes_the_same_messages(old, tmp_path):
+    res = simulate(Scenario.from_dict(old.scenario_dict))
+    new = read_recording(write_simulation(res, tmp_path / "new.mcap"))
+    assert sorted(new.topics) == sorted(old.topics)
+    assert new.message_count == old.message_count
+    for topic, tc in old.topics.items():
+        nc = new[topic]
+        assert (nc.datatype, nc.names, nc.count) == (tc.datatype, tc.names, tc.count), topic
+        np.testing.assert_array_equal(nc.log_ns, tc.log_ns)
+        np.testing.assert_array_equal(nc.stamp_ns, tc.stamp_ns)
+        if tc.values is not None:
+            np.testing.assert_array_equal(nc.values, tc.values)
+    assert {k: v for k, v in new.end.items()} == {k: v for k, v in old.end.items()}

@@ -103,14 +103,15 @@ def spin_composed(ctx, nodes, extra=(), timeout=60.0):
     return done
 
 
-def composed_lockstep(ctx, sc, out, before_spin=None, timeout=60.0):
+def composed_lockstep(ctx, sc, out, before_spin=None, timeout=60.0, node_params=None):
     """Build and run the lockstep stack for ``sc`` in-process, recording to ``out``;
-    ``before_spin({role: node})`` may act on the nodes before the run."""
+    ``before_spin({role: node})`` may act on the nodes before the run; ``node_params`` as
+    ``launch --param`` gives them ({"fault_injector": {"allow_repair": True}})."""
     from hyst_adaptive.stack.launcher import build_composed
     common = {"scenario": str(CONFIG), "mode": "lockstep", "executor": "events",
               "dt": sc.simulation.dt, "duration": sc.simulation.duration,
               "startup_timeout": 20.0}
-    nodes = build_composed(sc, CONFIG, out, common, {}, ctx)
+    nodes = build_composed(sc, CONFIG, out, common, node_params or {}, ctx)
     if before_spin is not None:
         try:
             before_spin({n.role: n for n in nodes})

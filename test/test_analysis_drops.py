@@ -196,7 +196,7 @@ def test_full_and_unfinished_recordings_report_no_drops(run):
     assert dr["recorder_dropped"] is None and dr["end_record"] is True  # simulate: no counts
     assert full["verdicts"]["theorem"]["gaps"] is None
     d = load_run(bag)
-    d.rec.end = None                            # as a recording whose recorder was killed
+    d.rec.end = d.end = None                    # as a recording whose recorder was killed
     r = analyze_run(d)
     assert r["drops"]["end_record"] is False and r["drops"]["any"] is False
     assert r["drops"]["recorder_dropped"] is None

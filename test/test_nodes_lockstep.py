@@ -101,3 +101,33 @@ def test_composed_diverging_run_stops_where_simulate_does(ctx):
     z = rec[TOPIC_TRACKING_ERROR].values[:, 0]
     assert len(z) == ref.samples
     assert np.array_equal(z, ref.z[:, 0], equal_nan=True)
+
+
+def test_repair_is_an_event_in_the_recording_and_the_analysis(ctx, tmp_path):
+    """Test rig: a repaired actuator is healthy again from the repair's sample, the repair is a
+    /faults/events event of kind ``repair``, and ``analyze`` lists it (and does not claim
+    Theorem 1, which assumes actuators never recover)."""
+    from hyst_adaptive.analysis.analyze import analyze_file
+    from hyst_adaptive.record import actuator_topic, read_recording
+    sc = _scenario(duration=0.4)
+    out = tmp_path / "repair.mcap"
+
+    def repair(nodes):
+        r = nodes["fault_injector"].set_parameters_atomically(
+            [Parameter("actuator_2.rho", value=1.0)])
+        assert r.successful, r.reason
+    composed_lockstep(ctx, sc, out, before_spin=repair,
+                      node_params={"fault_injector": {"allow_repair": True,
+                                                      "fault_lead_steps": 150}})
+    rec = read_recording(out)
+    evs = [(e["step"], e["actuator"], e["kind"]) for e in rec.events]
+    # the repair lands at the first sample not yet released when it was asked for (151)
+    assert evs == [(100, 2, "stuck"), (151, 2, "repair")], evs
+    u, v = rec[actuator_topic(2)].values[:, 0], rec[actuator_topic(2)].values[:, 1]
+    np.testing.assert_array_equal(u[100:151], 4.5)                # stuck (eq. 4, rho = 0)
+    np.testing.assert_array_equal(u[151:], v[151:])               # healthy again: u = v
+    assert rec.end["complete"] == "true"
+    r = analyze_file(out)
+    assert [(f["actuator"], f["kind"]) for f in r["faults"]] == [(2, "stuck"), (2, "repair")]
+    th = r["verdicts"]["theorem"]
+    assert th["checked"] is False and "repair" in th["reason"]

@@ -182,7 +182,8 @@ def test_full_disk_is_refused_before_any_node_starts(tmp_path, monkeypatch):
                         lambda *a, **k: pytest.fail("a node was started"))
     real = shutil.disk_usage
     usage = real(tmp_path)
-    monkeypatch.setattr(launcher.shutil, "disk_usage",
+    from hyst_adaptive.record import writer
+    monkeypatch.setattr(writer.shutil, "disk_usage",
                         lambda p: usage._replace(free=3_000_000))
     out = tmp_path / "run.mcap"
     sc_need = launcher.estimate_recording_bytes(launcher.load_scenario(CONFIG))

@@ -23,7 +23,7 @@ from hyst_adaptive.core.links import CommConfig, LinkError
 
 __all__ = [
     "ConfigError", "PlantConfig", "ActuatorConfig", "ControllerConfig", "SignConfig",
-    "RobustConfig", "SimulationConfig", "Scenario", "load_scenario",
+    "RobustConfig", "DelayConfig", "SimulationConfig", "Scenario", "load_scenario",
 ]
 
 SIGN_MODES = ("sign", "tanh", "sat")
@@ -288,6 +288,33 @@ class RobustConfig:
 
 
 @dataclass
+class DelayConfig:
+    """Delay-aware control where the loop has a delay (the realtime stack, ``simulate`` with a
+    loop timing); lockstep has none, so these never change a lockstep run.
+
+    ``predictor``: compute the law at the state predicted over the measured loop delay
+    (core/delay.py, predictor feedback). ``widen_layer``: widen the boundary layer of the sign
+    realisation for a loop delay beyond what the predictor covers (core/delay.py,
+    ``LAYER_STEPS``). ``freeze_when_late``: no adaptation while an actuator's output for the
+    previous sample has not reached the plant by the current one.
+    """
+
+    predictor: bool = True
+    widen_layer: bool = True
+    freeze_when_late: bool = False
+
+    def __post_init__(self):
+        for name in ("predictor", "widen_layer", "freeze_when_late"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"controller.delay.{name}: must be true or false, got "
+                                  f"{getattr(self, name)!r}")
+
+    def to_dict(self):
+        return {"predictor": self.predictor, "widen_layer": self.widen_layer,
+                "freeze_when_late": self.freeze_when_late}
+
+
+@dataclass
 class ControllerConfig:
     """Adaptive backstepping controller: gains, adaptation gains, bounds and initial estimates.
 
@@ -309,6 +336,7 @@ class ControllerConfig:
     b_hat0: float | None = None
     sign: SignConfig = field(default_factory=SignConfig)
     robust: RobustConfig = field(default_factory=RobustConfig)
+    delay: DelayConfig = field(default_factory=DelayConfig)
 
     def bind(self, plant: PlantConfig):
         """Validate against the plant (vector lengths, bounds) and resolve defaults."""
@@ -370,6 +398,12 @@ class ControllerConfig:
         if not isinstance(self.robust, RobustConfig):
             _check_keys(self.robust, {"dead_zone", "sigma", "kappa_max"}, f"{w}.robust")
             self.robust = RobustConfig(**self.robust)
+        if self.delay is None:
+            self.delay = DelayConfig()
+        if not isinstance(self.delay, DelayConfig):
+            _check_keys(self.delay, {"predictor", "widen_layer", "freeze_when_late"},
+                        f"{w}.delay")
+            self.delay = DelayConfig(**self.delay)
         return self
 
     @property
@@ -384,12 +418,13 @@ class ControllerConfig:
                 "h_n": dict(self.h_n) if isinstance(self.h_n, dict) else _expr_text(self.h_n),
                 "theta_hat0": list(self.theta_hat0), "kappa_hat0": list(self.kappa_hat0),
                 "D_hat0": self.D_hat0, "b_hat0": self.b_hat0, "sign": self.sign.to_dict(),
-                "robust": self.robust.to_dict()}
+                "robust": self.robust.to_dict(), "delay": self.delay.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerConfig":
         _check_keys(d, {"K", "Gamma", "Gamma_kappa", "Gamma_b", "eta_d", "b_min", "b_max", "h_n",
-                        "theta_hat0", "kappa_hat0", "D_hat0", "b_hat0", "sign", "robust"},
+                        "theta_hat0", "kappa_hat0", "D_hat0", "b_hat0", "sign", "robust",
+                        "delay"},
                     "controller", {"K", "b_min", "b_max"})
         return cls(**d)
 

@@ -58,6 +58,12 @@ class AdaptiveController:
         self.kappa_max = ctrl.robust.kappa_max
         self.reset()
 
+    def set_epsilon(self, epsilon: float) -> None:
+        """A new boundary-layer width of the sign realisation (delay-aware control widens it
+        for a measured loop delay: core/delay.py)."""
+        sign = self.scenario.controller.sign
+        self.s = sign_function(sign.mode, epsilon)
+
     def reset(self):
         c = self.scenario.controller
         # plain lists: the loop runs on small vectors, where numpy's per-call cost dominates
@@ -74,6 +80,15 @@ class AdaptiveController:
     @property
     def kappa_hat(self) -> np.ndarray:
         return np.array(self._kappa)
+
+    @property
+    def theta_hat_list(self) -> list[float]:
+        """theta_hat as the plain list the law uses (no copy into numpy)."""
+        return self._theta
+
+    def tracking_errors(self, x, r) -> list[float]:
+        """z_1..z_n (eq. 7) at state x and reference r with the current estimates."""
+        return list(self.design.evaluate([float(v) for v in x], self._theta, r)[:self.n])
 
     # ------------------------------------------------------------------ the law
     def compute(self, x, r) -> ControlSample:

@@ -1,6 +1,8 @@
 """The parametric strict-feedback plant (eq. 1) with its true, hidden parameters, and RK4."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import sympy as sp
 
@@ -39,6 +41,25 @@ class StrictFeedbackPlant:
     def f(self, t: float, x, u) -> np.ndarray:
         """x' at time t, state x (n), actuator outputs u (m)."""
         return np.array(self._f(t, *x, *u), dtype=float)
+
+    def advance(self, t0: float, t1: float, x, u, changes=(), max_step: float | None = None):
+        """Integrate from t0 to t1 while actuator outputs change at given times, as a physical
+        plant sees them: ``u`` (m) holds from t0, and each (t_c, i, u_i) of ``changes`` (sorted
+        by t_c, t0 <= t_c <= t1) replaces output i from t_c on. Each segment between changes is
+        integrated by RK4 in steps of at most ``max_step`` (default: one step per segment).
+        Returns (x(t1), u in force at t1)."""
+        u = [float(v) for v in u]
+        t = t0
+        x = [float(v) for v in x]
+        for tc, i, ui in list(changes) + [(t1, None, None)]:
+            tc = min(max(tc, t), t1)
+            if tc > t:
+                n = 1 if max_step is None else max(1, int(math.ceil((tc - t) / max_step - 1e-9)))
+                x = self.step(t, x, u, tc - t, n)
+                t = tc
+            if i is not None:
+                u[i] = float(ui)
+        return x, u
 
     def step(self, t: float, x, u, dt: float, substeps: int = 1) -> np.ndarray:
         """Integrate from t to t + dt with u held, by classic RK4 in ``substeps`` steps (a list)."""

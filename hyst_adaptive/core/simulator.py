@@ -11,6 +11,7 @@ The node stack runs the same four steps in four processes; this module is its re
 """
 from __future__ import annotations
 
+import heapq
 import math
 import time as _time
 from dataclasses import dataclass, field
@@ -21,11 +22,13 @@ import numpy as np
 from hyst_adaptive.core.actuator import HystereticActuator
 from hyst_adaptive.core.config import Scenario
 from hyst_adaptive.core.controller import AdaptiveController
-from hyst_adaptive.core.faultplan import FaultPlan
+from hyst_adaptive.core.delay import DelayCompensation
+from hyst_adaptive.core.faultplan import ACTIVATION_TOLERANCE, FaultPlan
 from hyst_adaptive.core.links import LinkSet, actuator_input, controller_response
 from hyst_adaptive.core.plant import StrictFeedbackPlant
 from hyst_adaptive.core.reference import Reference
 from hyst_adaptive.core.timebase import step_time, time_ns
+from hyst_adaptive.core.timing import LoopTiming
 
 __all__ = ["ClosedLoop", "SimResult", "simulate", "DIVERGENCE_LIMIT"]
 
@@ -81,8 +84,14 @@ def _bounded(x, uc, ctrl) -> bool:
 
 
 def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = None,
-             progress_every: float = 0.5) -> SimResult:
-    """Run the scenario to its duration; stops early (``diverged_at``) if anything blows up."""
+             progress_every: float = 0.5, timing: LoopTiming | None = None) -> SimResult:
+    """Run the scenario to its duration; stops early (``diverged_at``) if anything blows up.
+
+    ``timing`` (core.timing): the loop's ticks and delays, to model the realtime stack (each
+    output applied from its arrival, part-way through a period); None or zero delay is the
+    lockstep discretization, exactly as the node stack runs in lockstep."""
+    if timing is not None and not timing.is_lockstep:
+        return _simulate_timed(scenario, timing, progress, progress_every)
     loop = ClosedLoop(scenario)
     sim = scenario.simulation
     n, m = scenario.n, scenario.m
@@ -178,3 +187,112 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
                          links.events + links.state_events(), key=lambda e: e["t"]),
                      diverged_at=diverged,
                      wall_time=_time.perf_counter() - wall0)
+
+
+def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_every
+                    ) -> SimResult:
+    """The twin of the sensor-driven realtime chain (docs/node_stack.md, "Modes and time").
+
+    At each plant tick t_k the state is sampled; the controller computes at once with the
+    reference at t_k and advances its estimates over h = t_k - t_{k-1} (at most 10 dt, as the
+    realtime controller does); the actuators move; actuator i's output reaches the plant at
+    t_k + d_{k,i} and holds from then on (``StrictFeedbackPlant.advance``). A fault takes
+    effect from the first tick t_k >= t_f."""
+    if scenario.comm.faults:
+        raise ValueError("loop timing: the twin models the loop's own timing; a scenario with "
+                         "communication.faults is not supported with a loop timing (the "
+                         "recorded timing of a realtime run already holds their effect on "
+                         "when outputs arrived)")
+    loop = ClosedLoop(scenario)
+    sim = scenario.simulation
+    n, m, dt = scenario.n, scenario.m, sim.dt
+    K = timing.samples(sim.steps, dt)
+    ctrl, plant, acts, ref = loop.controller, loop.plant, loop.actuators, loop.reference
+    q = len(ctrl.estimates())
+    T = np.empty(K)
+    X = np.empty((K, n))
+    R = np.empty((K, n + 1))
+    Z = np.empty((K, n))
+    UC = np.empty((K, m))
+    U = np.empty((K, m))
+    V = np.empty((K, m))
+    EST = np.empty((K, q))
+    ALPHA = np.empty(K)
+    PROJ = np.zeros(K, dtype=bool)
+    events = []
+    pending = sorted(loop.faults.entries, key=lambda e: e.fault.time)
+    x = list(loop.x)
+    u_plant = [a.v0 for a in scenario.actuators]     # resting outputs until the first arrives
+    arrivals: list = []                     # heap of (arrival time, seq, actuator, u, sample t)
+    comp = DelayCompensation(scenario, ctrl, ref) if scenario.controller.delay.predictor \
+        else None
+    seq = 0
+    diverged = None
+    last = K - 1
+    wall0 = _time.perf_counter()
+    next_report = wall0 + progress_every
+    t_prev = None
+    for k in range(K):
+        t = timing.tick(k, dt)
+        h = dt if t_prev is None else min(t - t_prev, 10 * dt)
+        try:
+            if comp is None:
+                r = ref(t)
+                s = ctrl.step(x, r, h)
+                z = s.z
+            else:                                # the law at the state predicted for t + d
+                s, _uc, r, z = comp.response(x, t, h, "fresh", ())
+        except (OverflowError, ZeroDivisionError, ValueError):
+            r = ref(t)
+            T[k], X[k], R[k] = t, x, r
+            Z[k] = UC[k] = U[k] = V[k] = ALPHA[k] = math.nan
+            EST[k] = ctrl.estimates()
+            diverged, last = t, k
+            break
+        while pending and pending[0].fault.time <= t + ACTIVATION_TOLERANCE:
+            e = pending.pop(0)
+            acts[e.actuator - 1].fail(e.fault)
+            ev = e.event()
+            ev.update(t=t, step=k)
+            events.append(ev)
+        T[k], X[k], R[k], Z[k], ALPHA[k] = t, x, r, z, s.alpha
+        UC[k] = s.uc
+        for i, a in enumerate(acts):
+            U[k, i], V[k, i] = (a.step(s.uc[i]) if math.isfinite(s.uc[i])
+                                else (math.nan, math.nan))
+            d = timing.delay_of(k, i)
+            if math.isfinite(d):
+                heapq.heappush(arrivals, (t + d, seq, i, U[k, i], t))
+                seq += 1
+        EST[k] = ctrl.estimates()
+        PROJ[k] = ctrl.projection_active
+        if not _bounded(x, UC[k], ctrl):
+            diverged, last = t, k
+            break
+        if k < K - 1:
+            t_next = timing.tick(k + 1, dt)
+            changes = []
+            while arrivals and arrivals[0][0] <= t_next:
+                ta, _, i, ui, ts = heapq.heappop(arrivals)
+                changes.append((ta, i, ui))
+                if comp is not None:            # the plant's report of it (/plant/inputs)
+                    comp.loop.observe(i, ts, ta)
+            try:
+                x, u_plant = plant.advance(t, t_next, x, u_plant, changes,
+                                           max_step=dt / loop.substeps)
+            except (OverflowError, ZeroDivisionError, ValueError):
+                diverged, last = t, k
+                break
+        t_prev = t
+        if progress is not None and (k & 1023) == 0:
+            now = _time.perf_counter()
+            if now >= next_report:
+                progress(k, K - 1)
+                next_report = now + progress_every
+    if progress is not None:
+        progress(last, K - 1)
+    sl = slice(0, last + 1)
+    return SimResult(scenario=scenario, t=T[sl], x=X[sl], r=R[sl], z=Z[sl], uc=UC[sl], u=U[sl],
+                     v=V[sl], estimates=EST[sl], alpha=ALPHA[sl], projection=PROJ[sl],
+                     estimate_names=ctrl.estimate_names(), events=events, link_events=[],
+                     diverged_at=diverged, wall_time=_time.perf_counter() - wall0)

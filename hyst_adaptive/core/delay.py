@@ -1,0 +1,217 @@
+"""Delay-aware control: predictor feedback over the measured loop delay (realtime and its twin).
+
+In a sampled loop whose actuator outputs reach the plant a delay d after the state was
+sampled, the law computed at x(t_k) acts on the plant over [t_k + d, t_{k+1} + d]. The
+boundary layer of the smooth sign(z_n) has a gain of about 10/epsilon per second, and gain x
+delay must stay below a limit of order one, so a realtime loop cannot keep the lockstep
+epsilon unless it removes the delay or compensates it (docs/results.md, "Delay tolerance").
+
+``StatePredictor`` compensates it (predictor feedback, Krstic's delay compensation): it
+propagates the sampled state over the loop delay with the plant's known structure (eq. 1:
+x_i' = x_{i+1} + phi_i^T theta_hat, and x_n' = phi_0 + phi_n^T theta_hat + sum_i b_i beta_i
+u_i) and the inputs in flight, and the law is computed at the predicted state with the
+reference at t_k + d. The unknown input term uses the controller's own virtual controls: with
+the ideal kappa of (32), sum_i b_i beta_i(x) u_i equals alpha (eq. 31, stuck actuators
+included), so the input acting at time tau is the alpha of the newest sample j with
+t_j + d <= tau. This needs no model of the hysteresis, the failures or b, and it improves as
+kappa_hat adapts; theta_hat stands for theta.
+
+``LoopDelay`` estimates d from the plant's report of when each actuator's output arrived
+(/plant/inputs): the largest of the actuators' smoothed delays.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import sympy as sp
+
+from hyst_adaptive.core.config import Scenario
+from hyst_adaptive.core.expressions import state_symbols
+
+__all__ = ["StatePredictor", "LoopDelay"]
+
+
+class StatePredictor:
+    """x(t_k + d) from x(t_k) and the virtual controls alpha of the last samples."""
+
+    #: integration steps per control period (the prediction spans at most a few periods)
+    STEPS_PER_PERIOD = 4
+    #: samples of alpha kept: enough for a delay of HISTORY periods
+    HISTORY = 64
+
+    def __init__(self, scenario: Scenario):
+        plant = scenario.plant
+        n, p = plant.n, plant.p
+        xs = state_symbols(n)
+        th = [sp.Symbol(f"theta_hat{j}", real=True) for j in range(1, p + 1)]
+        a = sp.Symbol("alpha", real=True)
+        rhs = []
+        for i in range(n):
+            phi_th = (sp.Matrix(plant.phi_expr[i]).T * sp.Matrix(th))[0]
+            rhs.append(xs[i + 1] + phi_th if i < n - 1
+                       else plant.phi0_expr + phi_th + a)          # eq. (1) with eq. (31)
+        self._f = sp.lambdify([*xs, *th, a], rhs, modules="math", cse=True)
+        self.dt = scenario.simulation.dt
+        self.history: deque = deque(maxlen=self.HISTORY)       # (t_j, alpha_j), oldest first
+        #: the input gain g of the prediction (sum b_i beta_i u_i = g alpha), learned on line
+        self.gain = 1.0
+
+    #: normalized-LMS step of the input gain estimate (per sample)
+    GAIN_STEP = 0.05
+
+    def record(self, t: float, alpha: float) -> None:
+        """The virtual control computed for the sample taken at t."""
+        if math.isfinite(alpha):
+            self.history.append((t, alpha))
+
+    def learn(self, x_prev, t_prev: float, x_now, t_now: float, d: float, theta_hat) -> None:
+        """Compare the model's one-step prediction of x_n with the state measured at t_now and
+        correct the input gain g (sum b_i beta_i u_i = g alpha; g = 1 with the ideal kappa of
+        (32), but kappa_hat need not converge), by normalized LMS on the input's integral."""
+        h = t_now - t_prev
+        if not (h > 0 and self.history):
+            return
+        pred, area = self._propagate(x_prev, t_prev, h, d, theta_hat, self.gain)
+        if area == 0.0:
+            return
+        e = float(x_now[-1]) - pred[-1]
+        g = self.gain + self.GAIN_STEP * e * area / (area * area + 1e-12)
+        if math.isfinite(g):
+            self.gain = min(max(g, 0.1), 10.0)
+
+    def _alpha_at(self, tau: float, d: float) -> float:
+        for tj, aj in reversed(self.history):
+            if tj + d <= tau:
+                return aj
+        return self.history[0][1] if self.history else 0.0
+
+    def predict(self, x, t: float, d: float, theta_hat) -> list[float]:
+        """x at t + d (RK4 with the input of each instant held, STEPS_PER_PERIOD per dt)."""
+        if d <= 0:
+            return [float(v) for v in x]
+        return self._propagate(x, t, d, d, theta_hat, self.gain)[0]
+
+    def _propagate(self, x, t: float, span: float, d: float, theta_hat, gain: float):
+        """x over [t, t + span] with the inputs applied d after their samples; also the
+        integral of the input (g = 1) over the span."""
+        x = [float(v) for v in x]
+        steps = max(1, int(math.ceil(span / self.dt * self.STEPS_PER_PERIOD - 1e-9)))
+        h = span / steps
+        f, th = self._f, list(theta_hat)
+        n = len(x)
+        tau = t
+        area = 0.0
+        for _ in range(steps):
+            a = self._alpha_at(tau + h / 2, d)       # the input is piecewise constant in time
+            area += a * h
+            a *= gain
+            k1 = f(*x, *th, a)
+            k2 = f(*[x[i] + h / 2 * k1[i] for i in range(n)], *th, a)
+            k3 = f(*[x[i] + h / 2 * k2[i] for i in range(n)], *th, a)
+            k4 = f(*[x[i] + h * k3[i] for i in range(n)], *th, a)
+            x = [x[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]) for i in range(n)]
+            tau += h
+        return x, area
+
+
+class LoopDelay:
+    """The loop delay (state sampled -> output applied at the plant) as the plant reports it.
+
+    ``observe(i, sample_t, arrival_t)``: actuator i's output answering the state sampled at
+    ``sample_t`` reached the plant at ``arrival_t``. Each actuator's delay is smoothed
+    exponentially (time constant ``SMOOTHING`` samples); ``delay`` is the largest of them."""
+
+    SMOOTHING = 20
+
+    def __init__(self, m: int, initial: float = 0.0):
+        self.per_actuator = [initial] * m
+        self._seen = [None] * m
+
+    def observe(self, i: int, sample_t: float, arrival_t: float) -> None:
+        if sample_t == self._seen[i] or not (math.isfinite(sample_t)
+                                             and math.isfinite(arrival_t)):
+            return
+        self._seen[i] = sample_t
+        d = max(0.0, arrival_t - sample_t)
+        prev = self.per_actuator[i]
+        self.per_actuator[i] = prev + (d - prev) / self.SMOOTHING
+
+    @property
+    def delay(self) -> float:
+        return max(self.per_actuator) if self.per_actuator else 0.0
+
+
+#: How much wider the boundary layer is made for a measured loop delay, with the predictor on:
+#: (delay up to [s], factor on epsilon), then epsilon grows in proportion to the delay. Measured
+#: on paper_stuck in the twin (bench/delay_tolerance.py; docs/results.md, "Delay tolerance"):
+#: tanh eps = 0.005 tracks with a constant loop delay of 0.3 to 1.2 ms, eps = 0.01 from 1.5 to
+#: 6 ms and not at 8 ms; between, small epsilons chatter at some delays and not at others.
+LAYER_STEPS = ((1.2e-3, 1.0), (6.0e-3, 2.0))
+
+
+def layer_factor(delay: float) -> float:
+    """The factor on epsilon for a loop delay (``LAYER_STEPS``)."""
+    for upto, factor in LAYER_STEPS:
+        if delay <= upto:
+            return factor
+    upto, factor = LAYER_STEPS[-1]
+    return factor * delay / upto
+
+
+class DelayCompensation:
+    """The controller's answer to one sample when its outputs reach the plant late.
+
+    ``response(x, t, h, state, safe_command)``: the law (27) and update (28) computed at the
+    state predicted for t + d (d = ``loop.delay``), with the reference at t + d, under the link
+    state's policy (core.links ``controller_response``); also the tracking errors z of the
+    measured sample (x(t), y_r(t)), which is what the recording carries. With d = 0 it is the
+    plain law at the sample, exactly as in lockstep."""
+
+    #: the layer is widened (or narrowed back) only when the factor changes by more than this
+    HYSTERESIS = 0.1
+
+    def __init__(self, scenario: Scenario, controller, reference, initial_delay: float = 0.0,
+                 on_layer=None):
+        cfg = scenario.controller.delay
+        self.ctrl = controller
+        self.ref = reference
+        self.predict = cfg.predictor
+        self.widen = cfg.widen_layer
+        self.predictor = StatePredictor(scenario)
+        self.loop = LoopDelay(scenario.m, initial_delay)
+        self.n = scenario.n
+        self.epsilon0 = scenario.controller.sign.epsilon
+        self.factor = 1.0
+        #: ``on_layer(epsilon, delay)`` when the boundary layer changes (the node logs it)
+        self.on_layer = on_layer
+        self._prev = None                  # (x, t) of the previous sample
+
+    def _layer(self, d: float) -> None:
+        f = layer_factor(d) if self.widen else 1.0
+        if abs(f - self.factor) > self.HYSTERESIS * self.factor:
+            self.factor = f
+            self.ctrl.set_epsilon(self.epsilon0 * f)
+            if self.on_layer is not None:
+                self.on_layer(self.epsilon0 * f, d)
+
+    def response(self, x, t: float, h: float, state: str, safe_command):
+        from hyst_adaptive.core.links import controller_response
+        d = self.loop.delay
+        self._layer(d)
+        if not self.predict:
+            d = 0.0
+        if d > 0 and self._prev is not None:
+            self.predictor.learn(self._prev[0], self._prev[1], x, t, d, self.ctrl.theta_hat_list)
+        self._prev = (list(x), t)
+        if d > 0:
+            xp = self.predictor.predict(x, t, d, self.ctrl.theta_hat_list)
+            s, uc = controller_response(self.ctrl, xp, state, self.ref(t + d), h, safe_command)
+            r = self.ref(t)
+            z = self.ctrl.tracking_errors(x, r)
+        else:
+            r = self.ref(t)
+            s, uc = controller_response(self.ctrl, x, state, r, h, safe_command)
+            z = s.z
+        self.predictor.record(t, s.alpha)
+        return s, uc, r, z

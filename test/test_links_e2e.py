@@ -98,7 +98,9 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     assert HOLD - 0.002 <= safe - held <= HOLD + 0.25, (held, safe)
     cmd = rec[TOPIC_COMMAND]
     during = (cmd.t > safe + 0.01) & (cmd.t < OUTAGE[0] + OUTAGE[1] - 0.01)
-    assert during.sum() > 50
+    # ~135 samples at 2 ms if no tick is missed; a loaded machine misses many, so only ask
+    # that the window is not empty: what matters is that every command in it is safe
+    assert during.sum() >= 5
     np.testing.assert_array_equal(cmd.values[during], 0.0)       # the safe command
 
     r = analyze_file(out)

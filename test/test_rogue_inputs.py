@@ -253,27 +253,31 @@ def test_realtime_old_and_far_future_stamps_are_rejected(ctx):
     rogue.ex.add_node(act)
     try:
         ctl.epoch_ns = act.epoch_ns = time.time_ns()          # the run started just now
+        # sensor-driven: the controller answers each state at once; only the rogue's commands
+        # may reach the actuator here
+        ctl.cmd_pub.publish = lambda data: None
         names = signal_names(sc.n, sc.m, sc.p)
         xs, cs = names[TOPIC_STATE], names[TOPIC_COMMAND]
-        now = ctl.run_ns()
+        now = ctl.now_stamp()          # stamps are ROS time (ns since the epoch)
+        run = now - ctl.stamp_offset   # ... and the links run on the run clock
         rogue.send(TOPIC_STATE, _raw(now, xs, [0.1] * sc.n))
         rogue.spin_until(lambda: ctl.state_in.rx.offered == 1, what="valid state")
-        x1 = ctl.state_in.rx.poll(now)[0]
+        x1 = ctl.state_in.rx.poll(run)[0]
         rogue.expect_reject(TOPIC_STATE, _raw(now - 10**6, xs, [9.0] * sc.n), "past", True)
         rogue.expect_reject(TOPIC_STATE, _raw(now + 10 * 10**9, xs, [9.0] * sc.n), "future",
                             True)
         rogue.expect_reject(TOPIC_STATE, _raw(now + 10**7, xs, [NAN] * sc.n), "nonfinite", True)
-        assert ctl.state_in.rx.poll(now)[0] == x1 and ctl.state_in.newest_ns == now
+        assert ctl.state_in.rx.poll(run)[0] == x1 and ctl.state_in.newest_ns == now
         assert ctl.state_in.rx.offered == 1          # the rejected ones never reached the link
         # the actuator: same rules on /controller/command
         rogue.target = act
         rogue.send(TOPIC_COMMAND, _raw(now, cs, [0.2] * sc.m))
         rogue.spin_until(lambda: act.cmd_in.rx.offered == 1, what="valid command")
-        assert act.cmd_in.rx.poll(now)[0] == (0.2,)
+        assert act.cmd_in.rx.poll(run)[0] == (0.2,)
         rogue.expect_reject(TOPIC_COMMAND, _raw(now - 1, cs, [7.0] * sc.m), "past", True)
         rogue.expect_reject(TOPIC_COMMAND, _raw(now + 3600 * 10**9, cs, [7.0] * sc.m),
                             "future", True)
-        assert act.cmd_in.rx.poll(now)[0] == (0.2,) and act.cmd_in.rx.offered == 1
+        assert act.cmd_in.rx.poll(run)[0] == (0.2,) and act.cmd_in.rx.offered == 1
         rogue.wait_diag(f"rejected:{TOPIC_COMMAND}:future", act.rejects.counts[
             (TOPIC_COMMAND, "future")])
     finally:

@@ -11,6 +11,7 @@ from typing import Callable
 import numpy as np
 
 from hyst_adaptive.analysis import metrics as M
+from hyst_adaptive.analysis.deadlines import deadline_report
 from hyst_adaptive.analysis.drops import drop_report
 from hyst_adaptive.analysis.links import link_report
 from hyst_adaptive.analysis.metrics import json_float
@@ -139,6 +140,7 @@ def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = N
     r["theorem_holds"] = th.get("holds")
     r["verdicts"] = {"bounded": bv, "theorem": th}
     r["timing"] = timing_report(rec, d.dt)
+    r["deadlines"] = deadline_report(rec)
     r["links"] = link_report(d)
     if keep_trace:
         r["_trace"] = trace

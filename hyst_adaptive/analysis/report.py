@@ -218,6 +218,15 @@ def format_run(r) -> str:
                     f"{fmt(lat['state_to_command']['p99'])}/{fmt(lat['state_to_command']['max'])}"
                     f" s, state->output p99 {fmt(lat99)} s ({lat['basis']})"
                     if lat.get("available") else f"n/a ({lat['reason']})"))
+    dl = r.get("deadlines") or {}
+    if dl.get("available"):
+        ld = dl["loop_delay_s"]
+        pt = dl["plant_ticks"]
+        lines.append(f"  deadlines      : outputs in time {100 * dl['in_time_share']:.2f} %, late "
+                     f"{100 * dl['late_share']:.2f} %, never {100 * dl['never_share']:.2f} %; "
+                     f"loop delay p50/p99/max {fmt(ld['p50'])}/{fmt(ld['p99'])}/{fmt(ld['max'])}"
+                     f" s; plant ticks missed {pt['missed']} "
+                     f"({100 * (pt['missed_share'] or 0):.2f} %)")
     return "\n".join(lines)
 
 

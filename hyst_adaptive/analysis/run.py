@@ -55,11 +55,12 @@ class RunData:
         if common.size == 0:
             raise RecordingError(f"{rec.path}: {', '.join(series[:3])} share no sample stamp")
         self.stamp_ns = common
-        self.t = common * 1e-9
+        epoch = rec.epoch_ns                 # realtime with ROS-time stamps: t = 0 at the start
+        self.t = (common - epoch) * 1e-9
         self.values = {}
         #: per topic: its own samples, each stamp once, sorted: (t [s], values). Metrics of one
         #: signal use these, so a drop on another topic does not cost it samples
-        self.own = {topic: (st * 1e-9, rec[topic].values[idx]) for topic, (st, idx)
+        self.own = {topic: ((st - epoch) * 1e-9, rec[topic].values[idx]) for topic, (st, idx)
                     in grids.items()}
         #: per topic: 'exact' (every grid stamp present) or 'zoh' (latest sample at or before
         #: the grid time, as in a realtime stack where each node stamps its own tick)
@@ -85,8 +86,10 @@ class RunData:
         self.gap_steps = gap_steps(self.t, self.dt)
         #: the latest sample of any controller topic (a run whose last grid samples were
         #: dropped on one topic still reached the end)
-        self.t_last_controller = max(float(grids[tp][0][-1]) * 1e-9 for tp in series[:3])
-        self.t_first_controller = min(float(grids[tp][0][0]) * 1e-9 for tp in series[:3])
+        self.t_last_controller = max(float(grids[tp][0][-1] - epoch) * 1e-9
+                                     for tp in series[:3])
+        self.t_first_controller = min(float(grids[tp][0][0] - epoch) * 1e-9
+                                      for tp in series[:3])
         self.names = {topic: rec[topic].names for topic in series}
         self.z = self.values[TOPIC_TRACKING_ERROR]
         self.x = self.values[TOPIC_STATE]

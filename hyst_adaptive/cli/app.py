@@ -49,6 +49,7 @@ def _load(path, dt=None, duration=None):
 
 
 def cmd_simulate(args) -> int:
+    from hyst_adaptive.core.config import ConfigError
     from hyst_adaptive.record import write_simulation
     from hyst_adaptive.core.simulator import simulate
     from hyst_adaptive.analysis.run import RunData
@@ -61,7 +62,25 @@ def cmd_simulate(args) -> int:
           f"{sc.simulation.duration:g} s, sign(z_n) -> {sc.controller.sign.mode}"
           + (f" (epsilon {sc.controller.sign.epsilon:g})" if sc.controller.sign.mode != "sign"
              else ""), file=sys.stderr)
-    res = simulate(sc, progress=_progress() if not args.quiet else None)
+    timing = None
+    if args.loop_delay is not None:
+        from hyst_adaptive.core.timing import LoopTiming
+        if not args.loop_delay >= 0:
+            raise ConfigError(f"--loop-delay: must be >= 0 s, got {args.loop_delay:g}")
+        timing = LoopTiming.constant(args.loop_delay)
+    elif args.timing_from:
+        from hyst_adaptive.analysis.deadlines import loop_timing
+        from hyst_adaptive.record import read_recording
+        timing = loop_timing(read_recording(args.timing_from))
+        sc = _twin_scenario(sc, timing)
+    if timing is not None:
+        print(f"  loop timing    : {timing.source}", file=sys.stderr)
+    try:
+        res = simulate(sc, progress=_progress() if not args.quiet else None, timing=timing)
+    except ValueError as exc:
+        if "loop timing" in str(exc):
+            raise ConfigError(str(exc)) from None
+        raise
     summ = summarize(RunData.from_simulation(res))
     if res.link_events:
         from hyst_adaptive.core.links import link_summary
@@ -82,6 +101,19 @@ def cmd_simulate(args) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(summ, indent=2))
     return 0 if summ["bounded"] else 3
+
+
+def _twin_scenario(sc, timing):
+    """The scenario for replaying a recorded timing: its duration is the recording's, and
+    the command links' faults are already in the recorded arrival times."""
+    from hyst_adaptive.core.config import ConfigError
+    if any(f.link == "plant_to_controller" for f in sc.comm.faults):
+        raise ConfigError("--timing-from: the scenario degrades plant_to_controller; the twin "
+                          "replays when outputs arrived, not what the controller saw")
+    d = sc.to_dict()
+    d["communication"]["faults"] = []
+    d["simulation"]["duration"] = float(timing.ticks[-1] - timing.ticks[0])
+    return type(sc).from_dict(d)
 
 
 def cmd_check(args) -> int:
@@ -110,6 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plots", metavar="DIR", help="write PNG figures (paper Figs. 1-6) here")
     s.add_argument("--duration", type=float, help="override simulation.duration [s]")
     s.add_argument("--dt", type=float, help="override simulation.dt [s]")
+    tw = s.add_mutually_exclusive_group()
+    tw.add_argument("--loop-delay", type=float, metavar="S",
+                    help="model the realtime chain: every actuator output reaches the plant S "
+                         "seconds after its state was sampled, applied from then on (part-way "
+                         "through a period); 0 = lockstep")
+    tw.add_argument("--timing-from", metavar="BAG",
+                    help="model the realtime chain with the ticks and per-sample loop delays "
+                         "of a realtime recording (its /plant/inputs): the twin of that run")
     s.add_argument("--json", metavar="FILE", help="write the summary numbers as JSON")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_simulate)

@@ -47,7 +47,8 @@ def cmd_launch(args) -> int:
                        executor=args.executor, duration=args.duration, dt=args.dt,
                        real_time_factor=args.real_time_factor,
                        startup_timeout=args.startup_timeout, timeout=args.timeout,
-                       node_params=_node_params(args.param), log_dir=args.log_dir)
+                       node_params=_node_params(args.param), log_dir=args.log_dir,
+                       stamps=args.stamps)
     if args.plots and res.out is not None and res.out.exists():
         from hyst_adaptive.analysis.plots import plot_recording
         files = plot_recording(res.out, args.plots)
@@ -180,9 +181,14 @@ def cmd_faults(args) -> int:
 def register(sub) -> None:
     la = sub.add_parser("launch", help="run a scenario through the ROS 2 node stack")
     la.add_argument("config", help="scenario YAML (the same file simulate takes)")
+    la.add_argument("--stamps", choices=("ros", "run"), default="ros",
+                    help="realtime stamps: ros = wall-clock ROS time (tools show real dates; "
+                         "the recording keeps the epoch), run = seconds since the start "
+                         "(default %(default)s)")
     la.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
-                    help="lockstep (default): deterministic, equals simulate; realtime: every "
-                         "node on its own wall timer")
+                    help="lockstep (default): deterministic, equals simulate; realtime: the "
+                         "plant samples at 1/dt on its wall clock and the controller and "
+                         "actuators compute as each sample arrives")
     la.add_argument("--out", help="MCAP recording (default bags/<scenario>_<mode>.mcap)")
     la.add_argument("--composed", action="store_true",
                     help="all nodes in this one process on one executor")

@@ -333,6 +333,16 @@ class LinkReceiver:
             self.transitions.append((now_ns, state, age * 1e-9))
         return self._val, state, age * 1e-9
 
+    @property
+    def stamp(self) -> int:
+        """Stamp [ns] of the value in use (0: the initial value, before any message)."""
+        return self._stamp
+
+    @property
+    def next_release(self) -> int | None:
+        """When [ns] the next delayed message is due (None: nothing is waiting)."""
+        return self._queue[0][0] if self._queue else None
+
     def counts(self) -> dict:
         return {"offered": self.offered, "dropped": self.dropped, "delayed": self.delayed,
                 "queued": len(self._queue)}

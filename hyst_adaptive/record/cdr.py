@@ -228,7 +228,7 @@ def _lenient_string(buf, off: int):
 
 
 def parse_diagnostic_array(buf: bytes):
-    """(stamp_s, [(level, name, message, hardware_id, [(key, value)])]) of a little-endian
+    """(stamp ns, [(level, name, message, hardware_id, [(key, value)])]) of a little-endian
     DiagnosticArray CDR (the event topics); raises struct.error / IndexError when cut short."""
     sec, nsec = struct.unpack_from("<iI", buf, 4)
     _, off = _lenient_string(buf, 12)          # frame_id
@@ -251,7 +251,7 @@ def parse_diagnostic_array(buf: bytes):
             v, off = _lenient_string(buf, off)
             kvs.append((k, v))
         out.append((level, name, message, hwid, kvs))
-    return sec + nsec * 1e-9, out
+    return sec * _NS + nsec, out
 
 
 # ----------------------------------------------------------------------------- input checks

@@ -37,7 +37,8 @@ from hyst_adaptive.record.cdr import (RejectedInput, joint_state_layout, parse_d
                                      parse_joint_state)
 from hyst_adaptive.record.events import fault_event_from_values, link_event_from_values
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE,
-                                         METADATA_NAME, TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS)
+                                         METADATA_NAME, RUN_METADATA_NAME, TOPIC_FAULT_EVENTS,
+                                         TOPIC_LINK_EVENTS)
 
 
 class RecordingError(ValueError):
@@ -84,10 +85,14 @@ class TopicData:
     def count(self) -> int:
         return int(self.log_ns.size)
 
+    #: stamp of t = 0 [ns]: the epoch of a realtime run with ROS-time stamps, else 0
+    epoch_ns: int = 0
+
     @property
     def t(self) -> np.ndarray:
-        """Sample times [s]: header.stamp (Clock: the clock value), else the log time."""
-        return (self.log_ns if self.stamp_ns is None else self.stamp_ns) * 1e-9
+        """Sample times [s] of the run (t = 0 at its start): header.stamp (Clock: the clock
+        value), else the log time."""
+        return ((self.log_ns if self.stamp_ns is None else self.stamp_ns) - self.epoch_ns) * 1e-9
 
     def column(self, name: str) -> np.ndarray:
         if self.values is None or name not in self.names:
@@ -116,6 +121,9 @@ class Recording:
     truncation: dict | None = None     # {offset, file_size, reason, last_log_time_s}
     other_metadata: dict = field(default_factory=dict)
     message_count: int = 0
+    #: stamp of the run's t = 0 [ns]: nonzero for a realtime run with ROS-time stamps (metadata
+    #: ``hyst_adaptive.run``); stamps minus this are run times
+    epoch_ns: int = 0
 
     @property
     def scenario_dict(self) -> dict:
@@ -375,12 +383,14 @@ class _Records:
 
 
 def _parse_events(ch: _Channel, from_values=fault_event_from_values) -> list:
+    """The events of a channel; ``t`` is the stamp [s], and ``stamp_ns`` the stamp itself."""
     events = []
     for lg, _pb, data in ch.raw:
-        t, statuses = parse_diagnostic_array(data)
+        ns, statuses = parse_diagnostic_array(data)
         for level, _name, message, _hw, kvs in statuses:
             ev = from_values(dict(kvs))
-            ev["t"] = t
+            ev["t"] = ns * 1e-9
+            ev["stamp_ns"] = ns
             ev["log_ns"] = int(lg)
             ev["level"] = int(level)
             ev["message"] = message
@@ -425,6 +435,19 @@ def read_recording(path, progress: Callable[[int, int], None] | None = None,
             topics[c.topic] = c.finish()
     except (struct.error, UnicodeDecodeError, IndexError) as exc:
         raise RecordingError(f"{path}: malformed message ({exc})") from None
+    run = sc.metadata.get(RUN_METADATA_NAME) or {}
+    epoch = 0
+    if run.get("stamps") == "ros":
+        try:
+            epoch = int(run["epoch_ns"])
+        except (KeyError, ValueError):
+            raise RecordingError(f"{path}: metadata '{RUN_METADATA_NAME}' has no valid "
+                                 f"epoch_ns ({run})") from None
+    for tc in topics.values():
+        tc.epoch_ns = epoch
+    if epoch:
+        for ev in events + link_events:         # on the run's time line, without float loss
+            ev["t"] = (ev["stamp_ns"] - epoch) * 1e-9
     trunc = None
     if sc.truncation is not None:
         trunc = dict(sc.truncation, file_size=size,
@@ -437,7 +460,7 @@ def read_recording(path, progress: Callable[[int, int], None] | None = None,
         truncated=trunc is not None, truncation=trunc,
         other_metadata={k: v for k, v in sc.metadata.items()
                         if k not in (METADATA_NAME, END_METADATA_NAME)},
-        message_count=sc.message_count)
+        message_count=sc.message_count, epoch_ns=epoch)
 
 
 @dataclass

@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 __all__ = [
-    "FORMAT_VERSION", "METADATA_NAME", "END_METADATA_NAME",
+    "FORMAT_VERSION", "METADATA_NAME", "END_METADATA_NAME", "RUN_METADATA_NAME",
     "TOPIC_CLOCK", "TOPIC_REFERENCE", "TOPIC_STATE", "TOPIC_TRACKING_ERROR", "TOPIC_COMMAND",
-    "TOPIC_ESTIMATES", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "TOPIC_PLAN", "TOPIC_START",
+    "TOPIC_ESTIMATES", "TOPIC_PLANT_INPUTS", "plant_input_names", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "TOPIC_PLAN", "TOPIC_START",
     "TOPIC_DIAGNOSTICS", "EVENT_TOPICS", "JOINT_STATE", "CLOCK", "DIAGNOSTIC_ARRAY",
     "actuator_topic", "signal_names", "required_topics", "Qos", "STEP_QOS", "LOCKSTEP_QOS",
     "LATEST_QOS", "LATCHED_QOS", "EVENTS_QOS", "DIAG_QOS", "step_qos",
@@ -25,6 +25,9 @@ FORMAT_VERSION = "1"
 METADATA_NAME = "hyst_adaptive"
 #: MCAP metadata record written on a clean finish (a file without it was cut off)
 END_METADATA_NAME = "hyst_adaptive.end"
+#: MCAP metadata record written when a realtime run starts: ``epoch_ns`` (wall time of t = 0)
+#: and ``stamps`` (ros: stamps are wall-clock ROS time; run: seconds since t = 0)
+RUN_METADATA_NAME = "hyst_adaptive.run"
 
 TOPIC_CLOCK = "/clock"
 TOPIC_REFERENCE = "/reference"
@@ -32,6 +35,9 @@ TOPIC_STATE = "/plant/state"
 TOPIC_TRACKING_ERROR = "/controller/tracking_error"
 TOPIC_COMMAND = "/controller/command"
 TOPIC_ESTIMATES = "/controller/estimates"
+#: realtime: at each plant tick, for each actuator the sample time of the output in force and
+#: when it reached the plant (run time [s]): every sample's loop delay, exactly
+TOPIC_PLANT_INPUTS = "/plant/inputs"
 #: fault events: one status per failure (or test-rig repair) taking effect
 TOPIC_FAULT_EVENTS = "/faults/events"
 #: link fault start/end (injector) and receiver state changes (fresh / held / safe)
@@ -68,6 +74,12 @@ def signal_names(n: int, m: int, p: int) -> dict[str, list[str]]:
     for i in range(1, m + 1):
         names[actuator_topic(i)] = ["u", "v"]
     return names
+
+
+def plant_input_names(m: int) -> list[str]:
+    """The names of /plant/inputs: sample_i (the state sample actuator i's output in force
+    answers) and arrival_i (when it reached the plant), run time [s], i = 1..m."""
+    return [f"{what}_{i}" for i in range(1, m + 1) for what in ("sample", "arrival")]
 
 
 def required_topics(m: int) -> list[str]:

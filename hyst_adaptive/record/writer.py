@@ -97,6 +97,10 @@ class RecordingWriter:
         """Write a rosbags message object (see ``joint_state``, ``clock_message``)."""
         self.write_raw(topic, datatype, self._serialize(msg, datatype).tobytes(), log_ns)
 
+    def add_metadata(self, name: str, values: dict) -> None:
+        """Another metadata record (e.g. the realtime run's epoch once it starts)."""
+        self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
+
     def close(self, end: dict | None = None) -> None:
         if self._closed:
             return

@@ -28,7 +28,7 @@ from hyst_adaptive import record as R
 from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario
 from hyst_adaptive.core.timebase import step_time, time_ns
 from hyst_adaptive.stack import messages as M
-from hyst_adaptive.stack.params import EXECUTORS, MODES, declare, ok, refuse
+from hyst_adaptive.stack.params import EXECUTORS, MODES, STAMPS, declare, ok, refuse
 
 __all__ = ["StackNode", "make_executor", "run_node", "OK", "WARN", "ERROR", "STALE"]
 
@@ -81,6 +81,10 @@ class StackNode(Node):
             self, "executor", "events", "Executor used by this node's process: events "
             "(rclpy.experimental.EventsExecutor, fastest here) or single "
             "(SingleThreadedExecutor).", read_only=True, choices=EXECUTORS)
+        self.stamps = declare(
+            self, "stamps", "ros", "Realtime stamps: ros (wall clock since the epoch, ROS time: "
+            "tools show real dates) or run (seconds since the run's t = 0). Lockstep stamps are "
+            "sim time t_k.", read_only=True, choices=STAMPS)
         self.startup_timeout = declare(
             self, "startup_timeout", 30.0, "Seconds to wait for the other nodes of the stack "
             "before reporting an error (the plant then exits with status 3).", lo=0.5, hi=3600.0)
@@ -88,7 +92,8 @@ class StackNode(Node):
             self, "diagnostics_period", 1.0, "Seconds between /diagnostics reports while running "
             "(changes of state are reported at once).", lo=0.05, hi=60.0)
         for name, value, allowed in (("mode", self.mode, MODES),
-                                     ("executor", self.executor_kind, EXECUTORS)):
+                                     ("executor", self.executor_kind, EXECUTORS),
+                                     ("stamps", self.stamps, STAMPS)):
             if value not in allowed:
                 raise ConfigError(f"parameter {name}: must be one of {', '.join(allowed)}, "
                                   f"got {value!r}")
@@ -160,6 +165,16 @@ class StackNode(Node):
         """Realtime: nanoseconds since the run's t = 0 (negative before it)."""
         return time.time_ns() - (self.epoch_ns or 0)
 
+    @property
+    def stamp_offset(self) -> int:
+        """stamp - run time [ns] of what this node publishes: the epoch with ROS-time stamps
+        (realtime, ``stamps`` = ros), else 0 (lockstep sim time, or run-relative stamps)."""
+        return (self.epoch_ns or 0) if (not self.lockstep and self.stamps == "ros") else 0
+
+    def now_stamp(self) -> int:
+        """Now, in the units of the stamps (realtime)."""
+        return self.run_ns() + self.stamp_offset
+
     def begin_tick(self):
         """Realtime timer bookkeeping shared by the timer nodes: counts ticks and missed periods
         (a gap of g nominal periods counts g - 1) and the largest period error. Returns
@@ -203,10 +218,10 @@ class StackNode(Node):
         self.on_start()
 
     def on_start(self) -> None:
-        """Called once when the run starts: in realtime, arms the wall timer of the node's
-        driven input."""
+        """Called once when the run starts: in realtime, arms the watchdog of the node's driven
+        input (delayed messages due, stale inputs; the samples themselves drive the node)."""
         if not self.lockstep and self.driven is not None:
-            self._timer = self.create_timer(self.dt, self.driven.tick, clock=self._wall)
+            self._timer = self.create_timer(self.dt, self.driven.watchdog, clock=self._wall)
 
     # ------------------------------------------------------------------ the driving input
     def drive(self, topic: str, names, link: str, initial, on_sample, *, select=None):
@@ -233,11 +248,12 @@ class StackNode(Node):
         if level != self.level or detail.split(" (")[0] != self.detail.split(" (")[0]:
             self.set_state(self.state, level, detail)
 
-    def finish_run(self) -> None:
-        """Realtime: the run's duration is reached; no more ticks."""
+    def finish_run(self, why: str = "the run's duration is reached") -> None:
+        """Realtime: this node is done (``why`` goes to its log)."""
         self.finished = True
         if self._timer is not None:
             self._timer.cancel()
+        self.get_logger().info(f"finishing: {why}")
         self.set_state("finished", self.level, self.detail)
 
     def accept(self, check, topic: str, data: bytes, *, expected_step: int | None = None,
@@ -249,7 +265,7 @@ class StackNode(Node):
             if self.lockstep:
                 return R.decode_checked(check, data, expected_step=expected_step,
                                         dt_ns=self.dt_ns)
-            return R.decode_checked(check, data, newest_ns=newest_ns, now_ns=self.run_ns(),
+            return R.decode_checked(check, data, newest_ns=newest_ns, now_ns=self.now_stamp(),
                                     future_ns=self.future_ns)
         except R.RejectedInput as exc:
             self.rejects.reject(topic, exc)
@@ -312,8 +328,6 @@ class StackNode(Node):
         values = {"state": self.state, "mode": self.mode}
         values.update(self.extra_values())
         if self.driven is not None:
-            if not self.lockstep:
-                values.update(ticks=self.ticks, missed_periods=self.missed)
             values.update(self.driven.values())
         if self.rejects is not None:
             values.update(self.rejects.values())

@@ -20,6 +20,7 @@ from sensor_msgs.msg import JointState
 
 from hyst_adaptive import record as R
 from hyst_adaptive.core.controller import AdaptiveController, ControlSample
+from hyst_adaptive.core.delay import DelayCompensation
 from hyst_adaptive.core.links import controller_response
 from hyst_adaptive.core.reference import Reference
 from hyst_adaptive.stack import messages as M
@@ -55,6 +56,14 @@ class ControllerNode(StackNode):
                                    sc.plant.x0, self._on_sample)
         self.blown_up_at = None         # sample time where the law's output was not finite
         self.blown_up_step = None
+        # realtime: the loop delay the plant reports (/plant/inputs) drives the delay-aware law
+        # (core/delay.py); lockstep has no loop delay, and the plain law equals simulate
+        self.comp = None
+        if not self.lockstep:
+            self.comp = DelayCompensation(sc, self.ctrl, self.ref, on_layer=self._on_layer)
+            self._inputs_check = R.InputCheck(R.TOPIC_PLANT_INPUTS, R.plant_input_names(sc.m))
+            self.inputs_sub = self.create_subscription(
+                JointState, R.TOPIC_PLANT_INPUTS, self._on_plant_inputs, M.LATEST_QOS, raw=True)
 
     @property
     def samples(self) -> int:
@@ -70,22 +79,41 @@ class ControllerNode(StackNode):
         return self.state_in.missing() + miss
 
     def _on_sample(self, ns: int, t: float, h: float, x, state: str) -> None:
-        r = self.ref(t)
+        safe = self.state_in.comm.safe_command
+        z = r = None
         try:
-            s, uc = controller_response(self.ctrl, x, state, r, h,
-                                        self.state_in.comm.safe_command)
+            if self.comp is None:
+                r = self.ref(t)
+                s, uc = controller_response(self.ctrl, x, state, r, h, safe)
+                z = s.z
+            else:
+                s, uc, r, z = self.comp.response(x, t, h, state, safe)
         except (OverflowError, ZeroDivisionError, ValueError):
             s = self._blown_up(t)
-            uc = s.uc
+            uc, z, r = s.uc, s.z, r if r is not None else self.ref(t)
         else:
             if not (_finite(uc) and _finite(self.ctrl.estimates())):
                 self._report_blow_up(t)     # overflowed to inf/NaN without raising
-        self.cmd_pub.publish(self._cmd.encode(ns, uc))
+        self.cmd_pub.publish(self._cmd.encode(ns, uc))    # first: the loop waits for it
         self.est_pub.publish(self._est.encode(ns, self.ctrl.estimates()))
         self.ref_pub.publish(self._ref.encode(ns, r))
-        self.z_pub.publish(self._z.encode(ns, s.z))
+        self.z_pub.publish(self._z.encode(ns, z))
+
+    def _on_plant_inputs(self, data: bytes) -> None:
+        """When each actuator's output reached the plant: the loop delay of its sample."""
+        try:
+            _ns, v = self._inputs_check.decode(data)
+        except R.RejectedInput as exc:
+            self.rejects.reject(R.TOPIC_PLANT_INPUTS, exc)
+            return
+        for i in range(self.m):
+            self.comp.loop.observe(i, v[2 * i], v[2 * i + 1])
+
+    def _on_layer(self, epsilon: float, delay: float) -> None:
+        self.get_logger().info(f"loop delay {delay * 1e3:.2f} ms: boundary layer epsilon = "
+                               f"{epsilon:g} (controller.delay.widen_layer)")
         if self.blown_up_at is not None and not self.lockstep and not self.finished:
-            self.finish_run()               # realtime: nothing sensible to compute any more
+            self.finish_run(f"the control law blew up at t = {self.blown_up_at:.6g} s")
 
     def _blown_up(self, t: float) -> ControlSample:
         """The law itself overflowed at this sample: publish NaN (recorded, refused by the
@@ -111,6 +139,10 @@ class ControllerNode(StackNode):
 
     def extra_values(self) -> dict:
         v = {"samples": self.samples}
+        if self.comp is not None:
+            v.update(loop_delay_ms=f"{self.comp.loop.delay * 1e3:.3f}",
+                     epsilon=repr(self.comp.epsilon0 * self.comp.factor),
+                     predictor_gain=f"{self.comp.predictor.gain:.4g}")
         if self.blown_up_at is not None:
             v["blown_up_at"] = repr(self.blown_up_at)
             if self.blown_up_step is not None:

@@ -310,7 +310,7 @@ class FaultInjectorNode(StackNode):
                     continue
                 self._link_announced.add(key)
                 ev = link_fault_event(f, ts, phase, f.time if phase == "start" else None)
-                self.link_events_pub.publish(M.diag_array(time_ns(ts),
+                self.link_events_pub.publish(M.diag_array(time_ns(ts) + self.stamp_offset,
                                                           [R.link_event_status(ev)]))
 
     def _after_set(self, params) -> None:
@@ -390,7 +390,8 @@ class FaultInjectorNode(StackNode):
         ev = e.event() if what == "fault" else e.repair_event()
         if applied is not None:
             ev.update(t=applied, step=int(round(applied / self.dt)))
-        self.events_pub.publish(M.diag_array(time_ns(ev["t"]), [R.fault_event_status(ev)]))
+        self.events_pub.publish(M.diag_array(time_ns(ev["t"]) + self.stamp_offset,
+                                             [R.fault_event_status(ev)]))
         if what == "fault":
             self.set_state(self.state, ERROR if e.fault.total else WARN,
                            f"actuator {e.actuator} {e.kind} at t = {ev['t']:g} s ({e.source})")

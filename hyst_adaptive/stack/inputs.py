@@ -13,9 +13,11 @@ modes, so that a node writes only what it does with a sample (``on_sample``):
   sample beyond the horizon waits until the injector releases it, so a fault requested at
   runtime lands on the same sample in every node (``node.on_plan(plan)`` for the rest of it);
 * the triggering: lockstep calls ``on_sample`` once per sample k in order, at t_k = k dt with
-  h = dt; realtime calls it on every tick of the node's wall timer with the value in use then
-  and h = the time since the previous tick (at most 10 dt), and ends the node's run at the
-  scenario's duration.
+  h = dt; realtime calls it as soon as a sample arrives (sensor-driven), at the sample's own
+  time t (its stamp, the state's sampling time) with h = the time since the previous sample
+  (at most 10 dt), and the node's output carries the same stamp. A watchdog at dt releases
+  messages a link fault delayed, sends the safe value while the link is too old, and ends the
+  node's run at the scenario's duration.
 """
 from __future__ import annotations
 
@@ -71,7 +73,8 @@ class DrivenInput:
         self.next_step = 0                 # lockstep: the only step accepted next
         self.newest_ns = None              # realtime: stamp of the newest accepted message
         self._pending = None               # lockstep: a sample beyond the plan's horizon
-        self._last_t = None                # realtime: time of the previous tick
+        self._last_t = None                # realtime: sample time of the previous delivery
+        self._delivered = 0                # realtime: stamp (run ns) of the last delivered
         self.samples = 0
         lockstep = node.lockstep
         self.sub = node.create_subscription(
@@ -121,28 +124,51 @@ class DrivenInput:
 
     # ------------------------------------------------------------------ realtime
     def _on_realtime(self, data: bytes) -> None:
-        got = self.node.accept(self.check, self.topic, data, newest_ns=self.newest_ns)
+        """A sample arrived: through the link, and on to the node at once (sensor-driven: the
+        loop delay is transport and compute, no timer phase)."""
+        node = self.node
+        if node.epoch_ns is None or node.finished:
+            return          # before the run's start is known here, a stamp has no run time
+        got = node.accept(self.check, self.topic, data, newest_ns=self.newest_ns)
         if got is None:
             return
         ns, values = got
         self.newest_ns = ns
-        self.rx.offer(ns, self.select(values), self.node.run_ns())
+        now = node.run_ns()
+        self.rx.offer(ns - node.stamp_offset, self.select(values), now)
+        self._deliver(now)
 
-    def tick(self) -> None:
-        """One tick of the node's wall timer (realtime)."""
+    def watchdog(self) -> None:
+        """The node's wall timer (realtime, every dt): a delayed message that is due now, a
+        link gone safe (the safe value is sent while it stays so), the end of the run."""
         node = self.node
-        tick = node.begin_tick()
-        if tick is None:
+        if node.finished or node.epoch_ns is None:
             return
-        now, _mono = tick
-        t = now * 1e-9
+        now = node.run_ns()
+        if now < 0:
+            return
+        self._deliver(now, watchdog=True)
+        if now * 1e-9 >= node.duration + 10 * node.dt and not node.finished:
+            node.finish_run("no sample of the run's end came")
+
+    def _deliver(self, now: int, watchdog: bool = False) -> None:
+        node = self.node
         value, state, _age = self.poll(now)
-        h = node.dt if self._last_t is None else min(t - self._last_t, 10 * node.dt)
-        self.samples += 1
-        self.on_sample(now, t, h, value, state)
+        stamp = self.rx.stamp
+        if stamp != self._delivered:                     # a new sample is in use
+            self._delivered = stamp
+            t = stamp * 1e-9
+        elif watchdog and state == "safe":               # nothing new, and too old: act now
+            t = now * 1e-9
+            stamp = now
+        else:
+            return
+        h = node.dt if self._last_t is None else min(max(t - self._last_t, 0.0), 10 * node.dt)
         self._last_t = t
+        self.samples += 1
+        self.on_sample(stamp + node.stamp_offset, t, h, value, state)
         if t >= node.duration and not node.finished:
-            node.finish_run()
+            node.finish_run(f"sample t = {t:.6g} s reached the run's duration")
 
     # ------------------------------------------------------------------ the link
     def poll(self, now_ns: int):
@@ -151,7 +177,8 @@ class DrivenInput:
         if len(self.rx.transitions) != self._published:
             for ns, state, age in self.rx.transitions[self._published:]:
                 ev = link_state_event(self.link, ns * 1e-9, state, age, self.role)
-                self.events_pub.publish(M.diag_array(ns, [R.link_event_status(ev)]))
+                self.events_pub.publish(M.diag_array(ns + self.node.stamp_offset,
+                                                     [R.link_event_status(ev)]))
             self._published = len(self.rx.transitions)
             state, age = out[1], out[2]
             what = {"fresh": "fresh", "held": "held, adaptation frozen" if self.role ==

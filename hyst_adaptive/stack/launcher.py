@@ -186,7 +186,8 @@ class _Monitor:
     on /diagnostics (a change of state is published at once), and optionally every /plant/state
     stamp (``follow``: best effort, so it never slows the loop)."""
 
-    def __init__(self, context, res: LaunchResult, follow: bool = False):
+    def __init__(self, context, res: LaunchResult, follow: bool = False,
+                 ros_stamps: bool = False):
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
         from rosgraph_msgs.msg import Clock as ClockMsg
@@ -196,6 +197,8 @@ class _Monitor:
         self.node = Node("launch_monitor", context=context, start_parameter_services=False)
         self.states: dict[str, dict] = {}
         self.started_at: float | None = None      # perf_counter when /stack/start arrived
+        self.ros_stamps = ros_stamps
+        self.epoch_ns = 0                         # stamp of t = 0
         self.finished_at: float | None = None     # ... when the plant reported "finished"
         self.sub = self.node.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS,
                                                  self._cb, M.DIAG_QOS)
@@ -207,12 +210,15 @@ class _Monitor:
             from sensor_msgs.msg import JointState
             stamp = R.cdr_stamp_ns
             self.state_sub = self.node.create_subscription(
-                JointState, TOPIC_STATE, lambda data: res._seen(stamp(data) * 1e-9),
+                JointState, TOPIC_STATE,
+                lambda data: res._seen((stamp(data) - self.epoch_ns) * 1e-9),
                 M.LATEST_QOS, raw=True)
 
     def _on_start(self, msg) -> None:
         if self.started_at is None:
             self.started_at = time.perf_counter()
+            if self.ros_stamps:                # realtime stamps are ROS time: t = 0 is this
+                self.epoch_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
 
     def _cb(self, msg) -> None:
         from hyst_adaptive.stack.messages import level_of, values_of
@@ -260,7 +266,8 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
                  real_time_factor: float = 0.0, startup_timeout: float = 30.0,
                  timeout: float | None = None, node_params: dict | None = None,
                  log_dir=None, stream="stderr", on_running=None,
-                 summary: bool = True, follow_state: bool = False) -> LaunchResult:
+                 summary: bool = True, follow_state: bool = False,
+                 stamps: str = "ros") -> LaunchResult:
     """Run one scenario through the node stack and return the result (status 0 = complete).
 
     ``on_running(result)`` is called the moment the run starts (the plant's /stack/start);
@@ -283,7 +290,9 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
         if not 0 <= int(domain_id) <= 232:
             raise ConfigError(f"--domain-id: {domain_id} is outside 0..232")
         os.environ["ROS_DOMAIN_ID"] = str(int(domain_id))
-    common = {"scenario": str(config), "mode": mode, "executor": executor,
+    if stamps not in ("ros", "run"):
+        raise ConfigError(f"--stamps: must be ros or run, got {stamps!r}")
+    common = {"scenario": str(config), "mode": mode, "executor": executor, "stamps": stamps,
               "dt": float(scenario.simulation.dt), "duration": float(scenario.simulation.duration),
               "startup_timeout": float(startup_timeout)}
     node_params = {k: dict(v) for k, v in (node_params or {}).items()}
@@ -349,7 +358,8 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
             res.message = message
             _log(stream, message)
     try:
-        monitor = _Monitor(ctx, res, follow_state)
+        monitor = _Monitor(ctx, res, follow_state,
+                           common["mode"] == "realtime" and common["stamps"] == "ros")
         ex.add_node(monitor.node)
         for s in specs:
             errs[s.role] = logs / f"{s.role}.log"
@@ -545,7 +555,8 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
     stopped = None
     try:
         nodes = build_composed(scenario, config, out, common, node_params, ctx)
-        monitor = _Monitor(ctx, res, follow_state)
+        monitor = _Monitor(ctx, res, follow_state,
+                           common["mode"] == "realtime" and common["stamps"] == "ros")
         quiet_gc()
         plant, recorder = nodes[0], nodes[-1]
         executor = make_executor(common["executor"], context=ctx)

@@ -6,9 +6,11 @@ import math
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 
-__all__ = ["declare", "ok", "refuse", "MODES", "EXECUTORS"]
+__all__ = ["declare", "ok", "refuse", "MODES", "EXECUTORS", "STAMPS"]
 
 MODES = ("lockstep", "realtime")
+#: realtime stamps: ROS time (wall clock since the epoch) or run time since t = 0
+STAMPS = ("ros", "run")
 EXECUTORS = ("events", "single")
 
 _TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,

@@ -96,6 +96,13 @@ class PlantNode(StackNode):
         self._diag_sub = self.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS,
                                                   self._on_diagnostics, M.DIAG_QOS)
         self._pending_advance = False
+        self._arrivals: list = []     # realtime: (arrival t, actuator, u, sample t) since the tick
+        #: realtime, per actuator: sample time of the output in force and its arrival (-1: none)
+        self._in_force = [-1.0] * (2 * self.m)
+        if not self.lockstep:
+            self._inputs_msg = R.JointStateEncoder(R.plant_input_names(self.m))
+            self.inputs_pub = self.create_publisher(JointState, R.TOPIC_PLANT_INPUTS,
+                                                    M.step_qos(False))
         self._pace_timer = None
         self._rt_timer = None
         self._t0_wall = None
@@ -231,7 +238,9 @@ class PlantNode(StackNode):
                     return
                 ns, vals = got
                 self._newest[i] = ns
-                self.u[i] = vals[0]
+                # applied from the moment it arrived (at the next tick, piecewise)
+                self._arrivals.append((self.run_ns() * 1e-9, i, vals[0],
+                                       (ns - self.stamp_offset) * 1e-9))
                 self._got[i] = True
                 self._rx_ns[i] = time.monotonic_ns()
         return cb
@@ -329,26 +338,39 @@ class PlantNode(StackNode):
 
     # ------------------------------------------------------------------ realtime
     def _rt_tick(self) -> None:
+        """Realtime: the plant (the physical system and its driver) samples its state at the
+        fixed rate. Between two ticks it integrates in continuous time, each actuator output
+        applied from the moment it arrived (core ``StrictFeedbackPlant.advance``)."""
         tick = self.begin_tick()
         if tick is None:
             return
         now, mono = tick
+        t = now * 1e-9
         self._check_inputs(mono)
+        arrivals, self._arrivals = self._arrivals, []
         if self._t_prev_ns is not None:
-            h = (now - self._t_prev_ns) * 1e-9
-            sub = max(1, int(math.ceil(h / self.dt - 1e-6))) * self.substeps
+            changes = sorted((ta, i, u) for ta, i, u, _ts in arrivals)
             try:
-                self.x = self.plant.step(self._t_prev_ns * 1e-9, self.x, self.u, h, sub)
+                self.x, self.u = self.plant.advance(self._t_prev_ns * 1e-9, t, self.x, self.u,
+                                                    changes, self.dt / self.substeps)
             except (OverflowError, ZeroDivisionError, ValueError):
-                return self._finish(diverged_at=now * 1e-9)
+                return self._finish(diverged_at=t)
+        else:
+            for _ta, i, u, _ts in arrivals:
+                self.u[i] = u
+        for ta, i, _u, ts in arrivals:
+            self._in_force[2 * i:2 * i + 2] = (ts, ta)
         self._t_prev_ns = now
-        M.set_time(self._clock_msg.clock, now)
+        stamp = now + self.stamp_offset
+        M.set_time(self._clock_msg.clock, stamp)
         self.clock_pub.publish(self._clock_msg)
-        self.state_pub.publish(self._state_msg.encode(now, self.x))
+        self.state_pub.publish(self._state_msg.encode(stamp, self.x))
+        # which sample each output in force answers and when it came: the loop delays
+        self.inputs_pub.publish(self._inputs_msg.encode(stamp, self._in_force))
         self.k += 1
         if not _bounded(self.x):
-            return self._finish(diverged_at=now * 1e-9)
-        if now * 1e-9 >= self.duration:
+            return self._finish(diverged_at=t)
+        if t >= self.duration:
             self._finish()
 
     def _check_inputs(self, mono: int) -> None:

@@ -139,6 +139,11 @@ class RecorderNode(StackNode):
                          (JointState, R.JOINT_STATE))
             self.subs.append(self._step_subscription(typ, topic, self._writer_cb(
                 topic, name, count=True)))
+        if not self.lockstep:       # every sample's loop delay, as the plant saw it
+            self.subs.append(self.create_subscription(
+                JointState, R.TOPIC_PLANT_INPUTS, self._writer_cb(R.TOPIC_PLANT_INPUTS,
+                                                                  R.JOINT_STATE),
+                M.step_qos(False), raw=True))
         self.subs.append(self.create_subscription(
             DiagnosticArray, R.TOPIC_FAULT_EVENTS, self._writer_cb(
                 R.TOPIC_FAULT_EVENTS, R.DIAGNOSTIC_ARRAY, event=True), M.EVENTS_QOS, raw=True))
@@ -177,7 +182,9 @@ class RecorderNode(StackNode):
             if item is None:
                 return
             try:
-                if item is not False:
+                if item is not False and item[0] is None:          # a metadata record
+                    self.writer.add_metadata(item[1], item[2])
+                elif item is not False:
                     if delay:
                         time.sleep(delay)
                     write(*item)
@@ -234,8 +241,8 @@ class RecorderNode(StackNode):
             self.received += 1
             if lockstep:
                 write(topic, datatype, data, stamp, stamp)
-            else:
-                write(topic, datatype, data, max(self.run_ns(), 0) if self.epoch_ns else 0, stamp)
+            else:                    # log time: when it arrived, on the stamps' clock
+                write(topic, datatype, data, self.now_stamp() if self.epoch_ns else 0, stamp)
             if count:
                 counts[topic] += 1
                 if lockstep and topic == R.TOPIC_ESTIMATES:
@@ -257,6 +264,17 @@ class RecorderNode(StackNode):
                     self.last_step = int(v["last_step"])
                     d = v.get("diverged_at", "none")
                     self.diverged_at = None if d == "none" else float(d)
+
+    def on_start(self) -> None:
+        """Realtime: the run's epoch goes into the file at once (stamps are ROS time by
+        default), so even a file cut short can be read on the run's own time line."""
+        super().on_start()
+        if not self.lockstep:
+            run = {"epoch_ns": self.epoch_ns, "stamps": self.stamps}
+            if self._q is not None:
+                self._q.put((None, R.RUN_METADATA_NAME, run, 0, 0))
+            else:
+                self.writer.add_metadata(R.RUN_METADATA_NAME, run)
 
     def _on_plan(self, msg: DiagnosticArray) -> None:
         self._plan = R.plan_from_statuses(M.statuses_of(msg), self.scenario.m, self.dt)[0]

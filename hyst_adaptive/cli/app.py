@@ -112,7 +112,8 @@ def _twin_scenario(sc, timing):
                           "replays when outputs arrived, not what the controller saw")
     d = sc.to_dict()
     d["communication"]["faults"] = []
-    d["simulation"]["duration"] = float(timing.ticks[-1] - timing.ticks[0])
+    dt = sc.simulation.dt                 # (the twin runs on the recorded ticks themselves)
+    d["simulation"]["duration"] = round(float(timing.ticks[-1]) / dt) * dt
     return type(sc).from_dict(d)
 
 

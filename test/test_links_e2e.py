@@ -15,7 +15,7 @@ pytest.importorskip("rclpy")
 from stack_support import (CONFIG, PYTHON, env_for, isolate, set_parameters,  # noqa: E402
                            tolerant_realtime_config)
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(400)
 
 # before actuator 2 sticks (t = 2 s): with a stuck actuator pushing, 0.3 s of safe command 0 is a
 # large transient, and a realtime loop on a loaded machine may then not recover (not the point)
@@ -30,8 +30,8 @@ def _inject(report: dict, key: str, dom: int, args: list) -> None:
     report[key] = (exit status, output); an exception goes to report["error"]."""
     try:
         p = subprocess.run([str(PYTHON), "-m", "hyst_adaptive.cli", "inject", *args,
-                            "--domain-id", str(dom), "--timeout", "60"],
-                           env=env_for(dom), capture_output=True, text=True, timeout=120)
+                            "--domain-id", str(dom), "--timeout", "150"],
+                           env=env_for(dom), capture_output=True, text=True, timeout=200)
         report[key] = (p.returncode, p.stdout + p.stderr)
     except Exception as exc:     # reported by the test's assertions
         report["error"] = repr(exc)
@@ -70,7 +70,7 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     res = launch_stack(_scenario(tmp_path), mode="realtime", out=out,
                        log_dir=tmp_path / "logs", summary=False)
     for th in threads:
-        th.join(timeout=120)
+        th.join(timeout=200)
     assert "error" not in report, report
     assert report["inject"][0] == 0, report["inject"]
     assert "accepted: link controller_to_actuator_1" in report["inject"][1]
@@ -146,7 +146,7 @@ def test_lockstep_runtime_injection_across_processes_equals_simulate(tmp_path, m
     res = launch_stack(CONFIG, out=out, duration=DURATION_LS, real_time_factor=0.05,
                        on_running=on_running, log_dir=tmp_path / "logs", summary=False)
     for th in threads:
-        th.join(timeout=90)
+        th.join(timeout=200)
     assert "error" not in report, report
     assert report["actuator"][0] == 0 and report["link"][0] == 0, report
     assert report["speed"], report

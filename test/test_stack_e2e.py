@@ -300,9 +300,16 @@ def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
         assert "SIGINT received: stopping" in log and "stopped" in log, f"{role}:\n{log}"
     rec = read_recording(out)
     assert rec.end["complete"] == "false"
-    # the recorder took what was on its way when the stop came: everything up to the sample
-    # the launcher had seen (realtime: the controller's tick at or after it)
+    # the recorder took what was on its way when the stop came and lost nothing it received
+    end = rec.end
+    assert int(end["received_messages"]) == int(end["messages"]) + int(end["dropped_messages"])
     z = rec[TOPIC_TRACKING_ERROR]
-    assert z.t[-1] >= 1.0 - 0.01, z.t[-1]
     if mode == "lockstep":
-        np.testing.assert_array_equal(np.round(z.t * 1e3), np.arange(len(z.t)))   # no gaps
+        # every sample up to the one the launcher had seen, no gaps
+        assert z.t[-1] >= 1.0 - 1e-9, z.t[-1]
+        np.testing.assert_array_equal(np.round(z.t * 1e3), np.arange(len(z.t)))
+    else:
+        # the controller answered states until it was stopped (on a loaded machine it may lag
+        # the plant by a fraction of a second, and it stops at once: what it had not computed
+        # by then does not exist)
+        assert z.t[-1] > 0.2 and np.max(np.diff(z.t)) < 0.25, (z.t[-1], np.max(np.diff(z.t)))

@@ -72,6 +72,14 @@ def _send_time(tc):
     return None, None
 
 
+def _wall_clock_stamps(rec: Recording) -> bool:
+    """Realtime stamps on the recorder's clock: the state's log time follows its stamp by a
+    delivery delay (>= 0, well under a second)."""
+    tc = rec.topics[TOPIC_STATE]
+    lag = (tc.log_ns - tc.stamp_ns) * 1e-9
+    return bool(lag.size and np.median(lag) >= 0 and np.median(lag) < 1.0)
+
+
 def latency_report(rec: Recording, dt: float = 0.0) -> dict:
     """state -> command -> output latency (docs/analysis.md, "Timing").
 
@@ -116,10 +124,18 @@ def latency_report(rec: Recording, dt: float = 0.0) -> dict:
             sb, tb = series[b]
             _, ia, ib = np.intersect1d(sa, sb, assume_unique=True, return_indices=True)
             return (tb[ib] - ta[ia]) * 1e-9
+        basis = basis.pop()
+        if basis == "log_time" and _wall_clock_stamps(rec):
+            # the sensor-driven realtime stack: every message of sample k carries the state's
+            # sampling time and the recorder logs when it came, on the same clock: the state
+            # was sampled at the stamp itself (not when the recorder got it)
+            st, _ = uniq[TOPIC_STATE]
+            series[TOPIC_STATE] = (st, st)
+            basis = "sample stamp + log_time"
         s2c = diff(TOPIC_STATE, TOPIC_COMMAND)
         c2o = {a: diff(TOPIC_COMMAND, a) for a in acts}
         s2o = {a: diff(TOPIC_STATE, a) for a in acts}
-        out = {"available": True, "method": "matched", "basis": basis.pop()}
+        out = {"available": True, "method": "matched", "basis": basis}
     else:
         # data age on the run clock: stamps = sender time, log_time = recorder receive time
         def arrivals(topic):

@@ -231,6 +231,15 @@ class _Monitor:
                 if (st.hardware_id == "plant" and v["state"] == "finished"
                         and self.finished_at is None):
                     self.finished_at = time.perf_counter()
+                if st.hardware_id == "plant" and "t" in v and self.res.latest_stamp is not None:
+                    # the plant's own report of its sample time (every diagnostics_period):
+                    # progress even if this process misses the best-effort state samples
+                    try:
+                        t = float(v["t"])
+                    except ValueError:
+                        continue
+                    if t > self.res.latest_stamp:
+                        self.res._seen(t)
 
 
 def _log(stream, text):

@@ -399,6 +399,9 @@ class PlantNode(StackNode):
 
     def extra_values(self) -> dict:
         v = {"step": self.k, "steps": self.steps}
+        if self.started:               # the sample time reached (run time [s])
+            v["t"] = repr(self.k * self.dt if self.lockstep else
+                          (self._t_prev_ns or 0) * 1e-9)
         if self.finished:
             v["last_step"] = self.k
             v["diverged_at"] = "none" if self.diverged_at is None else repr(self.diverged_at)

@@ -26,6 +26,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
 
 from hyst_adaptive.core.config import load_scenario  # noqa: E402
 from hyst_adaptive.stack.launcher import launch_stack  # noqa: E402
@@ -118,6 +119,15 @@ def main(argv=None) -> int:
     results["simulate_steps_per_s"] = sim_rate
     print(f"simulate                      : {sim_rate:10,.0f} steps/s")
     with tempfile.TemporaryDirectory() as tmp:
+        # the floor: the same topology with nodes that do no work (bench/bare_chain.py), in
+        # this machine state; the stack's lockstep rates are given as a share of it
+        import bare_chain
+        steps = int(args.duration / sc.simulation.dt)
+        bare = {"composed": bare_chain.run(steps, sc.m, processes=False),
+                "processes": bare_chain.run(steps, sc.m, processes=True)}
+        results["bare_chain_steps_per_s"] = bare
+        for k, v in bare.items():
+            print(f"bare chain {k:19s}: {v:10,.0f} steps/s")
         for ex in args.executors.split(","):
             for composed in (False, True):
                 key = f"lockstep_{'composed' if composed else 'processes'}_{ex}"
@@ -126,8 +136,11 @@ def main(argv=None) -> int:
                 if "error" in r:
                     print(f"{key:30s}: ERROR {r['error']}")
                     continue
+                floor = bare["composed" if composed else "processes"]
+                r["share_of_bare_chain"] = r["steps_per_s"] / floor
                 print(f"{key:30s}: {r['steps_per_s']:10,.0f} steps/s  "
-                      f"({r['steps_per_s'] / sim_rate:.3f} x simulate; connect "
+                      f"({r['steps_per_s'] / floor:.2f} x the bare chain, "
+                      f"{r['steps_per_s'] / sim_rate:.3f} x simulate; connect "
                       f"{r['connect_s']:.1f} s)")
         sim2 = simulate(sc)           # simulate again: the machine is shared, bracket the runs
         results["simulate_steps_per_s_after"] = (sim2.samples - 1) / sim2.wall_time

@@ -50,7 +50,10 @@ def test_every_parameter_has_a_descriptor(ctx, scenario):
                 assert d.description, f"{node.get_name()}.{name} has no description"
             for ro in ("scenario", "mode", "dt", "duration", "executor"):
                 assert node.describe_parameter(ro).read_only, f"{ro} must be read-only"
-            assert node.get_parameter("use_sim_time").value is True     # lockstep: sim time
+            # lockstep: what a node reports is stamped with its samples' sim time (from 0),
+            # without rclpy's /clock time source in every node (measured: ~12 us a step each)
+            assert node.get_parameter("use_sim_time").value is False
+            assert node.stamp_now() == 0
         plant = nodes[0]
         rtf = plant.describe_parameter("real_time_factor")
         assert rtf.floating_point_range[0].from_value == 0.0

@@ -108,8 +108,11 @@ class StackNode(Node):
         self.duration = self.scenario.simulation.duration
         self.dt_ns = int(round(self.dt * 1e9))
         self.lockstep = self.mode == "lockstep"
-        if self.lockstep:
-            self.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+        #: lockstep: the stamp of the newest sample this node has handled (its sim time, the
+        #: stamp of what it reports). Not use_sim_time: rclpy's time source would decode every
+        #: /clock message in Python in every node (~12 us a node a step, measured), for a time
+        #: the nodes already know from the samples themselves
+        self.sample_ns = 0
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_pub = self.create_publisher(DiagnosticArray, R.TOPIC_DIAGNOSTICS, M.DIAG_QOS)
@@ -174,6 +177,13 @@ class StackNode(Node):
     def now_stamp(self) -> int:
         """Now, in the units of the stamps (realtime)."""
         return self.run_ns() + self.stamp_offset
+
+    def stamp_now(self) -> int:
+        """The stamp of what this node reports now: lockstep, the sim time of its newest
+        sample; realtime, now (ROS time by default). Before the run starts, the wall clock."""
+        if self.lockstep:
+            return self.sample_ns
+        return self.now_stamp() if self.epoch_ns is not None else time.time_ns()
 
     def begin_tick(self):
         """Realtime timer bookkeeping shared by the timer nodes: counts ticks and missed periods
@@ -337,7 +347,7 @@ class StackNode(Node):
     def publish_diagnostics(self, extra: list | None = None) -> None:
         self._last_diag = time.monotonic()
         arr = DiagnosticArray()
-        M.set_time(arr.header.stamp, self.get_clock().now().nanoseconds)
+        M.set_time(arr.header.stamp, self.stamp_now())
         arr.status = [self.diagnostic_status()] + list(extra or [])
         try:
             self._diag_pub.publish(arr)

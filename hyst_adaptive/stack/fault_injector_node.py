@@ -346,11 +346,12 @@ class FaultInjectorNode(StackNode):
 
     # ------------------------------------------------------------------ plan and events
     def _publish_plan(self) -> None:
-        ns = self.get_clock().now().nanoseconds
+        ns = self.stamp_now()
         self.plan_pub.publish(M.diag_array(ns, R.plan_statuses(self.plan, self.links.faults)))
 
     def _on_clock(self, data: bytes) -> None:
-        k = self.step_of(R.cdr_stamp_ns(data))
+        self.sample_ns = R.cdr_stamp_ns(data)
+        k = self.step_of(self.sample_ns)
         self.k_now = k
         for idx, e in enumerate(self.entries):
             if e.step <= k:

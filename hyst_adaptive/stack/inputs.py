@@ -116,6 +116,7 @@ class DrivenInput:
 
     def _sample(self, ns: int, values) -> None:
         node = self.node
+        node.sample_ns = ns
         t = node.step_of(ns) * node.dt        # t_k exactly as simulate computes it
         self.rx.offer(ns, self.select(values), ns)   # sample t_k arrives at t_k
         value, state, _age = self.poll(ns)

@@ -206,7 +206,7 @@ class PlantNode(StackNode):
 
     # ------------------------------------------------------------------ lockstep
     def _publish_step(self) -> None:
-        ns = self.step_ns(self.k)
+        ns = self.sample_ns = self.step_ns(self.k)
         M.set_time(self._clock_msg.clock, ns)
         self.clock_pub.publish(self._clock_msg)
         self.state_pub.publish(self._state_msg.encode(ns, self.x))

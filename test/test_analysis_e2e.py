@@ -1,5 +1,9 @@
 """simulate -> recording -> analyze: keys and values consistent with the simulator's summary;
-independent readers decode the recording to the published values; plots, report, comparison."""
+independent readers decode the recording to the published values; plots, report, comparison.
+
+The comparison with ``summarize`` is a consistency check only (both call hyst_adaptive.metrics);
+the numbers themselves are checked against an independent reading of the MCAP, and the Theorem 1
+check against an independently rebuilt Lyapunov function, in test_analysis_independent.py."""
 import copy
 import json
 import warnings
@@ -46,7 +50,7 @@ def test_analyze_json_matches_simulator_summary(run, capsys):
                 "projection_active_share", "kappa_hat_growth_last25", "bounded", "verdicts",
                 "timing", "truncated", "complete"):
         assert key in r, key
-    s = _summary(res)
+    s = _summary(res)          # consistency with simulate's summary (same metric functions)
     for key in ("rms_z1", "max_abs_z1", "rms_z1_last25", "max_abs_z1_last25"):
         assert r[key] == pytest.approx(s[key], rel=1e-12, abs=1e-15), key
     assert r["tv_uc_per_s"] == pytest.approx(s["tv_uc_per_s"], rel=1e-12)
@@ -74,7 +78,8 @@ def test_analyze_json_matches_simulator_summary(run, capsys):
     # theorem: the default boundary-layer run passes within tolerance, intervals split at 2 s
     th = r["verdicts"]["theorem"]
     assert th["checked"] and [iv["t_start"] for iv in th["intervals"]] == [0.0, 2.0]
-    assert r["theorem_holds"] == th["holds"]
+    assert th["holds"] is True and r["theorem_holds"] is True and th["violations"] == []
+    assert all(iv["max_increase"] <= iv["tolerance"] for iv in th["intervals"])
     # timing of a simulate recording: exact grid, no latency stamps
     tm = r["timing"]
     st = tm["topics"][TOPIC_STATE]

@@ -1,0 +1,103 @@
+"""The dead zone of the update laws (controller.robust.dead_zone) in closed loop.
+
+The shipped mechanism (hyst_adaptive/controller.py, AdaptiveController.update): no adaptation
+while |z_n| <= dead_zone; outside it every law of (28) runs. Along a simulated run the estimates
+recorded at sample k are those after the update of sample k, so
+
+    estimates[k] == estimates[k-1]   exactly when   |z_n[k]| <= dead_zone,
+
+and outside the zone D_hat grows by exactly dt * eta_d * |z_n[k]| (forward Euler of
+D_hat' = eta_d |z_n|). The runs below leave the zone at a failure and come back: adaptation
+resumes while |z_n| is outside and stops again inside.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hyst_adaptive.config import load_scenario
+from hyst_adaptive.controller import AdaptiveController
+from hyst_adaptive.reference import Reference
+from hyst_adaptive.simulator import simulate
+
+CONFIG = Path(__file__).resolve().parents[1] / "config"
+
+RUNS = {
+    # Section IV failure scenario as shipped (tanh boundary layer, dead zone 2.5e-3): the stuck
+    # actuator at 2 s throws z_1 = z_n out of the zone
+    "paper_stuck": ("paper_stuck.yaml", dict(duration=4.0)),
+    # n = 2 as shipped, but with actuator 2 stuck at 6 (not 1) at 5 s: with the shipped failures
+    # |z_2| never leaves the zone after t ~ 0.3 s (PAPER_NOTES), a harder failure makes it leave
+    "second_order": ("second_order.yaml", dict(duration=6.0, faults=[
+        {"actuator": 2, "time": 5.0, "stuck": 6.0}])),
+}
+
+
+@pytest.fixture(scope="module", params=list(RUNS))
+def run(request):
+    name, changes = RUNS[request.param]
+    sc = load_scenario(CONFIG / name).replace(**changes)
+    res = simulate(sc)
+    assert res.diverged_at is None
+    return sc, res
+
+
+def test_estimates_freeze_exactly_inside_the_zone(run):
+    sc, res = run
+    dz = sc.controller.robust.dead_zone
+    assert dz > 0
+    zn = np.abs(res.z[:, -1])
+    inside = zn[1:] <= dz
+    frozen = np.all(res.estimates[1:] == res.estimates[:-1], axis=1)
+    np.testing.assert_array_equal(frozen, inside)
+    # sample 0 against the initial estimates of the scenario
+    c = sc.controller
+    init = [*c.theta_hat0, *c.kappa_hat0, c.D_hat0, c.b_hat0]
+    assert (list(res.estimates[0]) == init) == bool(zn[0] <= dz)
+
+
+def test_adaptation_resumes_outside_the_zone_and_stops_again(run):
+    """Inside before the failure, outside after it (adaptation resumes), inside again later."""
+    sc, res = run
+    dz = sc.controller.robust.dead_zone
+    t_f = sc.faults[0].time
+    inside = np.abs(res.z[:, -1]) <= dz
+    k_f = int(np.searchsorted(res.t, t_f - 1e-12))
+    assert inside[k_f - 50:k_f].all()                       # frozen just before the failure
+    out = np.nonzero(~inside[k_f:])[0] + k_f
+    assert out.size >= 20 and out[0] <= k_f + 5             # the failure pushes z_n out
+    assert inside[out[0]:].any()                            # ... and it comes back in
+    moved = np.any(res.estimates[out] != res.estimates[out - 1], axis=1)
+    assert moved.all()
+    back = np.nonzero(inside[out[0]:])[0] + out[0]
+    np.testing.assert_array_equal(res.estimates[back], res.estimates[back - 1])
+
+
+def test_D_hat_grows_by_the_update_law_outside_the_zone(run):
+    """D_hat[k] - D_hat[k-1] = dt eta_d |z_n[k]| outside the zone. rtol 1e-9: the increment
+    (~1e-6) is the difference of two D_hat values ~1e-2, which loses ~1e-18 / 1e-6 relative."""
+    sc, res = run
+    j = res.estimate_names.index("D_hat")
+    dt, eta_d, dz = sc.simulation.dt, sc.controller.eta_d, sc.controller.robust.dead_zone
+    zn = np.abs(res.z[1:, -1])
+    out = zn > dz
+    inc = np.diff(res.estimates[:, j])
+    np.testing.assert_allclose(inc[out], dt * eta_d * zn[out], rtol=1e-9, atol=0)
+    assert np.all(inc[~out] == 0.0)
+
+
+@pytest.mark.parametrize("offset, adapts", [(-1e-12, False), (0.0, False), (1e-12, True)],
+                         ids=["inside", "on-the-edge", "outside"])
+def test_the_zone_is_closed(offset, adapts):
+    """|z_n| = dead_zone exactly is inside (no adaptation, RobustConfig: 'no adaptation while
+    |z_n| <= dead_zone'); a hair above it adapts."""
+    sc = load_scenario(CONFIG / "paper_stuck.yaml")
+    ctrl = AdaptiveController(sc)
+    dz = sc.controller.robust.dead_zone
+    r = Reference(sc.reference_expr, 1)(0.0)                # y_r(0) = 0: z_1 = x_1
+    before = ctrl.estimates()
+    s = ctrl.step([dz + offset], r, 0.001)
+    assert s.z[0] == dz + offset
+    assert (ctrl.estimates() != before) is adapts

@@ -9,14 +9,19 @@ the ideal kappa and S_j change). The theorem assumes continuous time and ideal s
 runs use controller.sign.mode = "sign" and a small step. What remains is discretization error:
 with a sampled sign the loop chatters in a band of width O(dt) around z_n = 0 and kappa_hat, D_hat
 drift at a rate O(dt) there (PAPER_NOTES), so W can rise by O(dt). The test therefore asserts
-  (1) the largest rise of W inside each interval is <= 3 % of W(0) at dt = 1e-4 (measured: at most
-      ~1.2 % for n = 3, ~1e-7 for n = 1, 2), and
+  (1) the largest rise of W inside each interval is at most BOUND_FACTOR = 3 times the rise measured
+      at dt = 1e-4 (MEASURED_RISE, per case and interval, relative to W(0)), plus a round-off
+      floor of 1e-9 W(0). The runs are deterministic, so the measured value is what the code gives
+      today; the factor 3 leaves room for harmless changes of summation order while any change
+      of the discretization or of a law that makes W rise more than that fails. (A single 3 %
+      of W(0) bound, used before, was up to 10^5 times the measured rise and could not fail.)
   (2) it is discretization error: halving dt (2e-4 -> 1e-4) shrinks it at least to 65 % (first
-      order gives 50 %), up to a floor of 1e-6 W(0).
+      order gives 50 %; measured 47-48 % before the failure, 17-21 % after it), up to the same
+      round-off floor.
 A wrong design or update law leaves a rise that does not shrink with dt; the negative control at the
-end shows the check catches such an error (tau_n halved in theta_hat' = tau_n).
+end shows the check catches such an error (tau_n zeroed or halved in theta_hat' = tau_n).
 D_hat(0) is set to the bound D used in (29), so that W(0) = O(1) is not dominated by the constant
-D^2 / (2 eta_d) and the 3 % tolerance is meaningful.
+D^2 / (2 eta_d) and a bound relative to W(0) is meaningful.
 """
 
 import numpy as np
@@ -32,8 +37,18 @@ from hyst_adaptive.simulator import simulate
 ACT = {"alpha": 1.0, "c": 3.1635, "B1": 0.345, "uc0": 0.0, "v0": 0.0}   # Section IV hysteresis
 DURATION = 2.0
 T_FAULT = 1.0
-REL_TOL = 0.03
 SHRINK = 0.65
+#: largest rise of W / W(0) in (before the failure, after it), measured at dt = 1e-4 on
+#: 2026-12-15 (2e-4 gives about 2x these before the failure and 5x after it). n2p2: W never rises.
+MEASURED_RISE = {"n1p1": (2.622e-3, 3.103e-8), "n2p2": (0.0, 0.0),
+                 "n3p1": (1.182e-2, 5.205e-7), "n3p2": (1.128e-2, 5.078e-7)}
+BOUND_FACTOR = 3.0
+FLOOR = 1e-9           # round-off of W ~ 1.5 summed over 2e4 samples is ~1e-12 absolute
+
+
+def bound(case, j):
+    """The allowed rise in interval j (0: before the failure, 1: after), relative to W(0)."""
+    return BOUND_FACTOR * MEASURED_RISE[case][j] + FLOOR
 
 CASES = {
     # n = 1: Section IV plant (p = 1) with the paper's h_n
@@ -110,10 +125,10 @@ def test_lyapunov_non_increasing_between_failures(case):
     # the run is not trivial: V itself falls by a sizeable part of W(0) before the failure
     first = res.t < T_FAULT
     assert tr.V[0] - np.min(tr.V[first]) > 0.05 * W0
-    for (t0, t1, rise), (_, _, rise_c) in zip(tr.intervals, tr_coarse.intervals):
-        assert rise <= REL_TOL * W0, (case, t0, t1, rise, W0)
-        assert rise <= SHRINK * rise_c + 1e-6 * W0, (case, t0, t1, rise, rise_c)
-    assert tr.violations(REL_TOL * W0) == []
+    for j, ((t0, t1, rise), (_, _, rise_c)) in enumerate(zip(tr.intervals, tr_coarse.intervals)):
+        assert rise <= bound(case, j) * W0, (case, t0, t1, rise / W0, MEASURED_RISE[case][j])
+        assert rise <= SHRINK * rise_c + FLOOR * W0, (case, t0, t1, rise, rise_c)
+    assert tr.violations(max(bound(case, 0), bound(case, 1)) * W0) == []
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -192,11 +207,17 @@ def test_trace_recomputes_eq_29():
     np.testing.assert_allclose(tr.W - tr.V, integral, rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.parametrize("case, factor", [("n2p2", 0.0), ("n3p1", 0.5)])
-def test_negative_control_wrong_update_law_is_detected(monkeypatch, case, factor):
+@pytest.mark.parametrize("case, factor, broken", [
+    ("n2p2", 0.0, (0, 1)), ("n3p1", 0.5, (0, 1)), ("n3p2", 0.5, (0, 1)),
+    ("n2p2", 0.9, (0, 1)), ("n3p1", 0.9, (1,))])
+def test_negative_control_wrong_update_law_is_detected(monkeypatch, case, factor, broken):
     """theta_hat' = factor * tau_n instead of tau_n (no adaptation / a wrong tuning function): W
-    then rises by more than the tolerance, and the rise does not shrink with dt. (For n = 1 the
-    sliding mode of the sign law masks such an error: z_1 = z_n is held at 0.)"""
+    then rises beyond twice the bound in the intervals ``broken`` (measured 0.027-0.11 W(0) for
+    factors 0 and 0.5, against bounds of at most 0.035 W(0) before the failure and 1.6e-6 W(0)
+    after it; a 10 % error, factor 0.9, gives 4e-3 W(0) for n = 2 and 4.8e-4 W(0) after the
+    failure for n = 3, which the former 3 % bound could not see), and the rise does not shrink
+    with dt. (For n = 1 the sliding mode of the sign law masks such an error: z_1 = z_n is held
+    at 0.)"""
     orig = BacksteppingDesign.evaluate
 
     def scaled_tau(self, x, theta_hat, r):
@@ -208,6 +229,7 @@ def test_negative_control_wrong_update_law_is_detected(monkeypatch, case, factor
     rises = {}
     for dt in (2e-4, 1e-4):
         sc, res, tr = run(case, dt)
-        rises[dt] = tr.intervals[0][2] / tr.W[0]
-    assert rises[1e-4] > REL_TOL
-    assert rises[1e-4] > SHRINK * rises[2e-4]
+        rises[dt] = [iv[2] / tr.W[0] for iv in tr.intervals]
+    for j in broken:
+        assert rises[1e-4][j] > 2 * bound(case, j), (case, j, rises)
+        assert rises[1e-4][j] > SHRINK * rises[2e-4][j]

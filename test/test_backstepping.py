@@ -217,6 +217,17 @@ def test_b_hat_projection_clips_to_b_max():
     assert ctrl.b_hat == 2.25 and not ctrl.projection_active
 
 
+@pytest.mark.parametrize("b_hat0", [0.25, 2.25], ids=["at-b_min", "at-b_max"])
+def test_b_hat_projection_is_active_only_when_the_step_leaves_the_interval(b_hat0):
+    """b_hat exactly on a bound and an update too small to move it (dt = 1e-300, |z| = 0.5):
+    b_hat stays on the bound and the projection is not active, at either end (the interval is
+    closed: [b_min, b_max] = [0.25, 2.25])."""
+    sc = paper_scenario(b_hat0=b_hat0)
+    ctrl = AdaptiveController(sc)
+    ctrl.step([0.5], Reference(sc.reference_expr, 1)(0.0), 1e-300)
+    assert ctrl.b_hat == b_hat0 and ctrl.projection_active is False
+
+
 @pytest.mark.parametrize("robust, check", [
     ({"dead_zone": 0.6, "sigma": 0.0, "kappa_max": None}, "frozen"),
     ({"dead_zone": 0.0, "sigma": 0.7, "kappa_max": None}, "sigma"),

@@ -101,3 +101,4 @@ def test_the_zone_is_closed(offset, adapts):
     s = ctrl.step([dz + offset], r, 0.001)
     assert s.z[0] == dz + offset
     assert (ctrl.estimates() != before) is adapts
+    assert ctrl.projection_active is False                  # b_hat far inside its bounds

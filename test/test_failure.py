@@ -175,3 +175,5 @@ def test_faultbook_health():
     assert [r["u_stuck"] for r in h] == [0.0, 0.0, -1.5]
     assert [r["source"] for r in h] == [None, "schedule", "service"]
     assert [r["time"] for r in h] == [None, 1.0, 2.0]
+    assert [r["actuator"] for r in h] == [1, 2, 3]
+    assert all(set(r) == {"actuator", "state", "rho", "u_stuck", "time", "source"} for r in h)

@@ -27,6 +27,7 @@ TIMES = [
     (2.001 - 1e-7, DT, 2001),        # just below a grid point: that point
     (2.0 + 1e-7, DT, 2001),          # just above a grid point: the next one
     (2.0 + 5e-10, DT, 2000),         # within the 1e-9 s round-off tolerance: that point
+    (2.0 + 1e-9, DT, 2000),          # exactly at the tolerance (t_f <= t_k + 1e-9): that point
     (2.0 + 2e-9, DT, 2001),          # beyond the tolerance: the next one
     (2.0 - 5e-10, DT, 2000),
     (0.0, DT, 0),
@@ -67,9 +68,10 @@ def test_simulate_applies_an_off_grid_fault_at_that_sample(clean, t_f, k):
     res = simulate(sc)
     assert res.diverged_at is None
     (ev,) = res.events
-    assert (ev["step"], ev["actuator"], ev["kind"]) == (k, 2, "stuck")
-    assert ev["t"] == res.t[k] == step_time(k, DT)
-    assert ev["requested_time"] == t_f
+    assert ev == {"t": step_time(k, DT), "step": k, "actuator": 2, "kind": "stuck",
+                  "value": 4.5, "rho": 0.0, "u_stuck": 4.5, "source": "schedule",
+                  "requested_time": t_f}
+    assert ev["t"] == res.t[k]
     np.testing.assert_array_equal(res.u[:k, 1], res.v[:k, 1])     # normal before
     assert res.u[k - 1, 1] != 4.5
     assert np.all(res.u[k:, 1] == 4.5)                             # stuck from sample k on

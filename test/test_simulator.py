@@ -13,7 +13,7 @@ from hyst_adaptive.recording import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES
                                      TOPIC_FAULT_EVENTS, TOPIC_REFERENCE, TOPIC_STATE,
                                      TOPIC_TRACKING_ERROR, actuator_topic, read_recording,
                                      signal_names, write_simulation)
-from hyst_adaptive.simulator import DIVERGENCE_LIMIT, simulate, step_time
+from hyst_adaptive.simulator import DIVERGENCE_LIMIT, ClosedLoop, simulate, step_time
 from hyst_adaptive.summary import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -267,3 +267,33 @@ def test_cli_reports_divergence_with_exit_code_3(tmp_path, capsys):
     rec = read_recording(out)
     assert rec.end["complete"] == "diverged"
     assert float(rec.end["diverged_at"]) == summ["diverged_at"]
+
+
+# ----------------------------------------------------------------------------- bookkeeping
+def test_progress_is_called_every_1024_samples_and_at_the_end(paper_run):
+    """With progress_every = 0 every 1024th sample is reported, then (last, N); the run itself is
+    the same as without progress reports."""
+    sc, res = paper_run
+    calls = []
+    again = simulate(sc, progress=lambda k, n: calls.append((k, n)), progress_every=0.0)
+    N = sc.simulation.steps
+    assert calls == [(0, N), (1024, N), (2048, N), (N, N)]
+    np.testing.assert_array_equal(again.x, res.x)
+    np.testing.assert_array_equal(again.estimates, res.estimates)
+
+
+def test_wall_time_is_the_time_of_the_loop():
+    import time
+    sc = load_scenario(PAPER).replace(duration=0.2)
+    t0 = time.perf_counter()
+    res = simulate(sc)
+    assert 0.0 < res.wall_time <= time.perf_counter() - t0
+
+
+def test_closed_loop_parts():
+    sc = load_scenario(PAPER).replace(duration=0.2, substeps=3)
+    loop = ClosedLoop(sc)
+    assert (loop.dt, loop.substeps) == (0.001, 3)
+    assert loop.x.dtype == np.float64 and list(loop.x) == [0.5]
+    assert [a.index for a in loop.actuators] == [1, 2]
+    assert loop.faults.accepted == sc.faults and loop.controller.scenario is sc

@@ -191,6 +191,7 @@ def test_n1_controller_equals_section_iv_law(mode, eps, p, phi0):
         np.testing.assert_allclose(ctrl.kappa_hat, new["kappa_hat"], rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(ctrl.D_hat, new["D_hat"], rtol=1e-13)
         np.testing.assert_allclose(ctrl.b_hat, new["b_hat"], rtol=1e-13)
+        np.testing.assert_array_equal(ctrl.Gamma_kappa, np.array(Gk))      # the gain as given
         # the estimate vector (recorded on /controller/estimates) is theta, kappa, D, b in order
         assert ctrl.estimates() == [*ctrl.theta_hat, *ctrl.kappa_hat, ctrl.D_hat, ctrl.b_hat]
 

@@ -297,3 +297,28 @@ def test_closed_loop_parts():
     assert loop.x.dtype == np.float64 and list(loop.x) == [0.5]
     assert [a.index for a in loop.actuators] == [1, 2]
     assert loop.faults.accepted == sc.faults and loop.controller.scenario is sc
+
+
+class _Estimates:
+    def __init__(self, est):
+        self._est = est
+
+    def estimates(self):
+        return self._est
+
+
+@pytest.mark.parametrize("x, uc, est, bounded", [
+    ([0.5], [1.0, -2.0], [0.0, 1.0], True),
+    ([DIVERGENCE_LIMIT * 0.999], [1.0, -2.0], [0.0, 1.0], True),
+    ([2e6], [1.0, -2.0], [0.0, 1.0], False),                     # the state alone
+    ([0.5], [1.0, -2e6], [0.0, 1.0], False),                     # a command alone
+    ([0.5], [1.0, -2.0], [0.0, 2e6], False),                     # an estimate alone
+    ([-DIVERGENCE_LIMIT], [1.0, -2.0], [0.0, 1.0], False),       # the limit itself is out
+    ([float("nan")], [1.0, -2.0], [0.0, 1.0], False),
+    ([0.5], [1.0, float("inf")], [0.0, 1.0], False),
+])
+def test_the_divergence_rule(x, uc, est, bounded):
+    """simulate stops when any of x, u_c or the estimates is non-finite or reaches
+    DIVERGENCE_LIMIT in magnitude (each part on its own)."""
+    from hyst_adaptive.simulator import _bounded
+    assert _bounded(x, uc, _Estimates(est)) is bounded

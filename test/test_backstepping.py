@@ -216,6 +216,12 @@ def test_b_hat_projection_clips_to_b_max():
     assert 2.2 + 0.5 * 0.1 * abs(s.z[0]) * s.beta > 2.25
     ctrl.step([0.0], Reference(sc.reference_expr, 1)(0.0), 1e-6)   # z = 0: no motion
     assert ctrl.b_hat == 2.25 and not ctrl.projection_active
+    ctrl.step([3.0], r, 0.5)
+    assert ctrl.projection_active is True
+    ctrl.reset()                                          # back to the initial estimates
+    assert ctrl.estimates() == [0.0, 0.0, 0.0, 0.0, 0.0, 2.2]
+    assert ctrl.projection_active is False
+    assert AdaptiveController(sc).projection_active is False
 
 
 @pytest.mark.parametrize("b_hat0", [0.25, 2.25], ids=["at-b_min", "at-b_max"])

@@ -280,6 +280,11 @@ def test_progress_is_called_every_1024_samples_and_at_the_end(paper_run):
     assert calls == [(0, N), (1024, N), (2048, N), (N, N)]
     np.testing.assert_array_equal(again.x, res.x)
     np.testing.assert_array_equal(again.estimates, res.estimates)
+    # reports at most every progress_every seconds: with 1e9 s only the final one
+    calls.clear()
+    simulate(sc.replace(duration=2.1), progress=lambda k, n: calls.append((k, n)),
+             progress_every=1e9)
+    assert calls == [(2100, 2100)]
 
 
 def test_wall_time_is_the_time_of_the_loop():
@@ -322,3 +327,17 @@ def test_the_divergence_rule(x, uc, est, bounded):
     DIVERGENCE_LIMIT in magnitude (each part on its own)."""
     from hyst_adaptive.simulator import _bounded
     assert _bounded(x, uc, _Estimates(est)) is bounded
+
+
+def test_projection_flag_is_recorded_per_sample():
+    """b_max = 0.78 (b_hat's interval [0.25, 0.6084]): b_hat reaches the bound; the recorded flag is
+    the controller's after each update: set exactly where the update was clipped to b_max."""
+    d = _paper_dict(b_max=[0.78, 0.78])
+    d["simulation"] = {"dt": 0.002, "duration": 2.0}
+    res = simulate(Scenario.from_dict(d))
+    b_hat = res.estimates[:, res.estimate_names.index("b_hat")]
+    hi = 0.78 ** 2
+    assert res.projection.dtype == bool and res.projection.sum() >= 10
+    assert np.all(b_hat[res.projection] == hi)
+    inside = (np.diff(b_hat) > 0) & (b_hat[1:] < hi)   # moved and stayed below the bound
+    assert inside.sum() >= 10 and not np.any(res.projection[1:][inside])

@@ -229,7 +229,9 @@ def test_substeps_are_equal_steps_of_the_same_rk4(name, substeps):
 
 
 def test_step_does_not_change_its_arguments_and_returns_floats():
-    p = plant("n3")
+    cfg = PlantConfig(**N3)
+    p = StrictFeedbackPlant(cfg)
+    assert (p.cfg, p.n, p.m) == (cfg, 3, 2)
     x, u = [0.5, -0.2, 0.1], [1.0, -1.0]
     out = p.step(0.0, x, u, 0.01, 2)
     assert x == [0.5, -0.2, 0.1] and u == [1.0, -1.0]

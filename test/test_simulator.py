@@ -319,6 +319,8 @@ class _Estimates:
     ([0.5], [1.0, -2e6], [0.0, 1.0], False),                     # a command alone
     ([0.5], [1.0, -2.0], [0.0, 2e6], False),                     # an estimate alone
     ([-DIVERGENCE_LIMIT], [1.0, -2.0], [0.0, 1.0], False),       # the limit itself is out
+    ([0.5], [DIVERGENCE_LIMIT, -2.0], [0.0, 1.0], False),
+    ([0.5], [1.0, -2.0], [0.0, -DIVERGENCE_LIMIT], False),
     ([float("nan")], [1.0, -2.0], [0.0, 1.0], False),
     ([0.5], [1.0, float("inf")], [0.0, 1.0], False),
 ])

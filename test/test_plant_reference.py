@@ -232,6 +232,13 @@ def test_step_does_not_change_its_arguments_and_returns_floats():
     cfg = PlantConfig(**N3)
     p = StrictFeedbackPlant(cfg)
     assert (p.cfg, p.n, p.m) == (cfg, 3, 2)
+    # the symbolic right-hand side it keeps is the one it integrates
+    import sympy as sp
+    from hyst_adaptive.expressions import T, state_symbols
+    subs = {T: 0.3, **dict(zip(state_symbols(3), [0.5, -0.2, 0.1])),
+            sp.Symbol("u1", real=True): 1.0, sp.Symbol("u2", real=True): -1.0}
+    np.testing.assert_allclose([float(e.subs(subs)) for e in p.rhs_expr],
+                               p.f(0.3, [0.5, -0.2, 0.1], [1.0, -1.0]), rtol=1e-13)
     x, u = [0.5, -0.2, 0.1], [1.0, -1.0]
     out = p.step(0.0, x, u, 0.01, 2)
     assert x == [0.5, -0.2, 0.1] and u == [1.0, -1.0]

@@ -83,7 +83,8 @@ def test_simulate_partial_loss_off_grid_and_two_faults():
     """A partial loss of actuator 1 at 0.1006 s (-> step 101) and a stuck actuator 2 at 0.2004 s
     (-> step 201) in one run: u_1 = v_1 up to 100 and 0.6 v_1 from 101 on (eq. 4, exactly)."""
     sc = short_scenario(duration=0.25, dt=DT, faults=[
-        {"actuator": 1, "time": 0.1006, "rho": 0.6}, {"actuator": 2, "time": 0.2004, "stuck": -1.0}])
+        {"actuator": 1, "time": 0.1006, "rho": 0.6},
+        {"actuator": 2, "time": 0.2004, "stuck": -1.0}])
     res = simulate(sc)
     assert [(e["step"], e["actuator"], e["kind"]) for e in res.events] == [
         (101, 1, "loss"), (201, 2, "stuck")]

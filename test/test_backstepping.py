@@ -191,6 +191,7 @@ def test_n1_controller_equals_section_iv_law(mode, eps, p, phi0):
         np.testing.assert_allclose(ctrl.kappa_hat, new["kappa_hat"], rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(ctrl.D_hat, new["D_hat"], rtol=1e-13)
         np.testing.assert_allclose(ctrl.b_hat, new["b_hat"], rtol=1e-13)
+        np.testing.assert_array_equal(ctrl.Gamma_kappa, np.array(Gk))      # the gain as given
         # the estimate vector (recorded on /controller/estimates) is theta, kappa, D, b in order
         assert ctrl.estimates() == [*ctrl.theta_hat, *ctrl.kappa_hat, ctrl.D_hat, ctrl.b_hat]
 
@@ -215,6 +216,23 @@ def test_b_hat_projection_clips_to_b_max():
     assert 2.2 + 0.5 * 0.1 * abs(s.z[0]) * s.beta > 2.25
     ctrl.step([0.0], Reference(sc.reference_expr, 1)(0.0), 1e-6)   # z = 0: no motion
     assert ctrl.b_hat == 2.25 and not ctrl.projection_active
+    ctrl.step([3.0], r, 0.5)
+    assert ctrl.projection_active is True
+    ctrl.reset()                                          # back to the initial estimates
+    assert ctrl.estimates() == [0.0, 0.0, 0.0, 0.0, 0.0, 2.2]
+    assert ctrl.projection_active is False
+    assert AdaptiveController(sc).projection_active is False
+
+
+@pytest.mark.parametrize("b_hat0", [0.25, 2.25], ids=["at-b_min", "at-b_max"])
+def test_b_hat_projection_is_active_only_when_the_step_leaves_the_interval(b_hat0):
+    """b_hat exactly on a bound and an update too small to move it (dt = 1e-300, |z| = 0.5):
+    b_hat stays on the bound and the projection is not active, at either end (the interval is
+    closed: [b_min, b_max] = [0.25, 2.25])."""
+    sc = paper_scenario(b_hat0=b_hat0)
+    ctrl = AdaptiveController(sc)
+    ctrl.step([0.5], Reference(sc.reference_expr, 1)(0.0), 1e-300)
+    assert ctrl.b_hat == b_hat0 and ctrl.projection_active is False
 
 
 @pytest.mark.parametrize("robust, check", [

@@ -186,6 +186,8 @@ def test_faultplan_health():
     assert [r["u_stuck"] for r in h] == [0.0, 0.0, -1.5]
     assert [r["source"] for r in h] == [None, "schedule", "service"]
     assert [r["time"] for r in h] == [None, 1.0, 2.0]
+    assert [r["actuator"] for r in h] == [1, 2, 3]
+    assert all(set(r) == {"actuator", "state", "rho", "u_stuck", "time", "source"} for r in h)
 
 
 def test_faultplan_entry_in_force_and_repair():

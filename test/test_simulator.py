@@ -13,7 +13,7 @@ from hyst_adaptive.record import (TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
                                      TOPIC_FAULT_EVENTS, TOPIC_REFERENCE, TOPIC_STATE,
                                      TOPIC_TRACKING_ERROR, actuator_topic, read_recording,
                                      signal_names, write_simulation)
-from hyst_adaptive.core.simulator import DIVERGENCE_LIMIT, simulate
+from hyst_adaptive.core.simulator import DIVERGENCE_LIMIT, ClosedLoop, simulate
 from hyst_adaptive.core.timebase import step_time
 from hyst_adaptive.analysis.run import RunData
 from hyst_adaptive.analysis.summary import summarize
@@ -267,3 +267,79 @@ def test_cli_reports_divergence_with_exit_code_3(tmp_path, capsys):
     rec = read_recording(out)
     assert rec.end["complete"] == "diverged"
     assert float(rec.end["diverged_at"]) == summ["diverged_at"]
+
+
+# ----------------------------------------------------------------------------- bookkeeping
+def test_progress_is_called_every_1024_samples_and_at_the_end(paper_run):
+    """With progress_every = 0 every 1024th sample is reported, then (last, N); the run itself is
+    the same as without progress reports."""
+    sc, res = paper_run
+    calls = []
+    again = simulate(sc, progress=lambda k, n: calls.append((k, n)), progress_every=0.0)
+    N = sc.simulation.steps
+    assert calls == [(0, N), (1024, N), (2048, N), (N, N)]
+    np.testing.assert_array_equal(again.x, res.x)
+    np.testing.assert_array_equal(again.estimates, res.estimates)
+    # reports at most every progress_every seconds: with 1e9 s only the final one
+    calls.clear()
+    simulate(sc.replace(duration=2.1), progress=lambda k, n: calls.append((k, n)),
+             progress_every=1e9)
+    assert calls == [(2100, 2100)]
+
+
+def test_wall_time_is_the_time_of_the_loop():
+    import time
+    sc = load_scenario(PAPER).replace(duration=0.2)
+    t0 = time.perf_counter()
+    res = simulate(sc)
+    assert 0.0 < res.wall_time <= time.perf_counter() - t0
+
+
+def test_closed_loop_parts():
+    sc = load_scenario(PAPER).replace(duration=0.2, substeps=3)
+    loop = ClosedLoop(sc)
+    assert (loop.dt, loop.substeps) == (0.001, 3)
+    assert loop.x.dtype == np.float64 and list(loop.x) == [0.5]
+    assert [a.index for a in loop.actuators] == [1, 2]
+    assert loop.faults.in_force == list(sc.faults) and loop.controller.scenario is sc
+
+
+class _Estimates:
+    def __init__(self, est):
+        self._est = est
+
+    def estimates(self):
+        return self._est
+
+
+@pytest.mark.parametrize("x, uc, est, bounded", [
+    ([0.5], [1.0, -2.0], [0.0, 1.0], True),
+    ([DIVERGENCE_LIMIT * 0.999], [1.0, -2.0], [0.0, 1.0], True),
+    ([2e6], [1.0, -2.0], [0.0, 1.0], False),                     # the state alone
+    ([0.5], [1.0, -2e6], [0.0, 1.0], False),                     # a command alone
+    ([0.5], [1.0, -2.0], [0.0, 2e6], False),                     # an estimate alone
+    ([-DIVERGENCE_LIMIT], [1.0, -2.0], [0.0, 1.0], False),       # the limit itself is out
+    ([0.5], [DIVERGENCE_LIMIT, -2.0], [0.0, 1.0], False),
+    ([0.5], [1.0, -2.0], [0.0, -DIVERGENCE_LIMIT], False),
+    ([float("nan")], [1.0, -2.0], [0.0, 1.0], False),
+    ([0.5], [1.0, float("inf")], [0.0, 1.0], False),
+])
+def test_the_divergence_rule(x, uc, est, bounded):
+    """simulate stops when any of x, u_c or the estimates is non-finite or reaches
+    DIVERGENCE_LIMIT in magnitude (each part on its own)."""
+    from hyst_adaptive.core.simulator import _bounded
+    assert _bounded(x, uc, _Estimates(est)) is bounded
+
+
+def test_projection_flag_is_recorded_per_sample():
+    """b_max = 0.78 (b_hat's interval [0.25, 0.6084]): b_hat reaches the bound; the recorded flag is
+    the controller's after each update: set exactly where the update was clipped to b_max."""
+    d = _paper_dict(b_max=[0.78, 0.78])
+    d["simulation"] = {"dt": 0.002, "duration": 2.0}
+    res = simulate(Scenario.from_dict(d))
+    b_hat = res.estimates[:, res.estimate_names.index("b_hat")]
+    hi = 0.78 ** 2
+    assert res.projection.dtype == bool and res.projection.sum() >= 10
+    assert np.all(b_hat[res.projection] == hi)
+    inside = (np.diff(b_hat) > 0) & (b_hat[1:] < hi)   # moved and stayed below the bound
+    assert inside.sum() >= 10 and not np.any(res.projection[1:][inside])

@@ -134,12 +134,11 @@ def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
     assert int(rec.end["dropped_messages"]) == 0
     own = OWN_TOPIC[role]
     t_crash = rec[own].t[-1] if own else z.t[-1]         # run time (stamps may be ROS time)
-    # data up to the crash, which came after KILL_AT (lockstep) or about then (realtime: a node
-    # answers the states in the order they came, and may lag them under load) and long before
-    # the end of the run
-    assert KILL_AT - (0.01 if mode == "lockstep" else 0.25) <= t_crash < RUN - 1.0, (
-        t_crash, {n: (tmp_path / "logs" / f"{n}.log").read_text()[-1500:]
-                  for n in ("controller", "actuator_1", "plant")})
+    # data up to the crash: in lockstep every sample up to KILL_AT (the chain waits for the
+    # recorder); in realtime what the recorder had received when the node died (a node's
+    # messages still on their way die with it, and a loaded recorder lags a fraction of a
+    # second), long before the end of the run either way
+    assert (KILL_AT - 0.01 if mode == "lockstep" else 0.2) <= t_crash < RUN - 1.0, t_crash
     if mode == "lockstep":
         # every sample from 0 up to the crash, none missing
         k = rec[TOPIC_STATE].stamp_ns

@@ -208,11 +208,15 @@ class _Monitor:
         if follow:
             from hyst_adaptive.record import TOPIC_STATE
             from sensor_msgs.msg import JointState
-            stamp = R.cdr_stamp_ns
             self.state_sub = self.node.create_subscription(
-                JointState, TOPIC_STATE,
-                lambda data: res._seen((stamp(data) - self.epoch_ns) * 1e-9),
+                JointState, TOPIC_STATE, self._on_state,
                 M.LATEST_QOS, raw=True)
+
+    def _on_state(self, data: bytes) -> None:
+        if self.ros_stamps and self.started_at is None:
+            return                  # t = 0 not known yet: a ROS-time stamp says nothing
+        from hyst_adaptive.record import cdr_stamp_ns
+        self.res._seen((cdr_stamp_ns(data) - self.epoch_ns) * 1e-9)
 
     def _on_start(self, msg) -> None:
         if self.started_at is None:

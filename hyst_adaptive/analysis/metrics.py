@@ -147,11 +147,12 @@ def json_float(x):
 
 
 def distribution(a: np.ndarray) -> dict:
-    """p50, p99, max, min and mean of ``a`` for JSON (all None when it is empty)."""
+    """p1, p50, p99, max, min and mean of ``a`` for JSON (all None when it is empty)."""
     if a.size == 0:
-        return {"p50": None, "p99": None, "max": None, "min": None, "mean": None}
-    p50, p99 = np.percentile(a, [50, 99])
-    return {"p50": json_float(p50), "p99": json_float(p99), "max": json_float(a.max()),
+        return {"p1": None, "p50": None, "p99": None, "max": None, "min": None, "mean": None}
+    p1, p50, p99 = np.percentile(a, [1, 50, 99])
+    return {"p1": json_float(p1), "p50": json_float(p50), "p99": json_float(p99),
+            "max": json_float(a.max()),
             "min": json_float(a.min()), "mean": json_float(a.mean())}
 
 

@@ -9,13 +9,6 @@ from hyst_adaptive.record import EVENT_TOPICS, TOPIC_COMMAND, TOPIC_STATE, Recor
 
 __all__ = ["timing_report", "latency_report"]
 
-def distribution(a: np.ndarray) -> dict:
-    if a.size == 0:
-        return {"p50": None, "p99": None, "max": None, "min": None, "mean": None}
-    p50, p99 = np.percentile(a, [50, 99])
-    return {"p50": json_float(p50), "p99": json_float(p99), "max": json_float(a.max()), "min": json_float(a.min()),
-            "mean": json_float(a.mean())}
-
 
 def timing_report(rec: Recording, dt: float) -> dict:
     """Per topic: rates and periods of header.stamp (sample / sender time), MCAP log_time

@@ -23,13 +23,28 @@ def _through_head(args: list[str], lines: int = 1, timeout: float = 120.0):
     return p.returncode, p.stdout, p.stderr
 
 
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    from hyst_adaptive.analysis.synth import short_scenario, simulate_to
+    path = tmp_path_factory.mktemp("pipes") / "run.mcap"
+    simulate_to(path, short_scenario(duration=1.0))
+    return path
+
+
 @pytest.mark.parametrize("args", [
     ["--help"],
     ["simulate", "--help"],
     ["check", str(CONFIG)],
     ["simulate", str(CONFIG), "--duration", "1"],
-], ids=["help", "simulate-help", "check", "simulate"])
-def test_closed_pipe_is_quiet(args):
+    ["analyze", "BAG"],
+    ["analyze", "BAG", "--json", "-"],
+    ["inject", "--help"],
+    ["faults", "--help"],
+    ["launch", "--help"],
+], ids=["help", "simulate-help", "check", "simulate", "analyze", "analyze-json",
+        "inject-help", "faults-help", "launch-help"])
+def test_closed_pipe_is_quiet(args, bag):
+    args = [str(bag) if a == "BAG" else a for a in args]
     rc, out, err = _through_head(args)
     assert rc == 0, (out, err)
     assert len(out.splitlines()) == 1

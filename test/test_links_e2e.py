@@ -130,7 +130,7 @@ def test_lockstep_runtime_injection_across_processes_equals_simulate(tmp_path, m
 
     def on_running(_res):
         def both():
-            run("actuator", ["--actuator", "1", "--loss", "0.5"])
+            run("actuator", ["--actuator", "1", "--rho", "0.5"])
             run("link", ["--link", "plant_to_controller", "--drop", "0.4", "--delay", "0.002",
                          "--duration", "0.5"])
             # both requests are in: the rest of the run as fast as it goes

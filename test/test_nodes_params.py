@@ -205,7 +205,7 @@ def test_refusal_reason_reaches_a_service_client(ctx, scenario):
         req = SetParametersAtomically.Request(parameters=fault_parameters(2, stuck=1.0))
         res = call(req)
         assert not res.successful and "fails only once" in res.reason, res.reason
-        req = SetParametersAtomically.Request(parameters=fault_parameters(1, loss=0.5, at=2.5))
+        req = SetParametersAtomically.Request(parameters=fault_parameters(1, rho=0.5, at=2.5))
         res = call(req)
         assert res.successful
         lcli = client_node.create_client(Trigger, "/fault_injector/list_faults")

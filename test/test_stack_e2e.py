@@ -105,7 +105,7 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
 
     def cli_call():
         try:   # the CLI, as a user without ros2cli runs it: its own process, real service calls
-            report["inject"] = _run(["inject", "--actuator", "1", "--loss", "0.5",
+            report["inject"] = _run(["inject", "--actuator", "1", "--rho", "0.5",
                                      "--domain-id", str(dom), "--timeout", "30"], dom, timeout=60)
         except Exception as exc:      # reported by the assertions below
             report["error"] = repr(exc)
@@ -121,10 +121,10 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
         try:
             with InjectorClient(timeout=30) as c:
                 report["refused"] = [
-                    c.inject(2, loss=0.5),                # already stuck (scheduled)
+                    c.inject(2, rho=0.5),                # already stuck (scheduled)
                     c.inject(2, stuck=1.0),               # fails only once
-                    c.inject(2, loss=1.5),                # rho outside [0, 1]
-                    c.inject(1, at=1e9, loss=0.5),        # after the end of the run
+                    c.inject(2, rho=1.5),                # rho outside [0, 1]
+                    c.inject(1, at=1e9, rho=0.5),        # after the end of the run
                 ]
         except Exception as exc:
             report["error2"] = repr(exc)

@@ -84,6 +84,17 @@ def cmd_analyze(args) -> int:
     if args.report and Path(args.report).suffix.lower() not in (".md", ".html", ".htm"):
         print("hyst-adaptive: error: --report must end in .md or .html", file=sys.stderr)
         return 2
+    # every output checked before the (possibly long) reading of the recordings
+    from hyst_adaptive.record import check_output, check_output_dir
+    for opt in ("json", "report"):
+        target = getattr(args, opt)
+        if target and target != "-":
+            check_output(Path(target), option=f"--{opt}")
+    if args.plots:
+        check_output_dir(Path(args.plots), option="--plots")
+    elif args.report:
+        rp = Path(args.report)
+        check_output_dir(rp.with_name(rp.stem + "_figures"), option="--report (its figures)")
     band = args.band
     from hyst_adaptive.analysis.analyze import DEFAULT_BAND
     band = DEFAULT_BAND if band is None else band
@@ -176,12 +187,14 @@ def cmd_replay(args) -> int:
     return 0
 
 
-def register(sub) -> None:
-    a = sub.add_parser(
-        "analyze", help="control metrics, fault recovery, verdicts and timing of recordings",
+def register(sub, add_command) -> None:
+    a = add_command(
+        sub, "analyze", "0 analysed (also a truncated recording, with a warning); 2 a file is "
+        "unreadable or not a recording, a bad option, or an output that cannot be written; "
+        "3 a run is not bounded",
+        help="control metrics, fault recovery, verdicts and timing of recordings",
         description="Analyse hyst_adaptive MCAP recordings (the scenario comes from the MCAP "
-                    "metadata). Exit status: 0 ok, 2 unreadable / not a recording, 3 a run is "
-                    "not bounded.")
+                    "metadata).")
     a.add_argument("bags", nargs="+", metavar="BAG", help="MCAP recording(s)")
     a.add_argument("--json", metavar="FILE", help="write the numbers as JSON ('-' = stdout)")
     a.add_argument("--plots", metavar="DIR", help="write PNG figures (Figs. 1-6, estimates, V, links)")
@@ -200,8 +213,10 @@ def register(sub) -> None:
     a.add_argument("--quiet", action="store_true", help="no progress output")
     a.set_defaults(func=cmd_analyze)
 
-    r = sub.add_parser(
-        "replay", help="republish a recording onto ROS 2 topics with /clock (sim time)",
+    r = add_command(
+        sub, "replay", "0 replayed; 2 not a readable recording, --rate <= 0, or rclpy missing; "
+        "130 Ctrl-C",
+        help="republish a recording onto ROS 2 topics with /clock (sim time)",
         description="Republish the recorded topics at --rate times real time, with /clock "
                     "carrying the recorded sample time; stops at the end unless --loop.")
     r.add_argument("bag", metavar="BAG", help="MCAP recording (give it before --topics)")

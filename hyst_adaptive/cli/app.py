@@ -48,6 +48,66 @@ def _load(path, dt=None, duration=None):
     return sc
 
 
+def available_memory() -> int | None:
+    """Bytes of memory the kernel says a new allocation can take without swapping
+    (MemAvailable), or None where that is not known."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+#: ``simulate`` holds its whole result in memory; it refuses a run whose arrays would take more
+#: than this share of the available memory (the summary and the recording need room too)
+MEMORY_SHARE = 0.5
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{n:.0f} B"
+        n /= 1024
+    return f"{n:.1f} PiB"
+
+
+def check_memory(sc, args) -> None:
+    """Refuse, before allocating, a run whose result arrays do not fit in memory: the message
+    names the option (or scenario field) that sets the length, with the estimate."""
+    from hyst_adaptive.core.config import ConfigError
+    from hyst_adaptive.core.simulator import result_bytes
+    need = result_bytes(sc)
+    avail = available_memory()
+    limit = None if avail is None else int(avail * MEMORY_SHARE)
+    if limit is None or need <= limit:
+        return
+    what = ("--duration" if args.duration is not None else "--dt" if args.dt is not None
+            else f"simulation.duration (in {args.config})")
+    raise ConfigError(
+        f"{what}: {sc.simulation.duration:g} s at dt = {sc.simulation.dt:g} s is "
+        f"{sc.simulation.steps:,} steps; simulate would hold about {_size(need)} of results in "
+        f"memory, more than it may use here ({_size(limit)}: {MEMORY_SHARE:.0%} of the "
+        f"{_size(avail)} available); shorten the run or use a longer dt")
+
+
+def _check_outputs(args, names=("out", "json")) -> None:
+    """Every output of a command checked before the run (a bad path must not cost the run):
+    files (``--out``, ``--json``, ``--report``) and the ``--plots`` directory."""
+    from hyst_adaptive.record import check_output, check_output_dir
+    for name in names:
+        target = getattr(args, name, None)
+        if target and target != "-":
+            check_output(Path(target), option=f"--{name}")
+    if getattr(args, "plots", None):
+        check_output_dir(Path(args.plots), option="--plots")
+
+
 def cmd_simulate(args) -> int:
     from hyst_adaptive.record import write_simulation
     from hyst_adaptive.core.simulator import simulate
@@ -55,8 +115,8 @@ def cmd_simulate(args) -> int:
     from hyst_adaptive.analysis.summary import format_summary, summarize
     sc = _load(args.config, args.dt, args.duration)
     out = Path(args.out) if args.out else None
-    if out is not None:
-        _check_writable(out)
+    _check_outputs(args)
+    check_memory(sc, args)
     print(f"simulate {sc.name}: n={sc.n}, m={sc.m}, p={sc.p}, dt={sc.simulation.dt:g} s, "
           f"{sc.simulation.duration:g} s, sign(z_n) -> {sc.controller.sign.mode}"
           + (f" (epsilon {sc.controller.sign.epsilon:g})" if sc.controller.sign.mode != "sign"
@@ -92,19 +152,50 @@ def cmd_check(args) -> int:
     return 0
 
 
-def _check_writable(path: Path) -> None:
-    """Directory exists, is writable (checked by creating a probe file), not a directory."""
-    from hyst_adaptive.record import check_output
-    check_output(path)
+def version_text() -> str:
+    """``hyst-adaptive --version``: the version and where the package was imported from (an
+    installed copy, e.g. colcon's install tree, or a source checkout)."""
+    import hyst_adaptive
+    return f"hyst-adaptive {hyst_adaptive.__version__} ({Path(hyst_adaptive.__file__).parent})"
+
+
+#: exit statuses, printed at the end of every --help (docs/analysis.md, docs/node_stack.md)
+EXIT_STATUS = {
+    "hyst-adaptive": "0 ok; 2 bad input (the message names the field or option); each command "
+                     "lists its own statuses in its --help",
+    "simulate": "0 the run is bounded; 2 bad input (scenario, option, an output path that "
+                "cannot be written, a run too large for memory); 3 the run is not bounded; "
+                "130 Ctrl-C",
+    "check": "0 the scenario is valid; 2 it is not (the message names the field)",
+}
+
+
+def exit_epilog(command: str) -> str:
+    return "exit status: " + EXIT_STATUS[command]
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--version", action="version", version=version_text(),
+                        help="print the version and the package location, and exit")
+
+
+def add_command(sub, name: str, exit_text: str, **kw) -> argparse.ArgumentParser:
+    """A subcommand with ``--version`` and its exit statuses in the --help epilog."""
+    EXIT_STATUS.setdefault(name, exit_text)
+    p = sub.add_parser(name, epilog=exit_epilog(name), **kw)
+    add_version(p)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hyst-adaptive",
         description="Adaptive failure compensation of hysteretic actuators: simulate, run and "
-                    "analyse the paper's control scheme.")
+                    "analyse the paper's control scheme.", epilog=exit_epilog("hyst-adaptive"))
+    add_version(p)
     sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("simulate", help="closed-loop simulation in one process")
+    s = add_command(sub, "simulate", EXIT_STATUS["simulate"],
+                    help="closed-loop simulation in one process")
     s.add_argument("config", help="scenario YAML (see config/)")
     s.add_argument("--out", help="write the run as MCAP (recording format v1)")
     s.add_argument("--plots", metavar="DIR", help="write PNG figures (paper Figs. 1-6) here")
@@ -113,13 +204,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", metavar="FILE", help="write the summary numbers as JSON")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     s.set_defaults(func=cmd_simulate)
-    c = sub.add_parser("check", help="validate a scenario and print it resolved")
-    c.add_argument("config")
+    c = add_command(sub, "check", EXIT_STATUS["check"],
+                    help="validate a scenario and print it resolved")
+    c.add_argument("config", help="scenario YAML")
     c.set_defaults(func=cmd_check)
     # the node stack (launch, inject, faults) and the analysis (analyze, replay); each module
     # imports its layer only inside the commands, so `simulate` starts without rclpy
-    cli_stack.register(sub)
-    cli_analysis.register(sub)
+    cli_stack.register(sub, add_command)
+    cli_analysis.register(sub, add_command)
     return p
 
 

@@ -34,15 +34,22 @@ def _node_params(items) -> dict:
         if not sep or not dot or not name:
             raise ConfigError(f"--param {item!r}: use NODE.NAME=VALUE, e.g. "
                               f"plant.real_time_factor=1.0")
-        import yaml
-        out.setdefault(node, {})[name] = yaml.safe_load(text)
+        from hyst_adaptive.core.config import yaml_load
+        out.setdefault(node, {})[name] = yaml_load(text, f"--param {item!r}")
     return out
 
 
 def cmd_launch(args) -> int:
+    from hyst_adaptive.record import check_output, check_output_dir
     from hyst_adaptive.stack.launcher import launch_stack
     _domain(args)
     out = Path(args.out) if args.out else None      # checked by launch_stack before any node
+    # the other outputs before any node too: a bad path must not cost the run
+    if args.json:
+        check_output(Path(args.json), option="--json")
+    for opt in ("plots", "log_dir"):
+        if getattr(args, opt):
+            check_output_dir(Path(getattr(args, opt)), option="--" + opt.replace("_", "-"))
     res = launch_stack(args.config, mode=args.mode, out=out, composed=args.composed,
                        executor=args.executor, duration=args.duration, dt=args.dt,
                        real_time_factor=args.real_time_factor,
@@ -85,13 +92,34 @@ def _format_health(h: dict) -> str:
     return "\n".join(lines)
 
 
+def _deprecated_loss(args) -> None:
+    """``--loss RHO`` was the effectiveness *kept* (so ``--loss 0.2`` lost 80 %): it is now
+    ``--rho``; the old spelling still works, with a one-line warning."""
+    if args.loss is not None:
+        print(f"hyst-adaptive inject: warning: --loss is deprecated; use --rho {args.loss:g} "
+              f"(rho = the effectiveness kept: u = rho v, so {args.loss:g} keeps "
+              f"{100 * args.loss:g} %)", file=sys.stderr)
+        args.rho = args.loss
+
+
+def _fault_text(e: dict) -> str:
+    """One accepted plan entry of ``~/list_faults`` ("events"), in words."""
+    what = (f"stuck at {e['u_stuck']:g} (rho = 0)" if e["kind"] == "stuck"
+            else f"partial loss, rho = {e['rho']:g} (u = {e['rho']:g} v)")
+    req = e.get("requested_time")
+    asked = f"requested for t = {req:g} s" if req is not None else "requested now"
+    return (f"actuator {e['actuator']} {what}; {asked}, takes effect at t = {e['time']:g} s "
+            f"(step {e['step']})")
+
+
 def cmd_inject(args) -> int:
     _domain(args)
+    _deprecated_loss(args)
     if args.link is not None:
         return _inject_link(args)
-    if args.actuator is None or not (args.stuck is not None or args.loss is not None
+    if args.actuator is None or not (args.stuck is not None or args.rho is not None
                                      or args.repair):
-        print("hyst-adaptive inject: give --actuator I with --stuck, --loss or --repair, or "
+        print("hyst-adaptive inject: give --actuator I with --stuck, --rho or --repair, or "
               "--link NAME with --drop/--delay/--outage/--clear", file=sys.stderr)
         return 2
     try:
@@ -101,22 +129,38 @@ def cmd_inject(args) -> int:
                 print(f"refused: actuator {args.actuator} does not exist (there are {m} "
                       f"actuators, numbered 1..{m})", file=sys.stderr)
                 return 1
-            accepted, reason = client.inject(args.actuator, args.stuck, args.loss, args.at,
-                                             args.repair)
+            accepted, reason = client.inject(args.actuator, args.stuck, args.rho, args.at,
+                                             args.repair, or_now=args.or_now)
             if not accepted:
                 print(f"refused: {reason}", file=sys.stderr)
                 return 1
-            row = client.list_faults()["actuators"][args.actuator - 1]
+            if reason:          # --or-now: the time had passed, injected now instead
+                print(f"hyst-adaptive inject: warning: {reason.split(';')[0]}; injected "
+                      f"now instead (--or-now)", file=sys.stderr)
+            health = client.list_faults()
     except TimeoutError as exc:
         print(f"hyst-adaptive inject: {exc}", file=sys.stderr)
         return 4
-    print(f"accepted: actuator {args.actuator} -> {row['state']}"
-          + (f" from t = {row['time']:g} s" if row["time"] is not None else ""))
+    # the accepted fault as the injector holds it (~/list_faults): effective time and values
+    i = args.actuator
+    row = health["actuators"][i - 1]
+    if args.repair:
+        print(f"accepted: actuator {i} repaired (test rig) -> {row['state']}; "
+              f"run at t = {health['t']:g} s")
+        return 0
+    entries = [e for e in health.get("events", []) if e["actuator"] == i
+               and e["source"] == "service" and e.get("repaired_step") is None]
+    if entries:
+        print(f"accepted: {_fault_text(entries[-1])}; run at t = {health['t']:g} s"
+              + ("" if row.get("in_effect") else " [pending]"))
+    else:                           # an injector without the entry list: its health row
+        print(f"accepted: actuator {i} -> {row['state']}"
+              + (f" from t = {row['time']:g} s" if row["time"] is not None else ""))
     return 0
 
 
 def _inject_link(args) -> int:
-    if args.actuator is not None or args.stuck is not None or args.loss is not None \
+    if args.actuator is not None or args.stuck is not None or args.rho is not None \
             or args.repair:
         print("hyst-adaptive inject: --link takes --drop/--delay/--outage/--clear, not actuator "
               "options", file=sys.stderr)
@@ -147,10 +191,14 @@ def _inject_link(args) -> int:
             except LinkError as exc:
                 print(f"refused: {exc}", file=sys.stderr)
                 return 1
-            accepted, reason = client.inject_link(args.link, drop, delay, duration, args.at)
+            accepted, reason = client.inject_link(args.link, drop, delay, duration, args.at,
+                                                  or_now=args.or_now)
             if not accepted:
                 print(f"refused: {reason}", file=sys.stderr)
                 return 1
+            if reason:
+                print(f"hyst-adaptive inject: warning: {reason.split(';')[0]}; injected "
+                      f"now instead (--or-now)", file=sys.stderr)
             rows = [r for r in client.list_faults().get("links", []) if r["link"] == args.link]
     except TimeoutError as exc:
         print(f"hyst-adaptive inject: {exc}", file=sys.stderr)
@@ -162,7 +210,8 @@ def _inject_link(args) -> int:
         print(f"accepted: link {args.link} -> "
               + ("outage" if r.get("outage") else f"drop {r.get('drop', 0):g}, delay "
                  f"{r.get('delay', 0) * 1e3:g} ms") + f" from t = {r['time']:g} s"
-              + (f" for {r['duration']:g} s" if "duration" in r else " to the end"))
+              + (f" for {r['duration']:g} s" if "duration" in r else " to the end")
+              + ("" if r.get("in_effect") else " [pending]"))
     return 0
 
 
@@ -177,8 +226,18 @@ def cmd_faults(args) -> int:
     return 0
 
 
-def register(sub) -> None:
-    la = sub.add_parser("launch", help="run a scenario through the ROS 2 node stack")
+LAUNCH_EXIT = ("0 complete and bounded; 1 a node died, or the start barrier failed; 2 bad "
+               "input (scenario, option, parameter, an output that cannot be written); 3 "
+               "completed, not bounded; 4 the recording could not be written; 124 --timeout "
+               "reached; 130 Ctrl-C")
+INJECT_EXIT = ("0 accepted (inject) / listed (faults); 1 refused, with the reason; 2 options "
+               "that do not go together, or a bad --domain-id; 4 no fault injector answered "
+               "within --timeout")
+
+
+def register(sub, add_command) -> None:
+    la = add_command(sub, "launch", LAUNCH_EXIT,
+                     help="run a scenario through the ROS 2 node stack")
     la.add_argument("config", help="scenario YAML (the same file simulate takes)")
     la.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                     help="lockstep (default): deterministic, equals simulate; realtime: every "
@@ -204,16 +263,21 @@ def register(sub) -> None:
                     "from the recording")
     la.set_defaults(func=cmd_launch)
 
-    inj = sub.add_parser("inject", help="inject an actuator or link fault into a running stack")
+    inj = add_command(sub, "inject", INJECT_EXIT,
+                      help="inject an actuator or link fault into a running stack")
     inj.add_argument("--actuator", type=int, help="actuator index (from 1)")
     g = inj.add_mutually_exclusive_group()
     g.add_argument("--stuck", type=float, metavar="VALUE", help="total failure: stuck at VALUE")
-    g.add_argument("--loss", type=float, metavar="RHO",
-                   help="partial loss of effectiveness: u = rho v (0 <= rho < 1)")
+    g.add_argument("--rho", type=float, metavar="RHO",
+                   help="partial loss of effectiveness: u = RHO v, RHO = the effectiveness "
+                        "kept (0 <= RHO < 1; --rho 0.2 loses 80 %%)")
+    g.add_argument("--loss", type=float, metavar="RHO", help="deprecated spelling of --rho")
     g.add_argument("--repair", action="store_true",
                    help="test rig only: repair (needs fault_injector allow_repair:=true)")
     inj.add_argument("--at", type=float, metavar="T", help="take effect at time T [s] "
-                     "(default: at once)")
+                     "(default: at once); a T that has passed is refused")
+    inj.add_argument("--or-now", action="store_true",
+                     help="if --at has already passed, inject now instead (with a warning)")
     inj.add_argument("--link", metavar="NAME", help="degrade a link instead: "
                      "plant_to_controller or controller_to_actuator_<i>")
     inj.add_argument("--drop", type=float, metavar="P", help="link: loss probability (0..1)")
@@ -228,7 +292,8 @@ def register(sub) -> None:
     inj.add_argument("--timeout", type=float, default=10.0)
     inj.set_defaults(func=cmd_inject)
 
-    fa = sub.add_parser("faults", help="list the health of every actuator of a running stack")
+    fa = add_command(sub, "faults", INJECT_EXIT,
+                     help="list the health of every actuator of a running stack")
     fa.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
     fa.add_argument("--node", default=INJECTOR, help="fault injector node (default %(default)s)")
     fa.add_argument("--timeout", type=float, default=10.0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ from hyst_adaptive.core.links import CommConfig, LinkError
 
 __all__ = [
     "ConfigError", "PlantConfig", "ActuatorConfig", "ControllerConfig", "SignConfig",
-    "RobustConfig", "SimulationConfig", "Scenario", "load_scenario",
+    "RobustConfig", "SimulationConfig", "Scenario", "load_scenario", "yaml_load",
 ]
 
 SIGN_MODES = ("sign", "tanh", "sat")
@@ -40,7 +41,15 @@ class ConfigError(ValueError):
 # ----------------------------------------------------------------------------- field helpers
 def _number(value, where: str, *, positive=False, nonneg=False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ConfigError(f"{where}: must be a number, got {value!r}")
+        hint = ""
+        if isinstance(value, str):
+            try:
+                float(value)
+            except ValueError:
+                pass
+            else:           # a number written as a string: quoted (docs/scenarios.md, "Numbers")
+                hint = " (a quoted string: write the number without quotes)"
+        raise ConfigError(f"{where}: must be a number, got {value!r}{hint}")
     try:
         value = float(value)
     except OverflowError:             # an int beyond the float range
@@ -548,17 +557,51 @@ class Scenario:
         return Scenario.from_dict(d)
 
 
+class _Loader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that also reads YAML 1.2 floats as numbers.
+
+    PyYAML implements YAML 1.1, whose float needs a dot and a signed exponent: ``1.0e12``,
+    ``1e-3`` and ``+1.5e3`` are strings there, so ``duration: 1.0e12`` was refused as "must be a
+    number, got '1.0e12'". This resolver runs after the built-in ones (integers, 1.1 floats,
+    booleans, dates, ...), so it only turns such strings into floats (docs/scenarios.md,
+    "Numbers")."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)?$"),
+    list("-+0123456789."))
+
+#: what a YAML parser may raise on arbitrary input besides YAMLError (a date such as
+#: 2001-13-45 raises ValueError from the timestamp constructor; deep nesting RecursionError)
+_YAML_ERRORS = (yaml.YAMLError, ValueError, TypeError, OverflowError, RecursionError)
+
+
+def yaml_load(text: str, where: str = "YAML"):
+    """Parse YAML text safely (``safe_load`` plus YAML 1.2 floats, ``_Loader``); any parser
+    error becomes a ConfigError naming ``where``."""
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except _YAML_ERRORS as exc:
+        raise ConfigError(f"{where}: not valid YAML: {exc}") from None
+
+
 def load_scenario(path) -> Scenario:
     """Read and validate a scenario YAML file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"cannot read scenario {path}: {exc.strerror}") from None
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        what = " (it is an MCAP recording)" if raw.startswith(b"\x89MCAP") else ""
+        raise ConfigError(f"{path}: not a scenario YAML file: byte {exc.start} "
+                          f"(0x{raw[exc.start]:02x}) is not UTF-8 text{what}") from None
+    if "\x00" in text:
+        raise ConfigError(f"{path}: not a scenario YAML file: it contains NUL bytes (binary)")
+    data = yaml_load(text, str(path))
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a scenario must be a YAML mapping")
     return Scenario.from_dict(data)

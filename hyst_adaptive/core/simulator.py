@@ -27,7 +27,7 @@ from hyst_adaptive.core.plant import StrictFeedbackPlant
 from hyst_adaptive.core.reference import Reference
 from hyst_adaptive.core.timebase import step_time, time_ns
 
-__all__ = ["ClosedLoop", "SimResult", "simulate", "DIVERGENCE_LIMIT"]
+__all__ = ["ClosedLoop", "SimResult", "simulate", "DIVERGENCE_LIMIT", "result_bytes"]
 
 #: A state or command beyond this magnitude counts as unbounded and stops the run.
 DIVERGENCE_LIMIT = 1e6
@@ -72,6 +72,16 @@ class ClosedLoop:
         self.x = np.array(scenario.plant.x0, dtype=float)
         self.dt = scenario.simulation.dt
         self.substeps = scenario.simulation.substeps
+
+
+def result_bytes(scenario: Scenario) -> int:
+    """Memory ``simulate`` allocates for its result before the first step: (N + 1) samples of
+    t, x (n), r (n + 1), z (n), u_c, u, v (m each), the estimates (p + m + 3), alpha (float64)
+    and the projection flag (1 byte). Callers check it against the machine before a run
+    (docs/scenarios.md, "simulation")."""
+    n, m, p = scenario.n, scenario.m, scenario.p
+    per_sample = 8 * (1 + n + (n + 1) + n + 3 * m + (p + m + 3) + 1) + 1
+    return (scenario.simulation.steps + 1) * per_sample
 
 
 def _bounded(x, uc, ctrl) -> bool:

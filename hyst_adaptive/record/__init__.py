@@ -22,7 +22,7 @@ from hyst_adaptive.record.topics import (CLOCK, DIAG_QOS, DIAGNOSTIC_ARRAY, END_
                                          TOPIC_REFERENCE, TOPIC_START, TOPIC_STATE,
                                          TOPIC_TRACKING_ERROR, Qos, actuator_topic,
                                          required_topics, signal_names, step_qos)
-from hyst_adaptive.record.writer import (RecordingWriter, check_output,
+from hyst_adaptive.record.writer import (RecordingWriter, check_output, check_output_dir,
                                          estimate_recording_bytes, write_simulation)
 
 __all__ = [
@@ -64,6 +64,7 @@ __all__ = [
     "actuator_topic",
     "cdr_stamp_ns",
     "check_output",
+    "check_output_dir",
     "clock_message",
     "decode_checked",
     "diagnostic_array",

@@ -34,7 +34,8 @@ from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_N
                                          TOPIC_STATE, TOPIC_TRACKING_ERROR, actuator_topic,
                                          signal_names)
 
-__all__ = ["RecordingWriter", "write_simulation", "check_output", "estimate_recording_bytes",
+__all__ = ["RecordingWriter", "write_simulation", "check_output", "check_output_dir",
+           "estimate_recording_bytes",
            "BYTES_PER_MESSAGE", "RECORDING_OVERHEAD", "WRITE_FAILED"]
 
 #: exit status of the recorder, and of ``launch``, when writing the recording failed mid-run
@@ -250,4 +251,22 @@ def check_output(path, need: int | None = None, option: str = "--out") -> Path:
             raise ConfigError(f"{option}: not enough free space for {path}: the recording "
                               f"needs about {need / 1e6:.1f} MB, {parent} has "
                               f"{free / 1e6:.1f} MB free")
+    return path
+
+
+def check_output_dir(path, option: str = "--plots") -> Path:
+    """Check before a run that ``path`` is, or can be made, a writable directory (the figures
+    go there after the run, so a bad path must not cost the whole run). Raises ConfigError
+    naming the option, the path and the reason; creates nothing."""
+    path = Path(path).resolve()
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{option}: {path} is a file, not a directory")
+    up = path
+    while not up.exists() and up != up.parent:
+        up = up.parent
+    if not up.is_dir():
+        raise ConfigError(f"{option}: cannot make the directory {path}: {up} is not a directory")
+    if not os.access(up, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option}: cannot write in {up}: permission denied"
+                          + ("" if up == path else f" (to make {path})"))
     return path

@@ -8,10 +8,13 @@ import itertools
 import json
 import os
 
-__all__ = ["INJECTOR", "InjectorClient", "fault_parameters", "link_parameters", "inject",
-           "list_faults"]
+__all__ = ["INJECTOR", "PAST_AT", "InjectorClient", "fault_parameters", "link_parameters",
+           "inject", "list_faults"]
 
 INJECTOR = "/fault_injector"
+#: the words of the injector's refusal of a requested time that has already passed
+#: (fault_injector_node ``_refuse_past``); ``inject(..., or_now=True)`` falls back to "now" on it
+PAST_AT = "is in the past"
 _ids = itertools.count()
 
 
@@ -68,38 +71,46 @@ class InjectorClient:
         """An idempotent call (resent until answered or ``timeout``)."""
         return self._call(self._client(srv_type, name), request, lambda: None)
 
-    def _matches(self, actuator, stuck, loss, repair) -> bool:
+    def _matches(self, actuator, stuck, rho, repair) -> bool:
         row = self.list_faults()["actuators"][actuator - 1]
         if repair:
             return row["state"] == "normal"
         if stuck is not None:
             return row["state"] == "stuck" and row["u_stuck"] == stuck and \
                 row["source"] == "service"
-        return row["state"] == "loss" and row["rho"] == loss and row["source"] == "service"
+        return row["state"] == "loss" and row["rho"] == rho and row["source"] == "service"
 
-    def inject(self, actuator: int, stuck=None, loss=None, at=None,
-               repair=False) -> tuple[bool, str]:
-        """One atomic SetParametersAtomically call: (accepted, reason).
+    def inject(self, actuator: int, stuck=None, rho=None, at=None,
+               repair=False, or_now: bool = False) -> tuple[bool, str]:
+        """One atomic SetParametersAtomically call: (accepted, reason). ``rho`` is the
+        effectiveness kept (eq. 4: u = rho v).
 
         Not idempotent: an unanswered request is resent only if it did not take effect
-        (checked with ~/list_faults)."""
+        (checked with ~/list_faults). ``or_now``: if the injector refuses ``at`` because that
+        time has passed, request the fault for now instead; the reason then carries the
+        refusal (accepted, "<refusal>")."""
         from rcl_interfaces.msg import SetParametersResult
         from rcl_interfaces.srv import SetParametersAtomically
         req = SetParametersAtomically.Request()
-        req.parameters = fault_parameters(actuator, stuck, loss, at, repair)
+        req.parameters = fault_parameters(actuator, stuck, rho, at, repair)
         cli = self._client(SetParametersAtomically, "set_parameters_atomically")
 
         def resend():
-            if self._matches(actuator, stuck, loss, repair):
+            if self._matches(actuator, stuck, rho, repair):
                 return SetParametersAtomically.Response(
                     result=SetParametersResult(successful=True))
             return None
         resp = self._call(cli, req, resend)
-        return bool(resp.result.successful), resp.result.reason
+        ok, reason = bool(resp.result.successful), resp.result.reason
+        if not ok and or_now and at is not None and PAST_AT in reason:
+            ok, again = self.inject(actuator, stuck, rho, None, repair)
+            return ok, (reason if ok else again)
+        return ok, reason
 
     def inject_link(self, link: str, drop: float, delay: float, duration=None,
-                    at=None) -> tuple[bool, str]:
-        """A link fault request (drop = delay = 0 clears the link): (accepted, reason)."""
+                    at=None, or_now: bool = False) -> tuple[bool, str]:
+        """A link fault request (drop = delay = 0 clears the link): (accepted, reason);
+        ``or_now`` as for ``inject``."""
         from rcl_interfaces.msg import SetParametersResult
         from rcl_interfaces.srv import SetParametersAtomically
         req = SetParametersAtomically.Request()
@@ -117,7 +128,11 @@ class InjectorClient:
             return (SetParametersAtomically.Response(result=SetParametersResult(successful=True))
                     if done else None)
         resp = self._call(cli, req, resend)
-        return bool(resp.result.successful), resp.result.reason
+        ok, reason = bool(resp.result.successful), resp.result.reason
+        if not ok and or_now and at is not None and PAST_AT in reason:
+            ok, again = self.inject_link(link, drop, delay, duration, None)
+            return ok, (reason if ok else again)
+        return ok, reason
 
     def list_faults(self) -> dict:
         from std_srvs.srv import Trigger
@@ -136,7 +151,7 @@ class InjectorClient:
         self.close()
 
 
-def fault_parameters(actuator: int, stuck=None, loss=None, at=None, repair=False) -> list:
+def fault_parameters(actuator: int, stuck=None, rho=None, at=None, repair=False) -> list:
     """The injector parameters of one request (see FaultInjectorNode)."""
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 
@@ -145,7 +160,7 @@ def fault_parameters(actuator: int, stuck=None, loss=None, at=None, repair=False
             type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
     if repair:
         return [dbl("rho", 1.0)]
-    params = [dbl("stuck", stuck)] if stuck is not None else [dbl("rho", loss)]
+    params = [dbl("stuck", stuck)] if stuck is not None else [dbl("rho", rho)]
     if at is not None:
         params.append(dbl("at", at))
     return params
@@ -166,10 +181,10 @@ def link_parameters(link: str, drop: float, delay: float, duration=None, at=None
     return params
 
 
-def inject(actuator: int, stuck=None, loss=None, at=None, repair=False, timeout=10.0,
+def inject(actuator: int, stuck=None, rho=None, at=None, repair=False, timeout=10.0,
            node=INJECTOR) -> tuple[bool, str]:
     with InjectorClient(node, timeout) as c:
-        return c.inject(actuator, stuck, loss, at, repair)
+        return c.inject(actuator, stuck, rho, at, repair)
 
 
 def list_faults(timeout=10.0, node=INJECTOR) -> dict:

@@ -52,6 +52,7 @@ from hyst_adaptive.core.links import (MAX_DELAY, LinkBook, LinkError, LinkFault,
 from hyst_adaptive.core.timebase import step_time, time_ns
 from hyst_adaptive.stack import messages as M
 from hyst_adaptive.stack.base import ERROR, OK, WARN, StackNode, run_node
+from hyst_adaptive.stack.client import PAST_AT
 from hyst_adaptive.stack.params import declare, ok, refuse
 
 __all__ = ["FaultInjectorNode", "main"]
@@ -250,11 +251,25 @@ class FaultInjectorNode(StackNode):
         if stuck is None:
             stuck = 0.0
         now = self.now_s()
+        self._refuse_past(f"actuator_{i}.at", at)
         t = now if at < 0 else at
         if t > self.duration + _EPS:
             raise FaultError(f"t = {t:g} s is after the end of the run ({self.duration:g} s)")
         fault = Fault(i, float(max(t, now)), float(rho), float(stuck), "service")
         return ("fault", fault, float(t if at >= 0 else now))
+
+    def _refuse_past(self, name: str, at: float) -> None:
+        """A requested time that has already passed is refused, naming both times, rather than
+        silently moved to "now" (docs/node_stack.md, "What is accepted"). The run's time is the
+        latest /clock sample in lockstep (a time between it and the release horizon is still
+        ahead of the loop: it takes effect at the first unreleased sample) and the run time in
+        realtime."""
+        if at < 0:
+            return
+        current = (max(self.k_now, 0) * self.dt if self.lockstep else self.now_s())
+        if at < current - _EPS:
+            raise FaultError(f"{name} = {at:g} s {PAST_AT}: the run is at t = {current:g} s; "
+                             f"give a later time, or leave {name} unset (-1) for now")
 
     def _link_request(self, link_groups: dict):
         """Apply link fault requests (all or nothing) to the LinkBook; refuse with the reason."""
@@ -275,6 +290,10 @@ class FaultInjectorNode(StackNode):
                     cleared = book.clear(link, now)
                     done.append(("cleared", link, cleared))
                     continue
+                try:
+                    self._refuse_past(f"{link}.at", at)
+                except FaultError as exc:
+                    raise LinkError(str(exc)) from None
                 t = now if at < 0 else at
                 if t > self.duration + _EPS:
                     raise LinkError(f"{link}: t = {t:g} s is after the end of the run "

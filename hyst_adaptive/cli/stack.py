@@ -102,12 +102,13 @@ def _deprecated_loss(args) -> None:
         args.rho = args.loss
 
 
-def _fault_text(e: dict) -> str:
-    """One accepted plan entry of ``~/list_faults`` ("events"), in words."""
+def _fault_text(e: dict, now: bool) -> str:
+    """One accepted plan entry of ``~/list_faults`` ("events"), in words; ``now``: requested
+    without a time (its requested time is then the injector's "now")."""
     what = (f"stuck at {e['u_stuck']:g} (rho = 0)" if e["kind"] == "stuck"
             else f"partial loss, rho = {e['rho']:g} (u = {e['rho']:g} v)")
     req = e.get("requested_time")
-    asked = f"requested for t = {req:g} s" if req is not None else "requested now"
+    asked = ("requested now" if now or req is None else f"requested for t = {req:g} s")
     return (f"actuator {e['actuator']} {what}; {asked}, takes effect at t = {e['time']:g} s "
             f"(step {e['step']})")
 
@@ -151,7 +152,8 @@ def cmd_inject(args) -> int:
     entries = [e for e in health.get("events", []) if e["actuator"] == i
                and e["source"] == "service" and e.get("repaired_step") is None]
     if entries:
-        print(f"accepted: {_fault_text(entries[-1])}; run at t = {health['t']:g} s"
+        now = args.at is None or bool(reason)
+        print(f"accepted: {_fault_text(entries[-1], now)}; run at t = {health['t']:g} s"
               + ("" if row.get("in_effect") else " [pending]"))
     else:                           # an injector without the entry list: its health row
         print(f"accepted: actuator {i} -> {row['state']}"

@@ -187,6 +187,42 @@ def cmd_replay(args) -> int:
     return 0
 
 
+def _shape(source) -> tuple[int, int, int]:
+    """(n, m, p) of a scenario YAML or of a recording's scenario."""
+    from hyst_adaptive.core.config import Scenario, load_scenario
+    path = Path(source)
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(8)
+    except OSError as exc:
+        from hyst_adaptive.core.config import ConfigError
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from None
+    if magic == b"\x89MCAP0\r\n":
+        from hyst_adaptive.record import RecordingError, read_recording
+        try:
+            sc = Scenario.from_dict(read_recording(path).scenario_dict)
+        except ValueError as exc:
+            raise RecordingError(str(exc)) from None
+    else:
+        sc = load_scenario(path)
+    return sc.n, sc.m, sc.p
+
+
+def cmd_foxglove_layout(args) -> int:
+    from hyst_adaptive.analysis.layout import PAPER_SHAPE, foxglove_layout
+    shape = _shape(args.source) if args.source else PAPER_SHAPE
+    text = foxglove_layout(*shape)
+    if args.out:
+        from hyst_adaptive.record import check_output
+        check_output(Path(args.out), option="--out")
+        Path(args.out).write_text(text)
+        print(f"foxglove layout for n={shape[0]}, m={shape[1]}, p={shape[2]}: {args.out}",
+              file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def register(sub, add_command) -> None:
     a = add_command(
         sub, "analyze", "0 analysed (also a truncated recording, with a warning); 2 a file is "
@@ -233,3 +269,14 @@ def register(sub, add_command) -> None:
                    help="give up waiting for subscribers after S seconds (default 5)")
     r.add_argument("--quiet", action="store_true", help="no progress or summary output")
     r.set_defaults(func=cmd_replay)
+
+    fl = add_command(
+        sub, "foxglove-layout", "0 written; 2 an unreadable scenario or recording, or an output "
+        "that cannot be written",
+        help="write a Foxglove layout (plots of z1, u_c, u and the estimates)",
+        description="A Foxglove layout for the shape (n, m, p) of a scenario or recording "
+                    "(default: the paper's, as shipped in foxglove/hyst_adaptive_layout.json).")
+    fl.add_argument("source", nargs="?", metavar="SCENARIO_OR_BAG",
+                    help="scenario YAML or MCAP recording whose shape to use")
+    fl.add_argument("--out", metavar="FILE", help="write here (default: stdout)")
+    fl.set_defaults(func=cmd_foxglove_layout)

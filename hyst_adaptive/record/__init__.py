@@ -5,14 +5,14 @@ The public names of the submodules are importable from here.
 """
 from hyst_adaptive.record.cdr import (REJECT_REASONS, InputCheck, JointStateEncoder,
                                       RejectedInput, cdr_stamp_ns, clock_message,
-                                      decode_checked, joint_state, msgdef, parse_joint_state,
-                                      typestore)
+                                      decode_checked, joint_state, msgdef,
+                                      parse_diagnostic_array, parse_joint_state, typestore)
 from hyst_adaptive.record.events import (Status, diagnostic_array, fault_event_from_values,
                                          fault_event_status, fault_event_values,
                                          link_event_from_values, link_event_status,
                                          link_event_values, plan_from_statuses, plan_statuses)
-from hyst_adaptive.record.reader import (RawMessages, Recording, RecordingError, TopicData,
-                                         read_raw_messages, read_recording)
+from hyst_adaptive.record.reader import (ABSOLUTE_NS, RawMessages, Recording, RecordingError,
+                                         TopicData, read_raw_messages, read_recording)
 from hyst_adaptive.record.topics import (CLOCK, DIAG_QOS, DIAGNOSTIC_ARRAY, END_METADATA_NAME,
                                          EVENT_TOPICS, EVENTS_QOS, FORMAT_VERSION, JOINT_STATE,
                                          LATCHED_QOS, LATEST_QOS, LOCKSTEP_QOS, METADATA_NAME,
@@ -21,11 +21,13 @@ from hyst_adaptive.record.topics import (CLOCK, DIAG_QOS, DIAGNOSTIC_ARRAY, END_
                                          TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, TOPIC_PLAN,
                                          TOPIC_REFERENCE, TOPIC_START, TOPIC_STATE,
                                          TOPIC_TRACKING_ERROR, Qos, actuator_topic,
-                                         required_topics, signal_names, step_qos)
+                                         required_topics, signal_names, step_qos, topic_qos)
+from hyst_adaptive.record.qos import offered_qos_profiles, parse_offered_qos_profiles
 from hyst_adaptive.record.writer import (RecordingWriter, check_output, check_output_dir,
                                          estimate_recording_bytes, write_simulation)
 
 __all__ = [
+    "ABSOLUTE_NS",
     "CLOCK",
     "DIAGNOSTIC_ARRAY",
     "DIAG_QOS",
@@ -85,6 +87,10 @@ __all__ = [
     "required_topics",
     "signal_names",
     "step_qos",
+    "topic_qos",
+    "offered_qos_profiles",
+    "parse_offered_qos_profiles",
+    "parse_diagnostic_array",
     "typestore",
     "write_simulation",
 ]

@@ -36,8 +36,10 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 from hyst_adaptive.record.cdr import (RejectedInput, joint_state_layout, parse_diagnostic_array,
                                      parse_joint_state)
 from hyst_adaptive.record.events import fault_event_from_values, link_event_from_values
+from hyst_adaptive.record.qos import QOS_KEY, parse_offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE,
-                                         METADATA_NAME, TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS)
+                                         METADATA_NAME, TOPIC_CLOCK, TOPIC_FAULT_EVENTS,
+                                         TOPIC_LINK_EVENTS, TOPIC_START, TOPIC_STATE, Qos)
 
 
 class RecordingError(ValueError):
@@ -51,7 +53,11 @@ except ImportError:                            # pragma: no cover
         pass
 
 __all__ = ["MAGIC", "TopicData", "Recording", "read_recording", "RecordingError", "RawMessages",
-           "read_raw_messages"]
+           "read_raw_messages", "ABSOLUTE_NS"]
+
+#: a time column at or beyond this many nanoseconds (~1973) holds absolute (ROS, wall-clock)
+#: times, not times since the run's start: no run is that long (durations are < 1e7 s)
+ABSOLUTE_NS = 10 ** 17
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -79,6 +85,8 @@ class TopicData:
     names: list = field(default_factory=list)
     values: np.ndarray | None = None   # float64 (count, len(names)) for JointState
     irregular: int = 0                 # messages decoded one by one (layout differed)
+    #: what the publishers offered (channel metadata ``offered_qos_profiles``), if recorded
+    offered_qos: Qos | None = None
 
     @property
     def count(self) -> int:
@@ -116,6 +124,8 @@ class Recording:
     truncation: dict | None = None     # {offset, file_size, reason, last_log_time_s}
     other_metadata: dict = field(default_factory=dict)
     message_count: int = 0
+    #: the absolute time [ns] subtracted from absolute time columns (0: times were relative)
+    time_origin_ns: int = 0
 
     @property
     def scenario_dict(self) -> dict:
@@ -148,8 +158,9 @@ class Recording:
 class _Channel:
     """Accumulates the decoded columns of one channel chunk by chunk."""
 
-    def __init__(self, topic: str, datatype: str):
+    def __init__(self, topic: str, datatype: str, qos: Qos | None = None):
         self.topic, self.datatype = topic, datatype
+        self.qos = qos
         self.log, self.pub, self.stamp, self.vals = [], [], [], []
         self.names: list | None = None
         self.layout: tuple | None = None       # (length, template bytes, pos_off, npos)
@@ -232,8 +243,8 @@ class _Channel:
             if a is not None:
                 a.flags.writeable = False
         return TopicData(topic=self.topic, datatype=self.datatype, log_ns=log,
-                            publish_ns=pub, stamp_ns=stamp, names=list(self.names or []),
-                            values=vals, irregular=self.irregular)
+                         publish_ns=pub, stamp_ns=stamp, names=list(self.names or []),
+                         values=vals, irregular=self.irregular, offered_qos=self.qos)
 
 
 class _Records:
@@ -288,7 +299,9 @@ class _Records:
             self.schemas[rec.id] = rec.name
         elif t is Channel:
             if rec.id not in self.channels:     # the summary repeats the channels
-                self.channels[rec.id] = _Channel(rec.topic, self.schemas.get(rec.schema_id, ""))
+                self.channels[rec.id] = _Channel(
+                    rec.topic, self.schemas.get(rec.schema_id, ""),
+                    parse_offered_qos_profiles((rec.metadata or {}).get(QOS_KEY)))
         elif t is Metadata:
             self.metadata[rec.name] = dict(rec.metadata)
         elif t is DataEnd:
@@ -374,10 +387,15 @@ class _Records:
         return size
 
 
-def _parse_events(ch: _Channel, from_values=fault_event_from_values) -> list:
+def _parse_events(ch: _Channel, from_values=fault_event_from_values, origin: int = 0) -> list:
     events = []
     for lg, _pb, data in ch.raw:
         t, statuses = parse_diagnostic_array(data)
+        if origin and t * 1e9 >= ABSOLUTE_NS:
+            sec, nsec = struct.unpack_from("<iI", data, 4)
+            t = (sec * 1_000_000_000 + nsec - origin) * 1e-9
+        if origin and lg >= ABSOLUTE_NS:
+            lg -= origin
         for level, _name, message, _hw, kvs in statuses:
             ev = from_values(dict(kvs))
             ev["t"] = t
@@ -386,6 +404,49 @@ def _parse_events(ch: _Channel, from_values=fault_event_from_values) -> list:
             ev["message"] = message
             events.append(ev)
     return events
+
+
+def _time_origin(topics: dict, end: dict | None) -> int:
+    """The absolute time of the run's t = 0 when a recording carries absolute times (ROS time
+    stamps in realtime), else 0. From, in order: the recorded /stack/start (its value is the
+    wall time of t = 0), the end record's ``epoch_ns``, or the first /clock or /plant/state
+    stamp (the plant's first sample, t = 0 up to a tick). Relative recordings (simulate,
+    lockstep, realtime stamped with run time) give 0 and are read unchanged."""
+    start = topics.get(TOPIC_START)
+    if start is not None and start.count and start.stamp_ns is not None \
+            and int(start.stamp_ns[-1]) >= ABSOLUTE_NS:
+        return int(start.stamp_ns[-1])
+    try:
+        epoch = int((end or {}).get("epoch_ns", 0))
+    except (TypeError, ValueError):
+        epoch = 0
+    if epoch >= ABSOLUTE_NS:
+        return epoch
+    for topic in (TOPIC_CLOCK, TOPIC_STATE):
+        tc = topics.get(topic)
+        if tc is not None and tc.count and tc.stamp_ns is not None \
+                and int(tc.stamp_ns.min()) >= ABSOLUTE_NS:
+            return int(tc.stamp_ns.min())
+    return 0
+
+
+def _shifted(tc: TopicData, origin: int) -> TopicData:
+    """``tc`` with each absolute time column moved to the run's time axis (t = 0 at ``origin``);
+    relative columns stay (a recorder's receive time may be relative while stamps are not)."""
+    done: dict = {}
+
+    def shift(a):
+        if a is None or not a.size or int(a.min()) < ABSOLUTE_NS:
+            return a
+        if id(a) not in done:
+            b = a - origin
+            b.flags.writeable = False
+            done[id(a)] = b
+        return done[id(a)]
+    return TopicData(topic=tc.topic, datatype=tc.datatype, log_ns=shift(tc.log_ns),
+                     publish_ns=shift(tc.publish_ns), stamp_ns=shift(tc.stamp_ns),
+                     names=tc.names, values=tc.values, irregular=tc.irregular,
+                     offered_qos=tc.offered_qos)
 
 
 def _recording_path(path) -> Path:
@@ -418,17 +479,24 @@ def read_recording(path, progress: Callable[[int, int], None] | None = None,
     topics, events, link_events = {}, [], []
     try:
         for c in sc.channels.values():
-            if c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_FAULT_EVENTS:
-                events = _parse_events(c)
-            elif c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_LINK_EVENTS:
-                link_events = _parse_events(c, link_event_from_values)
             topics[c.topic] = c.finish()
+        origin = _time_origin(topics, sc.metadata.get(END_METADATA_NAME))
+        if origin:
+            topics = {t: _shifted(tc, origin) for t, tc in topics.items()}
+        for c in sc.channels.values():
+            if c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_FAULT_EVENTS:
+                events = _parse_events(c, origin=origin)
+            elif c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_LINK_EVENTS:
+                link_events = _parse_events(c, link_event_from_values, origin)
     except (struct.error, UnicodeDecodeError, IndexError) as exc:
         raise RecordingError(f"{path}: malformed message ({exc})") from None
     trunc = None
     if sc.truncation is not None:
+        last = sc.last_log
+        if last is not None and origin and last >= ABSOLUTE_NS:
+            last -= origin
         trunc = dict(sc.truncation, file_size=size,
-                     last_log_time_s=None if sc.last_log is None else sc.last_log * 1e-9,
+                     last_log_time_s=None if last is None else last * 1e-9,
                      messages_read=sc.message_count, data_section_complete=sc.data_end)
     return Recording(
         path=path, file_size=size, metadata=dict(meta or {}),
@@ -437,7 +505,7 @@ def read_recording(path, progress: Callable[[int, int], None] | None = None,
         truncated=trunc is not None, truncation=trunc,
         other_metadata={k: v for k, v in sc.metadata.items()
                         if k not in (METADATA_NAME, END_METADATA_NAME)},
-        message_count=sc.message_count)
+        message_count=sc.message_count, time_origin_ns=origin)
 
 
 @dataclass
@@ -450,6 +518,8 @@ class RawMessages:
     types: dict
     messages: list
     truncation: dict | None
+    #: {topic: Qos offered when it was recorded (None: the file does not say)}
+    qos: dict = field(default_factory=dict)
 
 
 class _RawRecords(_Records):
@@ -488,5 +558,6 @@ def read_raw_messages(path, topics=None, require_hyst: bool = True) -> RawMessag
     trunc = None if sc.truncation is None else dict(
         sc.truncation, file_size=size,
         last_log_time_s=None if sc.last_log is None else sc.last_log * 1e-9)
+    qos = {c.topic: c.qos for c in sc.channels.values() if c.topic in types}
     return RawMessages(path=path, metadata=dict(meta or {}), types=types, messages=sc.raw,
-                       truncation=trunc)
+                       truncation=trunc, qos=qos)

@@ -17,7 +17,7 @@ __all__ = [
     "TOPIC_ESTIMATES", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "TOPIC_PLAN", "TOPIC_START",
     "TOPIC_DIAGNOSTICS", "EVENT_TOPICS", "JOINT_STATE", "CLOCK", "DIAGNOSTIC_ARRAY",
     "actuator_topic", "signal_names", "required_topics", "Qos", "STEP_QOS", "LOCKSTEP_QOS",
-    "LATEST_QOS", "LATCHED_QOS", "EVENTS_QOS", "DIAG_QOS", "step_qos",
+    "LATEST_QOS", "LATCHED_QOS", "EVENTS_QOS", "DIAG_QOS", "step_qos", "topic_qos",
 ]
 
 FORMAT_VERSION = "1"
@@ -108,3 +108,16 @@ DIAG_QOS = Qos(depth=100)
 def step_qos(lockstep: bool) -> Qos:
     """Per-sample topics: keep_all in lockstep, deep keep_last (never blocking) in realtime."""
     return LOCKSTEP_QOS if lockstep else STEP_QOS
+
+
+def topic_qos(topic: str, mode: str) -> Qos:
+    """What the stack's publisher of ``topic`` offers in ``mode`` (lockstep, realtime; a
+    ``simulate`` recording counts as lockstep): written into every recording's channel
+    (record/qos.py) so that ROS tools replay it with the same latching and reliability."""
+    if topic in (TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS):
+        return EVENTS_QOS
+    if topic in (TOPIC_PLAN, TOPIC_START):
+        return LATCHED_QOS
+    if topic == TOPIC_DIAGNOSTICS:
+        return DIAG_QOS
+    return step_qos(mode != "realtime")

@@ -27,12 +27,13 @@ from hyst_adaptive.core.timebase import time_ns
 from hyst_adaptive.record.cdr import JointStateEncoder, clock_message, msgdef, typestore
 from hyst_adaptive.record.events import (diagnostic_array, fault_event_status,
                                          link_event_status)
+from hyst_adaptive.record.qos import QOS_KEY, offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME,
                                          FORMAT_VERSION, JOINT_STATE, METADATA_NAME,
                                          TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
                                          TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, TOPIC_REFERENCE,
                                          TOPIC_STATE, TOPIC_TRACKING_ERROR, actuator_topic,
-                                         signal_names)
+                                         signal_names, topic_qos)
 
 __all__ = ["RecordingWriter", "write_simulation", "check_output", "check_output_dir",
            "estimate_recording_bytes",
@@ -50,7 +51,11 @@ RECORDING_OVERHEAD = 1 << 20
 
 
 class RecordingWriter:
-    """Writes a recording: messages as dicts (encoded here) or as CDR bytes (from rclpy)."""
+    """Writes a recording: messages as dicts (encoded here) or as CDR bytes (from rclpy).
+
+    Every channel carries the QoS its publishers offer (``offered_qos_profiles``, rosbag2's
+    form, record/qos.py) for the run's ``mode`` (``extra["mode"]``: lockstep, realtime or
+    simulate)."""
 
     def __init__(self, path, scenario_dict: dict, source: str, extra: dict | None = None,
                  chunk_size: int = 1 << 20):
@@ -67,6 +72,7 @@ class RecordingWriter:
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(),
                 "tool_version": __version__}
         meta.update({k: str(v) for k, v in (extra or {}).items()})
+        self.mode = str((extra or {}).get("mode", "lockstep"))
         self._w.add_metadata(METADATA_NAME, meta)
         self._closed = False
         # what sync() last handed to the OS, on a record boundary: a failed write is cut back to it
@@ -83,7 +89,8 @@ class RecordingWriter:
                 sid = self._w.register_schema(datatype, SchemaEncoding.ROS2,
                                               msgdef(datatype).encode())
                 self._schemas[datatype] = sid
-            ch = self._w.register_channel(topic, MessageEncoding.CDR, sid)
+            ch = self._w.register_channel(topic, MessageEncoding.CDR, sid, metadata={
+                QOS_KEY: offered_qos_profiles(topic_qos(topic, self.mode))})
             self._channels[topic] = ch
         return ch
 

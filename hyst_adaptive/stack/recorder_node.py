@@ -40,7 +40,7 @@ from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
@@ -57,6 +57,9 @@ __all__ = ["RecorderNode", "main", "WRITE_FAILED"]
 
 class RecorderNode(StackNode):
     role = "recorder"
+    #: the recorder ends itself when the recording is complete (``exit_when_complete``), not
+    #: through the base class's ``exit_when_finished``
+    exits_when_finished = False
 
     def __init__(self, **kw):
         super().__init__("recorder", **kw)
@@ -146,10 +149,12 @@ class RecorderNode(StackNode):
             DiagnosticArray, R.TOPIC_LINK_EVENTS, self._writer_cb(
                 R.TOPIC_LINK_EVENTS, R.DIAGNOSTIC_ARRAY, event=True), M.EVENTS_QOS, raw=True))
         self._diag_write = self._writer_cb(R.TOPIC_DIAGNOSTICS, R.DIAGNOSTIC_ARRAY)
+        self._start_write = self._writer_cb(R.TOPIC_START, R.CLOCK)
         self.diag_sub = self.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS,
                                                  self._on_diagnostics, M.DIAG_QOS, raw=True)
+        self._plan_write = self._writer_cb(R.TOPIC_PLAN, R.DIAGNOSTIC_ARRAY)
         self.plan_sub = self.create_subscription(DiagnosticArray, R.TOPIC_PLAN, self._on_plan,
-                                                 M.LATCHED_QOS)
+                                                 M.LATCHED_QOS, raw=True)
         self._plan = None                  # the injector's FaultPlan (events to expect)
         self._timer = self.create_timer(0.05, self._check_done, clock=self._wall)
 
@@ -258,7 +263,19 @@ class RecorderNode(StackNode):
                     d = v.get("diverged_at", "none")
                     self.diverged_at = None if d == "none" else float(d)
 
-    def _on_plan(self, msg: DiagnosticArray) -> None:
+    def on_start(self) -> None:
+        """The run's start goes into the file too (/stack/start: the wall time of t = 0 in
+        realtime, 0 in lockstep), so a reader can put absolute (ROS time) stamps on the run's
+        time axis (docs/recording.md, "Times")."""
+        super().on_start()
+        msg = ClockMsg()
+        M.set_time(msg.clock, self.epoch_ns or 0)
+        self._start_write(serialize_message(msg))
+
+    def _on_plan(self, data: bytes) -> None:
+        # recorded too (latched on replay, docs/recording.md "Topics"): the plan in force
+        self._plan_write(data)
+        msg = deserialize_message(data, DiagnosticArray)
         self._plan = R.plan_from_statuses(M.statuses_of(msg), self.scenario.m, self.dt)[0]
 
     def _step_subscription(self, typ, topic: str, cb):
@@ -324,14 +341,15 @@ class RecorderNode(StackNode):
         else:
             self.set_state("finished", OK, f"recording complete: {self.output} "
                            f"({self.writer.count} messages)")
-        self.get_logger().info(self.detail)
         if self.exit_when_complete and not self.done.done():
             self.done.set_result(0)
 
     def _drop_record(self) -> dict:
+        """What every end record carries: the drop counts, and the run's t = 0 (``epoch_ns``:
+        wall time in realtime, 0 in lockstep; docs/recording.md, "End record")."""
         return {"received_messages": self.received, "dropped_messages": self.dropped,
                 "dropped_by_topic": json.dumps(self.dropped_by_topic, sort_keys=True),
-                "queue_limit": self.queue_limit}
+                "queue_limit": self.queue_limit, "epoch_ns": self.epoch_ns or 0}
 
     def _drain(self) -> None:
         """Let the writer thread write what is queued (for up to ``close_timeout`` s), then stop

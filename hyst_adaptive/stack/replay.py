@@ -6,9 +6,14 @@ order, paced so that log time advances ``rate`` times faster than wall time. ``/
 it has them, otherwise one Clock per distinct log time, published before the messages of that
 time. Subscribers using ``use_sim_time`` therefore see the recorded time line.
 
-QoS: reliable, keep-last 1000 (the node stack's step QoS) for the data topics; /faults/events
-transient-local (late joiners still see the faults); /clock reliable keep-last 1000 (compatible
-with rclpy's best-effort time-source subscription).
+QoS: each topic is published with the reliability, durability and depth its publishers offered
+when it was recorded (the channel's ``offered_qos_profiles``, rosbag2's convention), so the
+transient-local latching of /faults/events, /links/events and /faults/plan comes back, as with
+``ros2 bag play``. History is always keep-last of that depth, as rosbag2's player does: a
+keep-all publisher would block the replay on a subscriber that does not keep up. A recording
+without that metadata (written before it existed) gets the profiles used before: data
+reliable keep-last 1000 (the node stack's step QoS), /faults/events transient-local, /clock
+reliable keep-last 1000 (compatible with rclpy's best-effort time-source subscription).
 """
 from __future__ import annotations
 
@@ -24,9 +29,10 @@ from rclpy.duration import Duration
 from hyst_adaptive import record as R
 from hyst_adaptive.record import (CLOCK, TOPIC_CLOCK, TOPIC_FAULT_EVENTS, RecordingError,
                                   read_raw_messages)
+from hyst_adaptive.record.topics import Qos
 from hyst_adaptive.stack import messages as M
 
-__all__ = ["replay", "message_class"]
+__all__ = ["replay", "message_class", "replay_qos"]
 
 #: the stack's own profiles: data reliable keep-last 1000, fault events transient-local (late
 #: joiners still see the faults), /clock reliable keep-last 1000 (compatible with rclpy's
@@ -34,6 +40,16 @@ __all__ = ["replay", "message_class"]
 DATA_QOS = M.STEP_QOS
 EVENTS_QOS = M.EVENTS_QOS
 CLOCK_QOS = M.STEP_QOS
+
+
+def replay_qos(topic: str, recorded: Qos | None):
+    """The profile ``topic`` is replayed with: the recorded offer (keep-last of its depth), or,
+    for a file without it, the profiles used before the recordings carried their QoS."""
+    if recorded is None:
+        return (EVENTS_QOS if topic == TOPIC_FAULT_EVENTS else
+                CLOCK_QOS if topic == TOPIC_CLOCK else DATA_QOS)
+    return M.qos(Qos(reliability=recorded.reliability, durability=recorded.durability,
+                     history="keep_last", depth=max(recorded.depth, 1)))
 
 
 def message_class(datatype: str):
@@ -100,9 +116,8 @@ def replay(path, rate: float = 1.0, topics=None, loop: bool = False, clock: bool
         try:
             pubs = {}
             for topic, dt in types.items():
-                qos = (EVENTS_QOS if topic == TOPIC_FAULT_EVENTS else
-                       CLOCK_QOS if topic == TOPIC_CLOCK else DATA_QOS)
-                pubs[topic] = node.create_publisher(message_class(dt), topic, qos)
+                pubs[topic] = node.create_publisher(message_class(dt), topic,
+                                                    replay_qos(topic, raw.qos.get(topic)))
             if synth_clock:
                 pubs[TOPIC_CLOCK] = node.create_publisher(message_class(CLOCK), TOPIC_CLOCK,
                                                           CLOCK_QOS)

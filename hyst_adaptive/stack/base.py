@@ -9,6 +9,7 @@ every node of the stack reports ready (the start barrier), by publishing ``/stac
 from __future__ import annotations
 
 import faulthandler
+import re
 import signal
 import sys
 import time
@@ -21,6 +22,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 
@@ -61,6 +63,9 @@ class StackNode(Node):
 
     #: key of this node in the stack (DiagnosticStatus.hardware_id), e.g. "plant", "actuator_2"
     role = "node"
+    #: the node ends itself once the run is over (``exit_when_finished``, ``_exit_when_over``);
+    #: the recorder has its own rule (``exit_when_complete``)
+    exits_when_finished = True
 
     def __init__(self, node_name: str, *, scenario: Scenario | None = None, context=None,
                  namespace: str | None = None, parameter_overrides=None, cli_args=None):
@@ -129,6 +134,12 @@ class StackNode(Node):
         self._start_sub = self.create_subscription(ClockMsg, R.TOPIC_START, self._on_start_msg,
                                                    M.LATCHED_QOS)
         self._wall_timer = self.create_timer(0.05, self._wall_tick, clock=self._wall)
+        self._logged = None                    # the last state line logged (_log_state)
+        if self.exits_when_finished and declare(
+                self, "exit_when_finished", True, "Exit with status 0 once the run is over "
+                "(the plant or this node finished) and the recorder has closed its file; "
+                "false: stay up until stopped (SIGINT).", read_only=True):
+            self._exit_when_over()
 
     # ------------------------------------------------------------------ parameters
     def _on_set_parameters(self, params):
@@ -261,15 +272,74 @@ class StackNode(Node):
         self.state, self.level, self.detail = state, level, detail
         if changed:
             self.publish_diagnostics()
-        if new_state:          # one log line per change of state (a hand-started node talks)
-            text = f"{state}: {detail}" if detail else state
-            # rclpy ties a severity to its call site: one call per severity
-            if level == ERROR:
-                self.get_logger().error(text)
-            elif level == WARN:
-                self.get_logger().warning(text)
-            else:
-                self.get_logger().info(text)
+        self._log_state(new_state)
+
+    def _log_state(self, new_state: bool) -> None:
+        """One log line per change of state, and while waiting (or ready, waiting for the other
+        nodes) one per change of what is awaited, so that a node started by hand says what it
+        waits for (a count of seconds in the text does not make a new line)."""
+        key = (self.state, re.sub(r"\d+(\.\d+)? s\b", "# s", self.detail))
+        if key == self._logged or not (new_state or self.state in ("waiting", "ready")):
+            return
+        self._logged = key
+        detail = self.detail
+        text = (detail if detail.startswith(self.state) else
+                f"{self.state}: {detail}" if detail else self.state)
+        # rclpy ties a severity to its call site: one call per severity
+        if self.level == ERROR:
+            self.get_logger().error(text)
+        elif self.level == WARN:
+            self.get_logger().warning(text)
+        else:
+            self.get_logger().info(text)
+
+    def _exit_when_over(self) -> None:
+        """Leave by itself when the run is over (docs/node_stack.md, "Starting the nodes one by
+        one"): once this node or the plant (its report on /diagnostics) has finished, and the
+        recorder has finished too (or was never seen, or went away: no report for
+        ``RECORDER_QUIET`` s, or gone from the graph), the node logs why and completes ``done``
+        with 0 after ``EXIT_GRACE`` s, so that the recorder still takes the last messages."""
+        seen = {"over": None, "recorder": None, "since": None}
+
+        def on_diagnostics(data: bytes) -> None:
+            # every node reads /diagnostics now: take the raw bytes and decode only the rare
+            # reports that matter here (a bytes search costs far less than a decode)
+            if b"finished" not in data and b"recorder" not in data and b"failed" not in data:
+                return
+            msg = deserialize_message(data, DiagnosticArray)
+            for st in msg.status:
+                state = M.values_of(st).get("state")
+                if st.hardware_id == "recorder":
+                    seen["recorder"] = (state, time.monotonic())
+                elif st.hardware_id == "plant" and state == "finished" and not seen["over"]:
+                    seen["over"] = f"the plant finished ({st.message})"
+
+        def check() -> None:
+            if self.done.done():
+                return timer.cancel()
+            if self.state == "finished" and not seen["over"]:
+                seen["over"] = f"this node finished ({self.detail})"
+            if not seen["over"]:
+                return
+            if self.state not in ("finished", "failed"):
+                self.set_state("finished", self.level, f"run over: {seen['over']}")
+            rec, now = seen["recorder"], time.monotonic()
+            if rec is not None and rec[0] not in ("finished", "failed") \
+                    and now - rec[1] < RECORDER_QUIET and "recorder" in self.get_node_names():
+                seen["since"] = None
+                return                             # the recorder is still writing
+            if seen["since"] is None:
+                seen["since"] = now
+            elif now - seen["since"] >= EXIT_GRACE:
+                why = ("no recorder" if rec is None else
+                       f"recorder {rec[0]}" if rec[0] in ("finished", "failed")
+                       else "the recorder went away")
+                self.get_logger().info(f"exiting: the run is over ({seen['over']}; {why})")
+                timer.cancel()
+                self.done.set_result(0)
+        self._end_sub = self.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS,
+                                                 on_diagnostics, M.DIAG_QOS, raw=True)
+        timer = self.create_timer(0.1, check, clock=self._wall)
 
     def stop_watchdog(self) -> float:
         """Seconds this node may take to stop after a signal (see ``STOP_WATCHDOG``)."""
@@ -341,6 +411,11 @@ def quiet_gc() -> None:
     gc.collect()
     gc.freeze()
 
+
+#: ``exit_when_finished``: seconds between "the run is over and the recorder is done" and the
+#: exit, and how long a recorder may be silent before it counts as gone
+EXIT_GRACE = 0.5
+RECORDER_QUIET = 10.0
 
 #: seconds a node may take to stop after SIGINT/SIGTERM before it dumps its threads' stacks to
 #: its log and exits with status 1 (the launcher waits 10 s before it sends SIGTERM); the

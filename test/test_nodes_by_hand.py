@@ -1,0 +1,99 @@
+"""The node stack started one node at a time, exactly as docs/node_stack.md ("Starting the
+nodes one by one") tells a user without ros2cli: one parameter file for all, the actuators'
+namespace remap and index, ``python -m hyst_adaptive.stack.<node>``, each node its own process.
+
+Every node says what it waits for, that it runs and that it finished (INFO lines on
+each change of state), and leaves by itself with status 0 once the run is over and the
+recording complete (``exit_when_finished``); the recording is complete.
+"""
+from __future__ import annotations
+
+import subprocess
+import time
+
+import pytest
+
+from hyst_adaptive.record import read_recording
+
+from stack_support import CONFIG, PYTHON, ROOT, env_for, fresh_domain, tolerant_realtime_config
+
+NODES = [  # (log name, module, extra ROS arguments), in the page's order
+    ("plant", "plant_node", []),
+    ("controller", "controller_node", []),
+    ("actuator_1", "actuator_node", ["-r", "__ns:=/actuator_1", "-p", "index:=1"]),
+    ("actuator_2", "actuator_node", ["-r", "__ns:=/actuator_2", "-p", "index:=2"]),
+    ("fault_injector", "fault_injector_node", []),
+    ("recorder", "recorder_node", ["-p", "output:=OUT"]),
+]
+
+
+def _start_by_hand(tmp_path, scenario, mode, duration):
+    stack = tmp_path / "stack.yaml"
+    stack.write_text(f"""/**:
+  ros__parameters:
+    scenario: {scenario}
+    mode: {mode}            # or realtime
+    duration: {duration}             # 0 = the scenario's; also dt
+    executor: events          # rclpy.experimental.EventsExecutor; or single
+""")
+    out = tmp_path / "run.mcap"
+    env = env_for(fresh_domain())
+    procs, logs = {}, {}
+    try:
+        for name, module, extra in NODES:
+            logs[name] = tmp_path / f"{name}.log"
+            args = [str(PYTHON), "-m", f"hyst_adaptive.stack.{module}", "--ros-args",
+                    "--params-file", str(stack)] + [a.replace("OUT", str(out)) for a in extra]
+            with open(logs[name], "wb") as fh:
+                procs[name] = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT,
+                                               stdin=subprocess.DEVNULL, env=env, cwd=ROOT)
+            if name == "plant":          # the first one waits visibly for the others
+                deadline = time.monotonic() + 60
+                while "waiting" not in logs[name].read_text() and time.monotonic() < deadline:
+                    time.sleep(0.05)
+        codes = {}
+        for name, p in procs.items():    # nobody is stopped: each leaves by itself
+            try:
+                codes[name] = p.wait(timeout=240)
+            except subprocess.TimeoutExpired:
+                codes[name] = "still running"
+        return codes, {n: f.read_text() for n, f in logs.items()}, out
+    finally:
+        for p in procs.values():         # only if a node failed to leave: ours, by PID
+            if p.poll() is None:
+                p.send_signal(2)
+                try:
+                    p.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(timeout=5)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_nodes_started_by_hand_leave_by_themselves(tmp_path, mode):
+    scenario = CONFIG if mode == "lockstep" else tolerant_realtime_config(tmp_path)
+    duration = 2.0 if mode == "lockstep" else 3.0
+    codes, logs, out = _start_by_hand(tmp_path, scenario, mode, duration)
+    assert codes == {name: 0 for name, _m, _e in NODES}, (codes, logs)
+    for name, text in logs.items():
+        assert "Traceback" not in text, (name, text)
+        assert "[INFO]" in text and "running: run started" in text, (name, text)
+        assert "finished" in text, (name, text)
+        if name != "recorder":
+            assert "exiting: the run is over" in text and "recorder finished" in text, \
+                (name, text)
+    # what the first node waited for, in words
+    assert "waiting for " in logs["plant"], logs["plant"]
+    assert "ready: waiting for nodes:" in logs["plant"] or "ready: connected" in logs["plant"]
+    assert "finished: run complete:" in logs["plant"]
+    if mode == "lockstep":       # in realtime the controller finishes on its own clock
+        assert "finished: run over: the plant finished" in logs["controller"]
+    assert "finished: recording complete:" in logs["recorder"]
+    rec = read_recording(out)
+    assert rec.end["complete"] == "true"
+    if mode == "lockstep":
+        assert rec["/plant/state"].count == int(duration / 0.001) + 1
+        assert [(e["actuator"], e["kind"], e["t"]) for e in rec.events] == [(2, "stuck", 2.0)]
+    else:
+        assert rec["/plant/state"].count > 100

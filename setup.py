@@ -12,10 +12,14 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
+        # ros2 launch hyst_adaptive stack.launch.py (generated: hyst-adaptive launch-file)
+        ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
+        # the Foxglove layout (generated: hyst-adaptive foxglove-layout)
+        ("share/" + package_name + "/foxglove", glob("foxglove/*.json")),
     ],
     # Versions are pinned in requirements.txt only.
     install_requires=["numpy", "sympy", "PyYAML", "matplotlib", "mcap", "mcap-ros2-support",
-                      "rosbags"],
+                      "rosbags", "foxglove-sdk"],
     zip_safe=True,
     maintainer="hyst_adaptive developers",
     maintainer_email="hyst-adaptive@example.invalid",
@@ -30,6 +34,7 @@ setup(
             "controller_node = hyst_adaptive.stack.controller_node:main",
             "fault_injector_node = hyst_adaptive.stack.fault_injector_node:main",
             "recorder_node = hyst_adaptive.stack.recorder_node:main",
+            "foxglove_bridge_node = hyst_adaptive.stack.foxglove_bridge_node:main",
         ],
     },
 )

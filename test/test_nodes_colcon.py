@@ -1,4 +1,7 @@
-"""`colcon build` (colcon from PyPI) puts the node executables where `ros2 run` looks."""
+"""`colcon build` (colcon from PyPI) puts the node executables where `ros2 run` looks, installs
+the launch file and the Foxglove layout, and writes install/setup.bash (colcon-bash); once that
+is sourced the installed executables import the installed copy, not the source tree
+(docs/node_stack.md, "colcon")."""
 from __future__ import annotations
 
 import importlib.util
@@ -11,7 +14,7 @@ import pytest
 from stack_support import ROOT
 
 NODES = ("plant_node", "actuator_node", "controller_node", "fault_injector_node",
-         "recorder_node")
+         "recorder_node", "foxglove_bridge_node")
 
 
 @pytest.mark.timeout(240)
@@ -19,7 +22,7 @@ def test_colcon_install_tree_has_ros2_run_layout(tmp_path):
     if importlib.util.find_spec("colcon_core") is None:
         pytest.skip("colcon-core is not installed (pip install colcon-core colcon-ros "
                     "colcon-python-setup-py; they are in requirements.txt)")
-    for plugin in ("colcon_ros", "colcon_python_setup_py"):
+    for plugin in ("colcon_ros", "colcon_python_setup_py", "colcon_bash"):
         if importlib.util.find_spec(plugin) is None:
             pytest.skip(f"{plugin} is not installed")
     install = tmp_path / "install"
@@ -40,3 +43,26 @@ def test_colcon_install_tree_has_ros2_run_layout(tmp_path):
     share = install / "hyst_adaptive" / "share"
     assert (share / "ament_index" / "resource_index" / "packages" / "hyst_adaptive").is_file()
     assert (share / "hyst_adaptive" / "package.xml").is_file()
+    assert (share / "hyst_adaptive" / "launch" / "stack.launch.py").is_file()
+    assert (share / "hyst_adaptive" / "foxglove" / "hyst_adaptive_layout.json").is_file()
+    assert (share / "hyst_adaptive" / "config" / "paper_stuck.yaml").is_file()
+    # which copy the installed executables import: sourced, the built one; not sourced, the
+    # venv's editable source tree (the pitfall the docs warn about)
+    assert (install / "setup.bash").is_file() and (install / "setup.sh").is_file()
+    site = install / "hyst_adaptive" / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}"
+    clean = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "AMENT_PREFIX_PATH",
+                                                               "COLCON_PREFIX_PATH")}
+    for setup in ("setup.bash", "setup.sh"):
+        shell = "bash" if setup.endswith("bash") else "sh"
+        probe = (f". {install / setup} && {lib / 'hyst-adaptive'} --version && "
+                 f"{sys.executable} -c 'import hyst_adaptive.stack.plant_node as m; "
+                 f"print(m.__file__)'")
+        p = subprocess.run([shell, "-c", probe], capture_output=True, text=True, timeout=60,
+                           env=clean, cwd=tmp_path)
+        assert p.returncode == 0, p.stderr
+        lines = p.stdout.splitlines()
+        assert lines[0].startswith("hyst-adaptive ") and str(site) in lines[0], (setup, lines)
+        assert lines[1].startswith(str(site)), (setup, lines)
+    p = subprocess.run([str(lib / "hyst-adaptive"), "--version"], capture_output=True,
+                       text=True, timeout=60, env=clean, cwd=tmp_path)
+    assert p.returncode == 0 and str(ROOT / "hyst_adaptive") in p.stdout, p.stdout

@@ -174,8 +174,20 @@ def exit_epilog(command: str) -> str:
     return "exit status: " + EXIT_STATUS[command]
 
 
+class _Version(argparse.Action):
+    """``--version``: one unwrapped line (argparse's own action wraps a long path)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
+
+
 def add_version(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--version", action="version", version=version_text(),
+    parser.add_argument("--version", action=_Version,
                         help="print the version and the package location, and exit")
 
 

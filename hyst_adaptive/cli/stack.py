@@ -54,7 +54,8 @@ def cmd_launch(args) -> int:
                        executor=args.executor, duration=args.duration, dt=args.dt,
                        real_time_factor=args.real_time_factor,
                        startup_timeout=args.startup_timeout, timeout=args.timeout,
-                       node_params=_node_params(args.param), log_dir=args.log_dir)
+                       node_params=_node_params(args.param), log_dir=args.log_dir,
+                       foxglove=args.foxglove, foxglove_host=args.foxglove_host)
     if args.plots and res.out is not None and res.out.exists():
         from hyst_adaptive.analysis.plots import plot_recording
         files = plot_recording(res.out, args.plots)
@@ -68,6 +69,21 @@ def cmd_launch(args) -> int:
     if res.status and res.out is not None and res.out.exists():
         print(f"launch: recording so far: {res.out}", file=sys.stderr)
     return res.status
+
+
+def cmd_launch_file(args) -> int:
+    """Write launch/stack.launch.py for ros2 launch, from the launcher's node specs."""
+    from hyst_adaptive.core.config import load_scenario
+    from hyst_adaptive.stack.launch_file import launch_file_text
+    text = launch_file_text(args.config, load_scenario(args.config))
+    if args.out:
+        from hyst_adaptive.record import check_output
+        check_output(Path(args.out), option="--out")
+        Path(args.out).write_text(text)
+        print(f"launch file: {args.out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
 
 
 def _format_health(h: dict) -> str:
@@ -263,7 +279,24 @@ def register(sub, add_command) -> None:
     la.add_argument("--json", metavar="FILE", help="write the summary numbers as JSON")
     la.add_argument("--plots", metavar="DIR", help="write PNG figures (paper Figs. 1-6) here, "
                     "from the recording")
+    la.add_argument("--foxglove", nargs="?", type=int, const=8765, metavar="PORT",
+                    help="also serve the topics live for the Foxglove app on this WebSocket "
+                         "port (default 8765; 0 = any free port)")
+    la.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                    help="address the live view binds (default %(default)s)")
     la.set_defaults(func=cmd_launch)
+
+    lf = add_command(sub, "launch-file", "0 written; 2 an invalid scenario or an output that "
+                     "cannot be written",
+                     help="write a ros2 launch file of the node stack (full ROS 2 installs)",
+                     description="Write a launch file (launch_ros) that starts the same nodes "
+                                 "with the same ROS arguments as `launch`; the shipped "
+                                 "launch/stack.launch.py is this for config/paper_stuck.yaml.")
+    lf.add_argument("config", nargs="?", default="config/paper_stuck.yaml",
+                    help="scenario whose shape (m actuators) and file name to use (default "
+                         "%(default)s)")
+    lf.add_argument("--out", metavar="FILE", help="write here (default: stdout)")
+    lf.set_defaults(func=cmd_launch_file)
 
     inj = add_command(sub, "inject", INJECT_EXIT,
                       help="inject an actuator or link fault into a running stack")

@@ -40,7 +40,8 @@ from hyst_adaptive.record.writer import WRITE_FAILED, check_output, estimate_rec
 from hyst_adaptive.stack.shm import ShmFiles
 
 
-__all__ = ["NodeSpec", "LaunchResult", "launch_stack", "node_specs", "describe_exit",
+__all__ = ["NodeSpec", "LaunchResult", "launch_stack", "node_specs", "common_params",
+           "describe_exit",
            "summary_from_recording", "check_output", "estimate_recording_bytes"]
 
 NODE_MODULES = {
@@ -50,6 +51,8 @@ NODE_MODULES = {
     "fault_injector": "hyst_adaptive.stack.fault_injector_node",
     "recorder": "hyst_adaptive.stack.recorder_node",
 }
+#: the live viewer (``launch --foxglove``): its own process, not part of the run
+VIEWER_MODULE = "hyst_adaptive.stack.foxglove_bridge_node"
 
 
 @dataclass
@@ -149,6 +152,14 @@ def node_specs(scenario: Scenario, out: Path, node_params: dict | None = None) -
         s.params.update(node_params.get(key, {}))
         s.params.update(node_params.get(s.role, {}))
     return specs
+
+
+def common_params(config, scenario: Scenario, mode: str = "lockstep", executor: str = "events",
+                  startup_timeout: float = 30.0) -> dict:
+    """The parameters every node gets from the one parameter file (``/**``)."""
+    return {"scenario": str(config), "mode": mode, "executor": executor,
+            "dt": float(scenario.simulation.dt), "duration": float(scenario.simulation.duration),
+            "startup_timeout": float(startup_timeout)}
 
 
 def describe_exit(code: int) -> str:
@@ -260,13 +271,15 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
                  real_time_factor: float = 0.0, startup_timeout: float = 30.0,
                  timeout: float | None = None, node_params: dict | None = None,
                  log_dir=None, stream="stderr", on_running=None,
-                 summary: bool = True, follow_state: bool = False) -> LaunchResult:
+                 summary: bool = True, follow_state: bool = False,
+                 foxglove: int | None = None, foxglove_host: str = "127.0.0.1") -> LaunchResult:
     """Run one scenario through the node stack and return the result (status 0 = complete).
 
     ``on_running(result)`` is called the moment the run starts (the plant's /stack/start);
     with ``follow_state`` the launcher also follows /plant/state, so a helper thread can wait
     for a given sample (``result.wait_for_sample``) and act there, and ``result.request_stop()``
-    ends the run as Ctrl-C does.
+    ends the run as Ctrl-C does. ``foxglove``: also serve the topics live on this WebSocket
+    port (0: a free one) with ``foxglove_bridge_node``, in its own process (also when composed).
     """
     if stream == "stderr":                     # looked up now: the CLI may have wrapped it
         stream = sys.stderr
@@ -283,18 +296,48 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
         if not 0 <= int(domain_id) <= 232:
             raise ConfigError(f"--domain-id: {domain_id} is outside 0..232")
         os.environ["ROS_DOMAIN_ID"] = str(int(domain_id))
-    common = {"scenario": str(config), "mode": mode, "executor": executor,
-              "dt": float(scenario.simulation.dt), "duration": float(scenario.simulation.duration),
-              "startup_timeout": float(startup_timeout)}
+    common = common_params(config, scenario, mode, executor, startup_timeout)
     node_params = {k: dict(v) for k, v in (node_params or {}).items()}
     if real_time_factor:
         node_params.setdefault("plant", {})["real_time_factor"] = float(real_time_factor)
     if timeout is None:
         timeout = startup_timeout + (scenario.simulation.duration * 3 + 60 if mode == "realtime"
                                      or real_time_factor else 3600.0)
+    viewer = None
+    if foxglove is not None:
+        viewer = (foxglove_host, free_port(foxglove_host, int(foxglove)))
     run = _launch_composed if composed else _launch_processes
     return run(scenario, config, out, common, node_params, timeout, stream, log_dir, on_running,
-               summary, follow_state)
+               summary, follow_state, viewer)
+
+
+def free_port(host: str, port: int) -> int:
+    """``port`` if it can be bound on ``host`` now (0: a free one, chosen here so the URL can
+    be printed); a ConfigError naming it otherwise (before any node starts)."""
+    import socket
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"--foxglove: port {port} is outside 0..65535")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise ConfigError(f"--foxglove: cannot serve on {host}:{port}: "
+                              f"{exc.strerror or exc}") from None
+        return s.getsockname()[1]
+
+
+def _start_viewer(viewer, logs: Path, stream):
+    """The Foxglove bridge in its own process (off the loop's critical path)."""
+    host, port = viewer
+    log = logs / "foxglove.log"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", VIEWER_MODULE, "--ros-args", "-p", f"host:={host}",
+             "-p", f"port:={port}"], stdout=fh, stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_pdeathsig)
+    _log(stream, f"launch: live view at ws://{host}:{port} (Foxglove app: Open connection -> "
+                 f"Foxglove WebSocket; layout foxglove/hyst_adaptive_layout.json; log {log})")
+    return proc
 
 
 def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) -> LaunchResult:
@@ -323,7 +366,7 @@ def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) ->
 
 
 def _launch_processes(scenario, config, out, common, node_params, timeout, stream, log_dir,
-                      on_running, summary, follow_state) -> LaunchResult:
+                      on_running, summary, follow_state, viewer=None) -> LaunchResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -357,6 +400,8 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
                 procs[s.role] = subprocess.Popen(
                     s.argv(sys.executable, str(params_file)), stdout=fh, stderr=subprocess.STDOUT,
                     stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_pdeathsig)
+        if viewer is not None:
+            procs["foxglove"] = _start_viewer(viewer, logs, stream)
         res.pids = {r: p.pid for r, p in procs.items()}
         _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(procs)} processes "
                      f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')}, logs {logs})")
@@ -364,6 +409,7 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
         last_report = last_shm = time.monotonic()
         previous = _catch_sigint(res.request_stop)
         announced = False
+        viewer_reported = False
         while True:
             ex.spin_once(timeout_sec=0.02)
             if res._stop.is_set():
@@ -378,6 +424,17 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
                 if on_running is not None:
                     on_running(res)
             dead = [(r, p.returncode) for r, p in procs.items() if p.poll() is not None]
+            viewer_dead = [c for r, c in dead if r == "foxglove"]
+            if viewer_dead and not viewer_reported:
+                # the viewer is not part of the run: say so once, carry on
+                viewer_reported = True
+                _log(stream, f"launch: the live view (foxglove) exited with "
+                             f"{describe_exit(viewer_dead[0])}; the run goes on "
+                             f"(see {logs / 'foxglove.log'})")
+            dead = [(r, c) for r, c in dead if r != "foxglove"]
+            if monitor.finished_at is not None:
+                # the run is over: nodes leave by themselves (exit_when_finished), status 0
+                dead = [(r, c) for r, c in dead if c != 0 or r == "recorder"]
             if ("recorder", 0) in dead:
                 ended(0)
                 break
@@ -508,7 +565,8 @@ def build_composed(scenario, config, out, common, node_params, context):
     from hyst_adaptive.stack.recorder_node import RecorderNode
 
     def overrides(role, extra=None):
-        p = dict(common)
+        # in one process the launcher ends the run: no node leaves by itself
+        p = dict(common, exit_when_finished=False) if role != "recorder" else dict(common)
         key = "actuator" if role.startswith("actuator_") else role
         p.update(node_params.get(key, {}))
         p.update(node_params.get(role, {}))
@@ -529,7 +587,7 @@ def build_composed(scenario, config, out, common, node_params, context):
 
 
 def _launch_composed(scenario, config, out, common, node_params, timeout, stream, log_dir,
-                     on_running, summary, follow_state) -> LaunchResult:
+                     on_running, summary, follow_state, viewer=None) -> LaunchResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.task import Future
@@ -543,7 +601,13 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
     executor = None
     monitor = None
     stopped = None
+    viewer_proc = None
     try:
+        if viewer is not None:
+            logs = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(
+                prefix="hyst_adaptive_launch_"))
+            logs.mkdir(parents=True, exist_ok=True)
+            viewer_proc = _start_viewer(viewer, logs, stream)
         nodes = build_composed(scenario, config, out, common, node_params, ctx)
         monitor = _Monitor(ctx, res, follow_state)
         quiet_gc()
@@ -613,6 +677,8 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
         for n in nodes + ([monitor.node] if monitor is not None else []):
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)
+        if viewer_proc is not None:
+            _stop_all({"foxglove": viewer_proc}, stream)
     res.wall_time = time.perf_counter() - t0
     return _finish_result(res, scenario, stream, f"node stack, {common['mode']}, composed",
                           summary)

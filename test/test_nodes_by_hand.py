@@ -90,6 +90,10 @@ def test_nodes_started_by_hand_leave_by_themselves(tmp_path, mode):
     if mode == "lockstep":       # in realtime the controller finishes on its own clock
         assert "finished: run over: the plant finished" in logs["controller"]
     assert "finished: recording complete:" in logs["recorder"]
+    assert "exiting: the recording is complete" in logs["recorder"]
+    # the end of the run is logged at INFO even by a node whose health is ERROR (stuck)
+    assert "[ERROR]" not in "".join(ln for ln in logs["actuator_2"].splitlines(True)
+                                    if "run over" in ln)
     rec = read_recording(out)
     assert rec.end["complete"] == "true"
     if mode == "lockstep":

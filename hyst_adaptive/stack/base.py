@@ -278,7 +278,7 @@ class StackNode(Node):
         """One log line per change of state, and while waiting (or ready, waiting for the other
         nodes) one per change of what is awaited, so that a node started by hand says what it
         waits for (a count of seconds in the text does not make a new line)."""
-        key = (self.state, re.sub(r"\d+(\.\d+)? s\b", "# s", self.detail))
+        key = _state_key(self.state, self.detail)
         if key == self._logged or not (new_state or self.state in ("waiting", "ready")):
             return
         self._logged = key
@@ -322,7 +322,12 @@ class StackNode(Node):
             if not seen["over"]:
                 return
             if self.state not in ("finished", "failed"):
-                self.set_state("finished", self.level, f"run over: {seen['over']}")
+                # the line at INFO whatever the node's health (a stuck actuator stays ERROR
+                # on /diagnostics): the end of the run is no error
+                detail = f"run over: {seen['over']}"
+                self._logged = _state_key("finished", detail)
+                self.get_logger().info(f"finished: {detail}")
+                self.set_state("finished", self.level, detail)
             rec, now = seen["recorder"], time.monotonic()
             if rec is not None and rec[0] not in ("finished", "failed") \
                     and now - rec[1] < RECORDER_QUIET and "recorder" in self.get_node_names():
@@ -410,6 +415,11 @@ def quiet_gc() -> None:
     import gc
     gc.collect()
     gc.freeze()
+
+
+def _state_key(state: str, detail: str) -> tuple:
+    """What makes a new state line (_log_state): a count of seconds in the text does not."""
+    return state, re.sub(r"\d+(\.\d+)? s\b", "# s", detail)
 
 
 #: ``exit_when_finished``: seconds between "the run is over and the recorder is done" and the

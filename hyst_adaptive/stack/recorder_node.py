@@ -342,6 +342,7 @@ class RecorderNode(StackNode):
             self.set_state("finished", OK, f"recording complete: {self.output} "
                            f"({self.writer.count} messages)")
         if self.exit_when_complete and not self.done.done():
+            self.get_logger().info("exiting: the recording is complete (exit_when_complete)")
             self.done.set_result(0)
 
     def _drop_record(self) -> dict:

@@ -26,22 +26,15 @@ from rclpy.task import Future
 
 from hyst_adaptive import record as R
 from hyst_adaptive.stack.params import declare
+from hyst_adaptive.stack.replay import message_class
 
 __all__ = ["FoxgloveBridgeNode", "main", "VIEW_QOS"]
 
 #: best effort: the stack's publishers never wait for the viewer (keep-last 100 absorbs a burst)
 VIEW_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
                       history=HistoryPolicy.KEEP_LAST)
-#: the ROS types of the recording format, with the message class the subscription needs
-_TYPES = {R.JOINT_STATE: ("sensor_msgs.msg", "JointState"),
-          R.CLOCK: ("rosgraph_msgs.msg", "Clock"),
-          R.DIAGNOSTIC_ARRAY: ("diagnostic_msgs.msg", "DiagnosticArray")}
-
-
-def _message_class(datatype: str):
-    import importlib
-    module, name = _TYPES[datatype]
-    return getattr(importlib.import_module(module), name)
+#: the ROS types of the recording format (the classes: replay.message_class)
+_TYPES = (R.JOINT_STATE, R.CLOCK, R.DIAGNOSTIC_ARRAY)
 
 
 class _Listener:
@@ -128,7 +121,7 @@ class FoxgloveBridgeNode(Node):
             def forward(data: bytes, ch=ch) -> None:
                 ch.log(data, log_time=time.time_ns())
                 self.forwarded += 1
-            self.subs[topic] = self.create_subscription(_message_class(datatype), topic,
+            self.subs[topic] = self.create_subscription(message_class(datatype), topic,
                                                         forward, VIEW_QOS, raw=True)
             self.get_logger().info(f"client watches {topic}: subscribed (best effort)")
         for topic in set(self.subs) - wanted:

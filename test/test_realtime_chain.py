@@ -216,7 +216,7 @@ def test_realtime_run_carries_the_state_stamp_end_to_end(ctx, tmp_path):
     nodes = build_composed(sc, cfg, out, common, {}, ctx)
     assert spin_composed(ctx, nodes, timeout=60.0)
     rec = read_recording(out)
-    assert rec.epoch_ns > 1_000_000_000 * 1_000_000_000           # ROS time: a real date
+    assert rec.time_origin_ns > 1_000_000_000 * 1_000_000_000     # ROS time: a real date
     states = set(rec["/plant/state"].stamp_ns)
     for topic in ("/controller/command", "/controller/estimates", "/reference",
                   "/controller/tracking_error", "/actuator_1/output", "/actuator_2/output"):

@@ -84,6 +84,17 @@ def cmd_analyze(args) -> int:
     if args.report and Path(args.report).suffix.lower() not in (".md", ".html", ".htm"):
         print("hyst-adaptive: error: --report must end in .md or .html", file=sys.stderr)
         return 2
+    # every output checked before the (possibly long) reading of the recordings
+    from hyst_adaptive.record import check_output, check_output_dir
+    for opt in ("json", "report"):
+        target = getattr(args, opt)
+        if target and target != "-":
+            check_output(Path(target), option=f"--{opt}")
+    if args.plots:
+        check_output_dir(Path(args.plots), option="--plots")
+    elif args.report:
+        rp = Path(args.report)
+        check_output_dir(rp.with_name(rp.stem + "_figures"), option="--report (its figures)")
     band = args.band
     from hyst_adaptive.analysis.analyze import DEFAULT_BAND
     band = DEFAULT_BAND if band is None else band
@@ -176,12 +187,50 @@ def cmd_replay(args) -> int:
     return 0
 
 
-def register(sub) -> None:
-    a = sub.add_parser(
-        "analyze", help="control metrics, fault recovery, verdicts and timing of recordings",
+def _shape(source) -> tuple[int, int, int]:
+    """(n, m, p) of a scenario YAML or of a recording's scenario."""
+    from hyst_adaptive.core.config import Scenario, load_scenario
+    path = Path(source)
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(8)
+    except OSError as exc:
+        from hyst_adaptive.core.config import ConfigError
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from None
+    if magic == b"\x89MCAP0\r\n":
+        from hyst_adaptive.record import RecordingError, read_recording
+        try:
+            sc = Scenario.from_dict(read_recording(path).scenario_dict)
+        except ValueError as exc:
+            raise RecordingError(str(exc)) from None
+    else:
+        sc = load_scenario(path)
+    return sc.n, sc.m, sc.p
+
+
+def cmd_foxglove_layout(args) -> int:
+    from hyst_adaptive.analysis.layout import PAPER_SHAPE, foxglove_layout
+    shape = _shape(args.source) if args.source else PAPER_SHAPE
+    text = foxglove_layout(*shape)
+    if args.out:
+        from hyst_adaptive.record import check_output
+        check_output(Path(args.out), option="--out")
+        Path(args.out).write_text(text)
+        print(f"foxglove layout for n={shape[0]}, m={shape[1]}, p={shape[2]}: {args.out}",
+              file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def register(sub, add_command) -> None:
+    a = add_command(
+        sub, "analyze", "0 analysed (also a truncated recording, with a warning); 2 a file is "
+        "unreadable or not a recording, a bad option, or an output that cannot be written; "
+        "3 a run is not bounded",
+        help="control metrics, fault recovery, verdicts and timing of recordings",
         description="Analyse hyst_adaptive MCAP recordings (the scenario comes from the MCAP "
-                    "metadata). Exit status: 0 ok, 2 unreadable / not a recording, 3 a run is "
-                    "not bounded.")
+                    "metadata).")
     a.add_argument("bags", nargs="+", metavar="BAG", help="MCAP recording(s)")
     a.add_argument("--json", metavar="FILE", help="write the numbers as JSON ('-' = stdout)")
     a.add_argument("--plots", metavar="DIR", help="write PNG figures (Figs. 1-6, estimates, V, links)")
@@ -200,8 +249,10 @@ def register(sub) -> None:
     a.add_argument("--quiet", action="store_true", help="no progress output")
     a.set_defaults(func=cmd_analyze)
 
-    r = sub.add_parser(
-        "replay", help="republish a recording onto ROS 2 topics with /clock (sim time)",
+    r = add_command(
+        sub, "replay", "0 replayed; 2 not a readable recording, --rate <= 0, or rclpy missing; "
+        "130 Ctrl-C",
+        help="republish a recording onto ROS 2 topics with /clock (sim time)",
         description="Republish the recorded topics at --rate times real time, with /clock "
                     "carrying the recorded sample time; stops at the end unless --loop.")
     r.add_argument("bag", metavar="BAG", help="MCAP recording (give it before --topics)")
@@ -218,3 +269,14 @@ def register(sub) -> None:
                    help="give up waiting for subscribers after S seconds (default 5)")
     r.add_argument("--quiet", action="store_true", help="no progress or summary output")
     r.set_defaults(func=cmd_replay)
+
+    fl = add_command(
+        sub, "foxglove-layout", "0 written; 2 an unreadable scenario or recording, or an output "
+        "that cannot be written",
+        help="write a Foxglove layout (plots of z1, u_c, u and the estimates)",
+        description="A Foxglove layout for the shape (n, m, p) of a scenario or recording "
+                    "(default: the paper's, as shipped in foxglove/hyst_adaptive_layout.json).")
+    fl.add_argument("source", nargs="?", metavar="SCENARIO_OR_BAG",
+                    help="scenario YAML or MCAP recording whose shape to use")
+    fl.add_argument("--out", metavar="FILE", help="write here (default: stdout)")
+    fl.set_defaults(func=cmd_foxglove_layout)

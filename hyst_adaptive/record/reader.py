@@ -36,9 +36,11 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 from hyst_adaptive.record.cdr import (RejectedInput, joint_state_layout, parse_diagnostic_array,
                                      parse_joint_state)
 from hyst_adaptive.record.events import fault_event_from_values, link_event_from_values
+from hyst_adaptive.record.qos import QOS_KEY, parse_offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE,
-                                         METADATA_NAME, RUN_METADATA_NAME, TOPIC_FAULT_EVENTS,
-                                         TOPIC_LINK_EVENTS)
+                                         METADATA_NAME, RUN_METADATA_NAME, TOPIC_CLOCK,
+                                         TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, TOPIC_START,
+                                         TOPIC_STATE, Qos)
 
 
 class RecordingError(ValueError):
@@ -52,7 +54,11 @@ except ImportError:                            # pragma: no cover
         pass
 
 __all__ = ["MAGIC", "TopicData", "Recording", "read_recording", "RecordingError", "RawMessages",
-           "read_raw_messages"]
+           "read_raw_messages", "ABSOLUTE_NS"]
+
+#: a time column at or beyond this many nanoseconds (~1973) holds absolute (ROS, wall-clock)
+#: times, not times since the run's start: no run is that long (durations are < 1e7 s)
+ABSOLUTE_NS = 10 ** 17
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -80,19 +86,18 @@ class TopicData:
     names: list = field(default_factory=list)
     values: np.ndarray | None = None   # float64 (count, len(names)) for JointState
     irregular: int = 0                 # messages decoded one by one (layout differed)
+    #: what the publishers offered (channel metadata ``offered_qos_profiles``), if recorded
+    offered_qos: Qos | None = None
 
     @property
     def count(self) -> int:
         return int(self.log_ns.size)
 
-    #: stamp of t = 0 [ns]: the epoch of a realtime run with ROS-time stamps, else 0
-    epoch_ns: int = 0
-
     @property
     def t(self) -> np.ndarray:
         """Sample times [s] of the run (t = 0 at its start): header.stamp (Clock: the clock
         value), else the log time."""
-        return ((self.log_ns if self.stamp_ns is None else self.stamp_ns) - self.epoch_ns) * 1e-9
+        return (self.log_ns if self.stamp_ns is None else self.stamp_ns) * 1e-9
 
     def column(self, name: str) -> np.ndarray:
         if self.values is None or name not in self.names:
@@ -121,9 +126,9 @@ class Recording:
     truncation: dict | None = None     # {offset, file_size, reason, last_log_time_s}
     other_metadata: dict = field(default_factory=dict)
     message_count: int = 0
-    #: stamp of the run's t = 0 [ns]: nonzero for a realtime run with ROS-time stamps (metadata
-    #: ``hyst_adaptive.run``); stamps minus this are run times
-    epoch_ns: int = 0
+    #: the absolute time [ns] of the run's t = 0, subtracted from absolute time columns on
+    #: reading (0: the file's times were relative already)
+    time_origin_ns: int = 0
 
     @property
     def scenario_dict(self) -> dict:
@@ -156,8 +161,9 @@ class Recording:
 class _Channel:
     """Accumulates the decoded columns of one channel chunk by chunk."""
 
-    def __init__(self, topic: str, datatype: str):
+    def __init__(self, topic: str, datatype: str, qos: Qos | None = None):
         self.topic, self.datatype = topic, datatype
+        self.qos = qos
         self.log, self.pub, self.stamp, self.vals = [], [], [], []
         self.names: list | None = None
         self.layout: tuple | None = None       # (length, template bytes, pos_off, npos)
@@ -240,8 +246,8 @@ class _Channel:
             if a is not None:
                 a.flags.writeable = False
         return TopicData(topic=self.topic, datatype=self.datatype, log_ns=log,
-                            publish_ns=pub, stamp_ns=stamp, names=list(self.names or []),
-                            values=vals, irregular=self.irregular)
+                         publish_ns=pub, stamp_ns=stamp, names=list(self.names or []),
+                         values=vals, irregular=self.irregular, offered_qos=self.qos)
 
 
 class _Records:
@@ -296,7 +302,9 @@ class _Records:
             self.schemas[rec.id] = rec.name
         elif t is Channel:
             if rec.id not in self.channels:     # the summary repeats the channels
-                self.channels[rec.id] = _Channel(rec.topic, self.schemas.get(rec.schema_id, ""))
+                self.channels[rec.id] = _Channel(
+                    rec.topic, self.schemas.get(rec.schema_id, ""),
+                    parse_offered_qos_profiles((rec.metadata or {}).get(QOS_KEY)))
         elif t is Metadata:
             self.metadata[rec.name] = dict(rec.metadata)
         elif t is DataEnd:
@@ -382,20 +390,76 @@ class _Records:
         return size
 
 
-def _parse_events(ch: _Channel, from_values=fault_event_from_values) -> list:
-    """The events of a channel; ``t`` is the stamp [s], and ``stamp_ns`` the stamp itself."""
+def _parse_events(ch: _Channel, from_values=fault_event_from_values, origin: int = 0) -> list:
+    """The events of a channel on the run's time line: ``t`` [s] from the stamp (less
+    ``origin`` when the stamp is absolute), ``stamp_ns`` the stamp as recorded."""
     events = []
     for lg, _pb, data in ch.raw:
         ns, statuses = parse_diagnostic_array(data)
+        rel = ns - origin if origin and ns >= ABSOLUTE_NS else ns     # exact, in integers
+        if origin and lg >= ABSOLUTE_NS:
+            lg -= origin
         for level, _name, message, _hw, kvs in statuses:
             ev = from_values(dict(kvs))
-            ev["t"] = ns * 1e-9
+            ev["t"] = rel * 1e-9
             ev["stamp_ns"] = ns
             ev["log_ns"] = int(lg)
             ev["level"] = int(level)
             ev["message"] = message
             events.append(ev)
     return events
+
+
+def _time_origin(topics: dict, end: dict | None, run: dict | None = None, path="") -> int:
+    """The absolute time of the run's t = 0 when a recording carries absolute times (ROS time
+    stamps in realtime), else 0. From, in order: the metadata record ``hyst_adaptive.run``
+    (written by the recorder when the run starts, so a file cut short has it too), the
+    recorded /stack/start (its value is the wall time of t = 0), the end record's ``epoch_ns``,
+    or the first /clock or /plant/state stamp (the plant's first sample, t = 0 up to a tick).
+    Relative recordings (simulate, lockstep, realtime stamped with run time) give 0 and are
+    read unchanged."""
+    if run:
+        try:
+            epoch = int(run["epoch_ns"])
+        except (KeyError, TypeError, ValueError):
+            raise RecordingError(f"{path}: metadata '{RUN_METADATA_NAME}' has no valid epoch_ns "
+                                 f"({run})") from None
+        return epoch if run.get("stamps") == "ros" and epoch >= ABSOLUTE_NS else 0
+    start = topics.get(TOPIC_START)
+    if start is not None and start.count and start.stamp_ns is not None \
+            and int(start.stamp_ns[-1]) >= ABSOLUTE_NS:
+        return int(start.stamp_ns[-1])
+    try:
+        epoch = int((end or {}).get("epoch_ns", 0))
+    except (TypeError, ValueError):
+        epoch = 0
+    if epoch >= ABSOLUTE_NS:
+        return epoch
+    for topic in (TOPIC_CLOCK, TOPIC_STATE):
+        tc = topics.get(topic)
+        if tc is not None and tc.count and tc.stamp_ns is not None \
+                and int(tc.stamp_ns.min()) >= ABSOLUTE_NS:
+            return int(tc.stamp_ns.min())
+    return 0
+
+
+def _shifted(tc: TopicData, origin: int) -> TopicData:
+    """``tc`` with each absolute time column moved to the run's time axis (t = 0 at ``origin``);
+    relative columns stay (a recorder's receive time may be relative while stamps are not)."""
+    done: dict = {}
+
+    def shift(a):
+        if a is None or not a.size or int(a.min()) < ABSOLUTE_NS:
+            return a
+        if id(a) not in done:
+            b = a - origin
+            b.flags.writeable = False
+            done[id(a)] = b
+        return done[id(a)]
+    return TopicData(topic=tc.topic, datatype=tc.datatype, log_ns=shift(tc.log_ns),
+                     publish_ns=shift(tc.publish_ns), stamp_ns=shift(tc.stamp_ns),
+                     names=tc.names, values=tc.values, irregular=tc.irregular,
+                     offered_qos=tc.offered_qos)
 
 
 def _recording_path(path) -> Path:
@@ -428,30 +492,25 @@ def read_recording(path, progress: Callable[[int, int], None] | None = None,
     topics, events, link_events = {}, [], []
     try:
         for c in sc.channels.values():
-            if c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_FAULT_EVENTS:
-                events = _parse_events(c)
-            elif c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_LINK_EVENTS:
-                link_events = _parse_events(c, link_event_from_values)
             topics[c.topic] = c.finish()
+        origin = _time_origin(topics, sc.metadata.get(END_METADATA_NAME),
+                              sc.metadata.get(RUN_METADATA_NAME), path)
+        if origin:
+            topics = {t: _shifted(tc, origin) for t, tc in topics.items()}
+        for c in sc.channels.values():
+            if c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_FAULT_EVENTS:
+                events = _parse_events(c, origin=origin)
+            elif c.datatype == DIAGNOSTIC_ARRAY and c.topic == TOPIC_LINK_EVENTS:
+                link_events = _parse_events(c, link_event_from_values, origin)
     except (struct.error, UnicodeDecodeError, IndexError) as exc:
         raise RecordingError(f"{path}: malformed message ({exc})") from None
-    run = sc.metadata.get(RUN_METADATA_NAME) or {}
-    epoch = 0
-    if run.get("stamps") == "ros":
-        try:
-            epoch = int(run["epoch_ns"])
-        except (KeyError, ValueError):
-            raise RecordingError(f"{path}: metadata '{RUN_METADATA_NAME}' has no valid "
-                                 f"epoch_ns ({run})") from None
-    for tc in topics.values():
-        tc.epoch_ns = epoch
-    if epoch:
-        for ev in events + link_events:         # on the run's time line, without float loss
-            ev["t"] = (ev["stamp_ns"] - epoch) * 1e-9
     trunc = None
     if sc.truncation is not None:
+        last = sc.last_log
+        if last is not None and origin and last >= ABSOLUTE_NS:
+            last -= origin
         trunc = dict(sc.truncation, file_size=size,
-                     last_log_time_s=None if sc.last_log is None else sc.last_log * 1e-9,
+                     last_log_time_s=None if last is None else last * 1e-9,
                      messages_read=sc.message_count, data_section_complete=sc.data_end)
     return Recording(
         path=path, file_size=size, metadata=dict(meta or {}),
@@ -460,7 +519,7 @@ def read_recording(path, progress: Callable[[int, int], None] | None = None,
         truncated=trunc is not None, truncation=trunc,
         other_metadata={k: v for k, v in sc.metadata.items()
                         if k not in (METADATA_NAME, END_METADATA_NAME)},
-        message_count=sc.message_count, epoch_ns=epoch)
+        message_count=sc.message_count, time_origin_ns=origin)
 
 
 @dataclass
@@ -473,6 +532,8 @@ class RawMessages:
     types: dict
     messages: list
     truncation: dict | None
+    #: {topic: Qos offered when it was recorded (None: the file does not say)}
+    qos: dict = field(default_factory=dict)
 
 
 class _RawRecords(_Records):
@@ -511,5 +572,6 @@ def read_raw_messages(path, topics=None, require_hyst: bool = True) -> RawMessag
     trunc = None if sc.truncation is None else dict(
         sc.truncation, file_size=size,
         last_log_time_s=None if sc.last_log is None else sc.last_log * 1e-9)
+    qos = {c.topic: c.qos for c in sc.channels.values() if c.topic in types}
     return RawMessages(path=path, metadata=dict(meta or {}), types=types, messages=sc.raw,
-                       truncation=trunc)
+                       truncation=trunc, qos=qos)

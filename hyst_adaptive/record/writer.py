@@ -27,14 +27,16 @@ from hyst_adaptive.core.timebase import time_ns
 from hyst_adaptive.record.cdr import JointStateEncoder, clock_message, msgdef, typestore
 from hyst_adaptive.record.events import (diagnostic_array, fault_event_status,
                                          link_event_status)
+from hyst_adaptive.record.qos import QOS_KEY, offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME,
                                          FORMAT_VERSION, JOINT_STATE, METADATA_NAME,
                                          TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
                                          TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, TOPIC_REFERENCE,
                                          TOPIC_STATE, TOPIC_TRACKING_ERROR, actuator_topic,
-                                         signal_names)
+                                         signal_names, topic_qos)
 
-__all__ = ["RecordingWriter", "write_simulation", "check_output", "estimate_recording_bytes",
+__all__ = ["RecordingWriter", "write_simulation", "check_output", "check_output_dir",
+           "estimate_recording_bytes",
            "BYTES_PER_MESSAGE", "RECORDING_OVERHEAD", "WRITE_FAILED"]
 
 #: exit status of the recorder, and of ``launch``, when writing the recording failed mid-run
@@ -49,7 +51,11 @@ RECORDING_OVERHEAD = 1 << 20
 
 
 class RecordingWriter:
-    """Writes a recording: messages as dicts (encoded here) or as CDR bytes (from rclpy)."""
+    """Writes a recording: messages as dicts (encoded here) or as CDR bytes (from rclpy).
+
+    Every channel carries the QoS its publishers offer (``offered_qos_profiles``, rosbag2's
+    form, record/qos.py) for the run's ``mode`` (``extra["mode"]``: lockstep, realtime or
+    simulate)."""
 
     def __init__(self, path, scenario_dict: dict, source: str, extra: dict | None = None,
                  chunk_size: int = 1 << 20):
@@ -66,6 +72,7 @@ class RecordingWriter:
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(),
                 "tool_version": __version__}
         meta.update({k: str(v) for k, v in (extra or {}).items()})
+        self.mode = str((extra or {}).get("mode", "lockstep"))
         self._w.add_metadata(METADATA_NAME, meta)
         self._closed = False
         # what sync() last handed to the OS, on a record boundary: a failed write is cut back to it
@@ -82,7 +89,8 @@ class RecordingWriter:
                 sid = self._w.register_schema(datatype, SchemaEncoding.ROS2,
                                               msgdef(datatype).encode())
                 self._schemas[datatype] = sid
-            ch = self._w.register_channel(topic, MessageEncoding.CDR, sid)
+            ch = self._w.register_channel(topic, MessageEncoding.CDR, sid, metadata={
+                QOS_KEY: offered_qos_profiles(topic_qos(topic, self.mode))})
             self._channels[topic] = ch
         return ch
 
@@ -254,4 +262,22 @@ def check_output(path, need: int | None = None, option: str = "--out") -> Path:
             raise ConfigError(f"{option}: not enough free space for {path}: the recording "
                               f"needs about {need / 1e6:.1f} MB, {parent} has "
                               f"{free / 1e6:.1f} MB free")
+    return path
+
+
+def check_output_dir(path, option: str = "--plots") -> Path:
+    """Check before a run that ``path`` is, or can be made, a writable directory (the figures
+    go there after the run, so a bad path must not cost the whole run). Raises ConfigError
+    naming the option, the path and the reason; creates nothing."""
+    path = Path(path).resolve()
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{option}: {path} is a file, not a directory")
+    up = path
+    while not up.exists() and up != up.parent:
+        up = up.parent
+    if not up.is_dir():
+        raise ConfigError(f"{option}: cannot make the directory {path}: {up} is not a directory")
+    if not os.access(up, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option}: cannot write in {up}: permission denied"
+                          + ("" if up == path else f" (to make {path})"))
     return path

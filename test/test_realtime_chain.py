@@ -146,6 +146,41 @@ def test_loop_delay_estimate_and_layer():
     assert layer_factor(0.012) == pytest.approx(4.0)
 
 
+def test_late_outputs_are_seen_per_tick():
+    est = LoopDelay(2)
+    # tick at t: both outputs of the previous tick's state arrived -> on time
+    assert est.tick(0.000) is False                       # the first tick has no previous one
+    est.observe(0, 0.000, 0.0004)
+    est.observe(1, 0.000, 0.0009)
+    assert est.tick(0.001) is False
+    est.observe(0, 0.001, 0.0014)                        # actuator 2's output of 1 ms is late
+    assert est.tick(0.002) is True
+    est.observe(1, 0.001, 0.0021)                        # it comes, but 2 ms's output too
+    est.observe(0, 0.002, 0.0024)
+    est.observe(1, 0.002, 0.0026)
+    assert est.tick(0.003) is False
+    assert est.late_ticks == 1
+    est.observe(0, -1.0, -1.0)                           # an old report changes nothing
+    assert est.in_force == [0.002, 0.002]
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_freeze_when_late_stops_adaptation_only(scenario, freeze):
+    # every output arrives 1.5 samples after its state: always late for the next tick
+    ctrl = scenario.controller.to_dict()
+    ctrl["delay"] = {"predictor": False, "widen_layer": False, "freeze_when_late": freeze}
+    sc = scenario.replace(duration=0.3, controller=ctrl)
+    res = simulate(sc, timing=LoopTiming.constant(1.5 * sc.simulation.dt))
+    est = res.estimates
+    moved = np.abs(est[-1] - est[1]).max()
+    if freeze:
+        # the first sample adapts (no tick before it to be late for); none after it
+        np.testing.assert_array_equal(est[1:], np.repeat(est[1:2], len(est) - 1, axis=0))
+    else:
+        assert moved > 1e-6
+    assert np.all(np.isfinite(res.uc))                   # the law acts either way
+
+
 # ----------------------------------------------------------------------------- deadlines
 def _scripted_recording(path, scenario, ticks, outputs):
     """A recording with /plant/state at ``ticks`` and /plant/inputs as the plant reports:

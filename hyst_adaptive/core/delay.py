@@ -120,22 +120,40 @@ class LoopDelay:
 
     ``observe(i, sample_t, arrival_t)``: actuator i's output answering the state sampled at
     ``sample_t`` reached the plant at ``arrival_t``. Each actuator's delay is smoothed
-    exponentially (time constant ``SMOOTHING`` samples); ``delay`` is the largest of them."""
+    exponentially (time constant ``SMOOTHING`` samples); ``delay`` is the largest of them.
+    ``tick(t)``: the plant's report for its tick at t is complete; ``late`` is then True when an
+    actuator's output for the previous tick's state had not reached the plant by t (a missed
+    deadline, as analysis/deadlines.py counts it)."""
 
     SMOOTHING = 20
 
     def __init__(self, m: int, initial: float = 0.0):
         self.per_actuator = [initial] * m
         self._seen = [None] * m
+        #: per actuator: the newest sample whose output has reached the plant (-inf: none yet)
+        self.in_force = [-math.inf] * m
+        self.late = False
+        self.late_ticks = 0
+        self._prev_tick = None
 
     def observe(self, i: int, sample_t: float, arrival_t: float) -> None:
         if sample_t == self._seen[i] or not (math.isfinite(sample_t)
                                              and math.isfinite(arrival_t)):
             return
         self._seen[i] = sample_t
+        self.in_force[i] = max(self.in_force[i], sample_t)
         d = max(0.0, arrival_t - sample_t)
         prev = self.per_actuator[i]
         self.per_actuator[i] = prev + (d - prev) / self.SMOOTHING
+
+    def tick(self, t: float) -> bool:
+        prev, self._prev_tick = self._prev_tick, t
+        if prev is None or t <= prev:
+            return self.late
+        # 1 us of slack: stamps that went through nanosecond integers and back
+        self.late = any(f < prev - 1e-6 for f in self.in_force)
+        self.late_ticks += self.late
+        return self.late
 
     @property
     def delay(self) -> float:
@@ -178,6 +196,9 @@ class DelayCompensation:
         self.ref = reference
         self.predict = cfg.predictor
         self.widen = cfg.widen_layer
+        self.freeze_when_late = cfg.freeze_when_late
+        #: samples whose adaptation was skipped because an output was late (freeze_when_late)
+        self.frozen_late = 0
         self.predictor = StatePredictor(scenario)
         self.loop = LoopDelay(scenario.m, initial_delay)
         self.n = scenario.n
@@ -197,6 +218,12 @@ class DelayCompensation:
 
     def response(self, x, t: float, h: float, state: str, safe_command):
         from hyst_adaptive.core.links import controller_response
+        if self.freeze_when_late and self.loop.late and state == "fresh":
+            # the law still acts; the update (28) waits until the outputs are on time again,
+            # as on a held input: a late output means the plant did not get what the update
+            # assumes it got
+            state = "held"
+            self.frozen_late += 1
         d = self.loop.delay
         self._layer(d)
         if not self.predict:

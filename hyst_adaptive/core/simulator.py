@@ -234,8 +234,8 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
     x = list(loop.x)
     u_plant = [a.v0 for a in scenario.actuators]     # resting outputs until the first arrives
     arrivals: list = []                     # heap of (arrival time, seq, actuator, u, sample t)
-    comp = DelayCompensation(scenario, ctrl, ref) if scenario.controller.delay.predictor \
-        else None
+    # as the realtime controller: the law (plain at d = 0) behind the delay-aware options
+    comp = DelayCompensation(scenario, ctrl, ref)
     seq = 0
     diverged = None
     last = K - 1
@@ -246,12 +246,7 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
         t = timing.tick(k, dt)
         h = dt if t_prev is None else min(t - t_prev, 10 * dt)
         try:
-            if comp is None:
-                r = ref(t)
-                s = ctrl.step(x, r, h)
-                z = s.z
-            else:                                # the law at the state predicted for t + d
-                s, _uc, r, z = comp.response(x, t, h, "fresh", ())
+            s, _uc, r, z = comp.response(x, t, h, "fresh", ())   # at the state predicted for t + d
         except (OverflowError, ZeroDivisionError, ValueError):
             r = ref(t)
             T[k], X[k], R[k] = t, x, r
@@ -285,8 +280,8 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
             while arrivals and arrivals[0][0] <= t_next:
                 ta, _, i, ui, ts = heapq.heappop(arrivals)
                 changes.append((ta, i, ui))
-                if comp is not None:            # the plant's report of it (/plant/inputs)
-                    comp.loop.observe(i, ts, ta)
+                comp.loop.observe(i, ts, ta)    # the plant's report of it (/plant/inputs)
+            comp.loop.tick(t_next)
             try:
                 x, u_plant = plant.advance(t, t_next, x, u_plant, changes,
                                            max_step=dt / loop.substeps)

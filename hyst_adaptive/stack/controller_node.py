@@ -98,22 +98,24 @@ class ControllerNode(StackNode):
         self.est_pub.publish(self._est.encode(ns, self.ctrl.estimates()))
         self.ref_pub.publish(self._ref.encode(ns, r))
         self.z_pub.publish(self._z.encode(ns, z))
+        if self.blown_up_at is not None and not self.lockstep and not self.finished:
+            self.finish_run(f"the control law blew up at t = {self.blown_up_at:.6g} s")
 
     def _on_plant_inputs(self, data: bytes) -> None:
         """When each actuator's output reached the plant: the loop delay of its sample."""
         try:
-            _ns, v = self._inputs_check.decode(data)
+            ns, v = self._inputs_check.decode(data)
         except R.RejectedInput as exc:
             self.rejects.reject(R.TOPIC_PLANT_INPUTS, exc)
             return
+        loop = self.comp.loop
         for i in range(self.m):
-            self.comp.loop.observe(i, v[2 * i], v[2 * i + 1])
+            loop.observe(i, v[2 * i], v[2 * i + 1])
+        loop.tick((ns - self.stamp_offset) * 1e-9)
 
     def _on_layer(self, epsilon: float, delay: float) -> None:
         self.get_logger().info(f"loop delay {delay * 1e3:.2f} ms: boundary layer epsilon = "
                                f"{epsilon:g} (controller.delay.widen_layer)")
-        if self.blown_up_at is not None and not self.lockstep and not self.finished:
-            self.finish_run(f"the control law blew up at t = {self.blown_up_at:.6g} s")
 
     def _blown_up(self, t: float) -> ControlSample:
         """The law itself overflowed at this sample: publish NaN (recorded, refused by the
@@ -142,7 +144,9 @@ class ControllerNode(StackNode):
         if self.comp is not None:
             v.update(loop_delay_ms=f"{self.comp.loop.delay * 1e3:.3f}",
                      epsilon=repr(self.comp.epsilon0 * self.comp.factor),
-                     predictor_gain=f"{self.comp.predictor.gain:.4g}")
+                     predictor_gain=f"{self.comp.predictor.gain:.4g}",
+                     late_ticks=self.comp.loop.late_ticks,
+                     frozen_late=self.comp.frozen_late)
         if self.blown_up_at is not None:
             v["blown_up_at"] = repr(self.blown_up_at)
             if self.blown_up_step is not None:

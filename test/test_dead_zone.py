@@ -2,9 +2,9 @@
 
 The shipped mechanism (hyst_adaptive/controller.py, AdaptiveController.update): no adaptation
 while |z_n| <= dead_zone; outside it every law of (28) runs. Along a simulated run the estimates
-recorded at sample k are those after the update of sample k, so
+recorded at sample k are those the law used at sample k, before its update, so
 
-    estimates[k] == estimates[k-1]   exactly when   |z_n[k]| <= dead_zone,
+    estimates[k+1] == estimates[k]   exactly when   |z_n[k]| <= dead_zone,
 
 and outside the zone D_hat grows by exactly dt * eta_d * |z_n[k]| (forward Euler of
 D_hat' = eta_d |z_n|). The runs below leave the zone at a failure and come back: adaptation
@@ -49,13 +49,12 @@ def test_estimates_freeze_exactly_inside_the_zone(run):
     dz = sc.controller.robust.dead_zone
     assert dz > 0
     zn = np.abs(res.z[:, -1])
-    inside = zn[1:] <= dz
+    inside = zn[:-1] <= dz
     frozen = np.all(res.estimates[1:] == res.estimates[:-1], axis=1)
     np.testing.assert_array_equal(frozen, inside)
-    # sample 0 against the initial estimates of the scenario
+    # sample 0 holds the initial estimates of the scenario (the law at t = 0 uses them)
     c = sc.controller
-    init = [*c.theta_hat0, *c.kappa_hat0, c.D_hat0, c.b_hat0]
-    assert (list(res.estimates[0]) == init) == bool(zn[0] <= dz)
+    assert list(res.estimates[0]) == [*c.theta_hat0, *c.kappa_hat0, c.D_hat0, c.b_hat0]
 
 
 def test_adaptation_resumes_outside_the_zone_and_stops_again(run):
@@ -69,19 +68,20 @@ def test_adaptation_resumes_outside_the_zone_and_stops_again(run):
     out = np.nonzero(~inside[k_f:])[0] + k_f
     assert out.size >= 20 and out[0] <= k_f + 5             # the failure pushes z_n out
     assert inside[out[0]:].any()                            # ... and it comes back in
-    moved = np.any(res.estimates[out] != res.estimates[out - 1], axis=1)
+    out = out[out + 1 < len(res.t)]
+    moved = np.any(res.estimates[out + 1] != res.estimates[out], axis=1)
     assert moved.all()
-    back = np.nonzero(inside[out[0]:])[0] + out[0]
-    np.testing.assert_array_equal(res.estimates[back], res.estimates[back - 1])
+    back = np.nonzero(inside[out[0]:-1])[0] + out[0]
+    np.testing.assert_array_equal(res.estimates[back + 1], res.estimates[back])
 
 
 def test_D_hat_grows_by_the_update_law_outside_the_zone(run):
-    """D_hat[k] - D_hat[k-1] = dt eta_d |z_n[k]| outside the zone. rtol 1e-9: the increment
+    """D_hat[k+1] - D_hat[k] = dt eta_d |z_n[k]| outside the zone. rtol 1e-9: the increment
     (~1e-6) is the difference of two D_hat values ~1e-2, which loses ~1e-18 / 1e-6 relative."""
     sc, res = run
     j = res.estimate_names.index("D_hat")
     dt, eta_d, dz = sc.simulation.dt, sc.controller.eta_d, sc.controller.robust.dead_zone
-    zn = np.abs(res.z[1:, -1])
+    zn = np.abs(res.z[:-1, -1])
     out = zn > dz
     inc = np.diff(res.estimates[:, j])
     np.testing.assert_allclose(inc[out], dt * eta_d * zn[out], rtol=1e-9, atol=0)

@@ -16,7 +16,7 @@ drift at a rate O(dt) there (PAPER_NOTES), so W can rise by O(dt). The test ther
       of the discretization or of a law that makes W rise more than that fails. (A single 3 %
       of W(0) bound, used before, was up to 10^5 times the measured rise and could not fail.)
   (2) it is discretization error: halving dt (2e-4 -> 1e-4) shrinks it at least to 65 % (first
-      order gives 50 %; measured 47-48 % before the failure, 17-21 % after it), up to the same
+      order gives 50 %; measured 21-48 % before the failure, 20-24 % after it), up to the same
       round-off floor.
 A wrong design or update law leaves a rise that does not shrink with dt; the negative control at the
 end shows the check catches such an error (tau_n zeroed or halved in theta_hat' = tau_n).
@@ -39,9 +39,11 @@ DURATION = 2.0
 T_FAULT = 1.0
 SHRINK = 0.65
 #: largest rise of W / W(0) in (before the failure, after it), measured at dt = 1e-4 on
-#: 2026-12-15 (2e-4 gives about 2x these before the failure and 5x after it). n2p2: W never rises.
-MEASURED_RISE = {"n1p1": (2.622e-3, 3.103e-8), "n2p2": (0.0, 0.0),
-                 "n3p1": (1.182e-2, 5.205e-7), "n3p2": (1.128e-2, 5.078e-7)}
+#: 2026-12-16 with the estimates each sample's law used (recording format 2; with the values
+#: after the update, as before, n2p2 happened not to rise at all). 2e-4 gives about 2x these
+#: before the failure and 4-5x after it.
+MEASURED_RISE = {"n1p1": (2.621e-3, 2.354e-7), "n2p2": (2.234e-7, 5.01e-8),
+                 "n3p1": (1.176e-2, 6.676e-7), "n3p2": (1.123e-2, 6.339e-7)}
 BOUND_FACTOR = 3.0
 FLOOR = 1e-9           # round-off of W ~ 1.5 summed over 2e4 samples is ~1e-12 absolute
 

@@ -1,7 +1,8 @@
-"""Recordings are format version 1 both ways: a file written before the package was split into
+"""Old recordings stay readable: a format-1 file written before the package was split into
 layers (test/data/paper_stuck_links_v1_pre_layers.mcap: ``simulate`` of paper_stuck_links at
 dt = 10 ms for 6 s, by the pre-layers code) reads the same today, and today's writer writes the
-same run again, message for message."""
+same run again, message for message, but for the one change of format 2: the estimates stamped
+t_k are those the law used at t_k, where format 1 held the values after that sample's update."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,7 +13,8 @@ import pytest
 from hyst_adaptive.core.config import Scenario
 from hyst_adaptive.core.simulator import simulate
 from hyst_adaptive.core.timebase import time_ns
-from hyst_adaptive.record import read_recording, write_simulation
+from hyst_adaptive.analysis.run import load_run
+from hyst_adaptive.record import FORMAT_VERSION, read_recording, write_simulation
 
 OLD = Path(__file__).parent / "data" / "paper_stuck_links_v1_pre_layers.mcap"
 
@@ -27,9 +29,12 @@ def test_pre_layers_recording_reads_the_same(old):
     res = simulate(Scenario.from_dict(old.scenario_dict))
     # the same run again: every signal to the bit, every event (the math did not move)
     for topic, want in (("/plant/state", res.x), ("/controller/tracking_error", res.z),
-                        ("/controller/command", res.uc), ("/controller/estimates", res.estimates),
-                        ("/reference", res.r)):
+                        ("/controller/command", res.uc), ("/reference", res.r)):
         np.testing.assert_array_equal(old[topic].values, want, err_msg=topic)
+    # format 1: the estimates after each sample's update, theta_hat(t_k+1) at t_k ...
+    np.testing.assert_array_equal(old["/controller/estimates"].values[:-1], res.estimates[1:])
+    # ... which the analysis shifts back: each sample then holds what the law used there
+    np.testing.assert_array_equal(load_run(OLD).est, res.estimates)
     for i in range(res.scenario.m):
         np.testing.assert_array_equal(old[f"/actuator_{i + 1}/output"].values,
                                       np.column_stack([res.u[:, i], res.v[:, i]]))
@@ -47,6 +52,7 @@ def test_pre_layers_recording_reads_the_same(old):
 def test_todays_writer_writes_the_same_messages(old, tmp_path):
     res = simulate(Scenario.from_dict(old.scenario_dict))
     new = read_recording(write_simulation(res, tmp_path / "new.mcap"))
+    assert new.metadata["format_version"] == FORMAT_VERSION == "2"
     assert sorted(new.topics) == sorted(old.topics)
     assert new.message_count == old.message_count
     for topic, tc in old.topics.items():
@@ -54,6 +60,8 @@ def test_todays_writer_writes_the_same_messages(old, tmp_path):
         assert (nc.datatype, nc.names, nc.count) == (tc.datatype, tc.names, tc.count), topic
         np.testing.assert_array_equal(nc.log_ns, tc.log_ns)
         np.testing.assert_array_equal(nc.stamp_ns, tc.stamp_ns)
-        if tc.values is not None:
+        if topic == "/controller/estimates":
+            np.testing.assert_array_equal(nc.values[1:], tc.values[:-1])     # one sample later
+        elif tc.values is not None:
             np.testing.assert_array_equal(nc.values, tc.values)
     assert {k: v for k, v in new.end.items()} == {k: v for k, v in old.end.items()}

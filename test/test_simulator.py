@@ -114,7 +114,7 @@ def test_recording_decodes_to_the_same_arrays(paper_run, recording):
 def test_recording_metadata_holds_the_resolved_scenario(paper_run, recording):
     sc, _ = paper_run
     _, rec = recording
-    assert rec.metadata["format_version"] == "1"
+    assert rec.metadata["format_version"] == "2"
     assert rec.metadata["source"] == "simulate"
     d = json.loads(rec.metadata["scenario"])
     assert d == rec.scenario_dict == json.loads(json.dumps(sc.to_dict()))
@@ -332,14 +332,15 @@ def test_the_divergence_rule(x, uc, est, bounded):
 
 
 def test_projection_flag_is_recorded_per_sample():
-    """b_max = 0.78 (b_hat's interval [0.25, 0.6084]): b_hat reaches the bound; the recorded flag is
-    the controller's after each update: set exactly where the update was clipped to b_max."""
+    """b_max = 0.78 (b_hat's interval [0.25, 0.6084]): b_hat reaches the bound; the flag of sample
+    k is the controller's in that sample's update, which shows in the estimates of sample k + 1
+    (they hold the values the law uses at each sample): set exactly where it was clipped."""
     d = _paper_dict(b_max=[0.78, 0.78])
     d["simulation"] = {"dt": 0.002, "duration": 2.0}
     res = simulate(Scenario.from_dict(d))
     b_hat = res.estimates[:, res.estimate_names.index("b_hat")]
     hi = 0.78 ** 2
     assert res.projection.dtype == bool and res.projection.sum() >= 10
-    assert np.all(b_hat[res.projection] == hi)
+    assert np.all(b_hat[1:][res.projection[:-1]] == hi)
     inside = (np.diff(b_hat) > 0) & (b_hat[1:] < hi)   # moved and stayed below the bound
-    assert inside.sum() >= 10 and not np.any(res.projection[1:][inside])
+    assert inside.sum() >= 10 and not np.any(res.projection[:-1][inside])

@@ -39,6 +39,9 @@ class RunData:
         self.n, self.m, self.p = sc.n, sc.m, sc.p
         rec.require(required_topics(self.m))
         self.dt = float(self.meta.get("dt", sc.simulation.dt))
+        if str(self.meta.get("format_version")) == "1" and not getattr(rec, "_v1_read", False):
+            rec.topics[TOPIC_ESTIMATES] = _estimates_v1(rec[TOPIC_ESTIMATES], sc)
+            rec._v1_read = True             # once per Recording
         series = [TOPIC_TRACKING_ERROR, TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_STATE]
         series += [actuator_topic(i) for i in range(1, self.m + 1)]
         # the grid: stamps common to the controller's topics (z, u_c and the estimates are
@@ -167,6 +170,23 @@ class RunData:
         for j, nm in enumerate(d.estimate_names):
             d.recorded[nm] = d.est[:, j]
         return d
+
+
+def _estimates_v1(tc, scenario):
+    """Format 1 stamped at t_k the estimates after that sample's update, theta_hat(t_k+1):
+    shifted back one sample, each stamp holds the values the law used there, the first one the
+    scenario's initial estimates (exact where no estimate message was dropped; a drop shifts
+    only the samples after it by one more period)."""
+    import dataclasses
+    c = scenario.controller
+    first = [*c.theta_hat0, *c.kappa_hat0, c.D_hat0, c.b_hat0]
+    if tc.values is None or tc.count == 0 or len(first) != tc.values.shape[1]:
+        return tc
+    order = np.argsort(tc.stamp_ns, kind="stable")
+    vals = np.empty_like(tc.values)
+    vals[order[0]] = first
+    vals[order[1:]] = tc.values[order[:-1]]
+    return dataclasses.replace(tc, values=vals)
 
 
 def gap_steps(t: np.ndarray, dt: float) -> np.ndarray:

@@ -114,11 +114,11 @@ def cmd_analyze(args) -> int:
         if want_plots:
             datas.append(d)
             traces.append(trace)
-        from hyst_adaptive.record import FORMAT_VERSION
-        if r["format_version"] != FORMAT_VERSION:
+        from hyst_adaptive.record import FORMAT_VERSION, READABLE_FORMAT_VERSIONS
+        if r["format_version"] not in READABLE_FORMAT_VERSIONS:
             print(f"hyst-adaptive: warning: {bag} has recording format version "
-                  f"{r['format_version']!r}; this tool reads version {FORMAT_VERSION!r}",
-                  file=sys.stderr)
+                  f"{r['format_version']!r}; this tool writes version {FORMAT_VERSION!r} and "
+                  f"reads {', '.join(READABLE_FORMAT_VERSIONS)}", file=sys.stderr)
         if r["drops"]["any"]:
             from hyst_adaptive.analysis.report import drops_label
             print(f"hyst-adaptive: warning: {bag}: {drops_label(r)}", file=sys.stderr)

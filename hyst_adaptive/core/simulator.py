@@ -46,7 +46,7 @@ class SimResult:
     uc: np.ndarray         # (N+1, m)
     u: np.ndarray          # (N+1, m)
     v: np.ndarray          # (N+1, m)
-    estimates: np.ndarray  # (N+1, p + m + 3) after the update of each sample
+    estimates: np.ndarray  # (N+1, p + m + 3) at each sample, before its update (28)
     alpha: np.ndarray      # (N+1,) final virtual control
     projection: np.ndarray  # (N+1,) bool: b_hat projection active
     estimate_names: list
@@ -132,6 +132,7 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
     for k in range(N + 1):
         t = step_time(k, dt)
         r = ref(t)
+        EST[k] = ctrl.estimates()           # theta_hat(t_k) ...: the values the law uses at t_k
         try:
             if links is None:
                 s = ctrl.step(x, r, dt)
@@ -144,7 +145,6 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
         except (OverflowError, ZeroDivisionError, ValueError):  # the law itself blew up here
             T[k], X[k], R[k] = t, x, r
             Z[k] = UC[k] = U[k] = V[k] = ALPHA[k] = math.nan
-            EST[k] = ctrl.estimates()
             diverged = t
             last = k
             break
@@ -169,7 +169,6 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
                 (uv,), st, _ = rx.poll(ns)
                 uv = actuator_input(uv, st, comm.safe_command[i])
                 U[k, i], V[k, i] = a.step(uv) if math.isfinite(uv) else (math.nan, math.nan)
-        EST[k] = ctrl.estimates()
         PROJ[k] = ctrl.projection_active
         if not _bounded(x, UC[k], ctrl):
             diverged = t
@@ -245,13 +244,13 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
     for k in range(K):
         t = timing.tick(k, dt)
         h = dt if t_prev is None else min(t - t_prev, 10 * dt)
+        EST[k] = ctrl.estimates()           # the values the law uses at t_k
         try:
             s, _uc, r, z = comp.response(x, t, h, "fresh", ())   # at the state predicted for t + d
         except (OverflowError, ZeroDivisionError, ValueError):
             r = ref(t)
             T[k], X[k], R[k] = t, x, r
             Z[k] = UC[k] = U[k] = V[k] = ALPHA[k] = math.nan
-            EST[k] = ctrl.estimates()
             diverged, last = t, k
             break
         while pending and pending[0].fault.time <= t + ACTIVATION_TOLERANCE:
@@ -269,7 +268,6 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
             if math.isfinite(d):
                 heapq.heappush(arrivals, (t + d, seq, i, U[k, i], t))
                 seq += 1
-        EST[k] = ctrl.estimates()
         PROJ[k] = ctrl.projection_active
         if not _bounded(x, UC[k], ctrl):
             diverged, last = t, k

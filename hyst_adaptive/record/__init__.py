@@ -1,4 +1,4 @@
-"""The recording format (version 1): topics and QoS, the CDR codec, event codecs, the writer and
+"""The recording format (version 2; version 1 still reads): topics and QoS, the CDR codec, event codecs, the writer and
 the reader (docs/recording.md). Depends on the core only; never on rclpy.
 
 The public names of the submodules are importable from here.
@@ -15,6 +15,7 @@ from hyst_adaptive.record.reader import (ABSOLUTE_NS, RawMessages, Recording, Re
                                          TopicData, read_raw_messages, read_recording)
 from hyst_adaptive.record.topics import (CLOCK, DIAG_QOS, DIAGNOSTIC_ARRAY, END_METADATA_NAME,
                                          EVENT_TOPICS, EVENTS_QOS, FORMAT_VERSION, JOINT_STATE,
+                                         READABLE_FORMAT_VERSIONS,
                                          LATCHED_QOS, LATEST_QOS, LOCKSTEP_QOS, METADATA_NAME,
                                          RUN_METADATA_NAME, STEP_QOS, TOPIC_CLOCK,
                                          TOPIC_COMMAND,
@@ -37,6 +38,7 @@ __all__ = [
     "EVENTS_QOS",
     "EVENT_TOPICS",
     "FORMAT_VERSION",
+    "READABLE_FORMAT_VERSIONS",
     "InputCheck",
     "JOINT_STATE",
     "JointStateEncoder",

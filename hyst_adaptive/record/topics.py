@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 __all__ = [
-    "FORMAT_VERSION", "METADATA_NAME", "END_METADATA_NAME", "RUN_METADATA_NAME",
+    "FORMAT_VERSION", "READABLE_FORMAT_VERSIONS", "METADATA_NAME", "END_METADATA_NAME", "RUN_METADATA_NAME",
     "TOPIC_CLOCK", "TOPIC_REFERENCE", "TOPIC_STATE", "TOPIC_TRACKING_ERROR", "TOPIC_COMMAND",
     "TOPIC_ESTIMATES", "TOPIC_PLANT_INPUTS", "plant_input_names", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "TOPIC_PLAN", "TOPIC_START",
     "TOPIC_DIAGNOSTICS", "EVENT_TOPICS", "JOINT_STATE", "CLOCK", "DIAGNOSTIC_ARRAY",
@@ -20,7 +20,12 @@ __all__ = [
     "LATEST_QOS", "LATCHED_QOS", "EVENTS_QOS", "DIAG_QOS", "step_qos", "topic_qos",
 ]
 
-FORMAT_VERSION = "1"
+#: 2 (issue 11): /controller/estimates at t_k holds the estimates the law used at t_k, before
+#: that sample's update; 1 held them after it, i.e. theta_hat(t_k+1) (read by shifting them
+#: back one sample: analysis/run.py)
+FORMAT_VERSION = "2"
+#: versions this code reads
+READABLE_FORMAT_VERSIONS = ("1", "2")
 #: MCAP metadata record with the resolved scenario (JSON) and the run's settings
 METADATA_NAME = "hyst_adaptive"
 #: MCAP metadata record written on a clean finish (a file without it was cut off)

@@ -81,6 +81,7 @@ class ControllerNode(StackNode):
     def _on_sample(self, ns: int, t: float, h: float, x, state: str) -> None:
         safe = self.state_in.comm.safe_command
         z = r = None
+        est = self.ctrl.estimates()         # the values the law uses at this sample (t_k)
         try:
             if self.comp is None:
                 r = self.ref(t)
@@ -95,7 +96,7 @@ class ControllerNode(StackNode):
             if not (_finite(uc) and _finite(self.ctrl.estimates())):
                 self._report_blow_up(t)     # overflowed to inf/NaN without raising
         self.cmd_pub.publish(self._cmd.encode(ns, uc))    # first: the loop waits for it
-        self.est_pub.publish(self._est.encode(ns, self.ctrl.estimates()))
+        self.est_pub.publish(self._est.encode(ns, est))
         self.ref_pub.publish(self._ref.encode(ns, r))
         self.z_pub.publish(self._z.encode(ns, z))
         if self.blown_up_at is not None and not self.lockstep and not self.finished:

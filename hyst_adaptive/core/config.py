@@ -271,29 +271,132 @@ class SignConfig:
         return {"mode": self.mode, "epsilon": self.epsilon}
 
 
+DEAD_ZONE_ON = ("z_n", "norm", "per_law")
+ROBUST_FIELDS = ("dead_zone", "dead_zone_on", "dead_zone_weights", "sigma", "kappa_max",
+                 "theta_bounds", "kappa_bounds", "D_max", "sigma_switch")
+SIGMA_SWITCH_FIELDS = ("sigma0", "theta_radius", "kappa_radius", "D_radius")
+
+
+def _bounds(value, where: str, length: int) -> tuple[tuple[float, float], ...]:
+    """A list of ``length`` intervals [lo, hi] with lo < hi (box of a projection)."""
+    if not isinstance(value, (list, tuple)) or len(value) != length:
+        raise ConfigError(f"{where}: must list {length} intervals [lo, hi], got {value!r}")
+    out = []
+    for k, iv in enumerate(value):
+        lo, hi = _vector(iv, f"{where}[{k}]", 2)
+        if not lo < hi:
+            raise ConfigError(f"{where}[{k}]: lower bound {lo:g} must be below the upper "
+                              f"bound {hi:g}")
+        out.append((lo, hi))
+    return tuple(out)
+
+
+def _is_diagonal(mat) -> bool:
+    return all(v == 0.0 for r, row in enumerate(mat) for c, v in enumerate(row) if r != c)
+
+
 @dataclass
 class RobustConfig:
-    """Robust modifications of the update laws (28); all zero/None reproduces the paper.
+    """Robust modifications of the update laws (28); every option off reproduces the paper.
 
-    The default dead zone (2.5e-3, above the steady |z_n| inside the default tanh boundary layer at
-    dt = 1 ms) stops the slow kappa_hat drift that a sampled loop otherwise accumulates.
+    Dead zone (``dead_zone`` > 0): no adaptation while the error is inside the zone. What is tested
+    (``dead_zone_on``):
 
-    ``dead_zone``: no adaptation while |z_n| <= dead_zone. ``sigma``: leakage -sigma*Gamma_k*kappa_hat
-    on the kappa update. ``kappa_max``: projection of kappa_hat onto the ball ||kappa_hat|| <= kappa_max.
+    * ``per_law``: each law by the errors that drive it. theta_hat' = tau_n is driven by
+      z_1..z_n (eqs. 12, 15, 24), so it is frozen only while ||z||_w <= dead_zone; kappa_hat, D_hat
+      and b_hat are driven by z_n alone and are frozen while |z_n| <= dead_zone. A large z_1 (a
+      wrong theta_hat) therefore keeps theta_hat adapting however tightly the boundary layer holds
+      z_n.
+    * ``norm``: every law frozen while ||z||_w <= dead_zone.
+    * ``z_n`` (default): every law frozen while |z_n| <= dead_zone; for n >= 2 it can freeze
+      theta_hat for good while z_1 is large (issue 11).
+
+    ``dead_zone_weights`` (n numbers >= 0, default all 1): ||z||_w = sqrt(sum_i w_i z_i^2).
+    ``sigma``: fixed leakage -sigma Gamma_k kappa_hat on the kappa law. ``kappa_max``: projection of
+    kappa_hat onto the ball ||kappa_hat|| <= kappa_max. ``theta_bounds`` (p intervals),
+    ``kappa_bounds`` (m + 1 intervals), ``D_max``: projection of theta_hat, kappa_hat and D_hat onto
+    known boxes ([0, D_max] for D_hat), like proj() of b_hat in (28). ``sigma_switch``: switching
+    sigma-modification {sigma0, theta_radius, kappa_radius, D_radius}: leakage on an estimate only
+    while it is outside its known ball (Ioannou): sigma = 0 inside radius M, sigma0 (|.|/M - 1)
+    between M and 2M, sigma0 beyond.
     """
 
     dead_zone: float = 0.0025
+    dead_zone_on: str = "z_n"
+    dead_zone_weights: tuple | None = None
     sigma: float = 0.0
     kappa_max: float | None = None
+    theta_bounds: tuple | None = None
+    kappa_bounds: tuple | None = None
+    D_max: float | None = None
+    sigma_switch: dict | None = None
 
     def __post_init__(self):
-        self.dead_zone = _number(self.dead_zone, "controller.robust.dead_zone", nonneg=True)
-        self.sigma = _number(self.sigma, "controller.robust.sigma", nonneg=True)
+        w = "controller.robust"
+        self.dead_zone = _number(self.dead_zone, f"{w}.dead_zone", nonneg=True)
+        if self.dead_zone_on not in DEAD_ZONE_ON:
+            raise ConfigError(f"{w}.dead_zone_on: must be one of {', '.join(DEAD_ZONE_ON)}, "
+                              f"got {self.dead_zone_on!r}")
+        self.sigma = _number(self.sigma, f"{w}.sigma", nonneg=True)
         if self.kappa_max is not None:
-            self.kappa_max = _number(self.kappa_max, "controller.robust.kappa_max", positive=True)
+            self.kappa_max = _number(self.kappa_max, f"{w}.kappa_max", positive=True)
+        if self.D_max is not None:
+            self.D_max = _number(self.D_max, f"{w}.D_max", positive=True)
+        if self.sigma_switch is not None:
+            _check_keys(self.sigma_switch, set(SIGMA_SWITCH_FIELDS), f"{w}.sigma_switch",
+                        {"sigma0"})
+            sw = {"sigma0": _number(self.sigma_switch["sigma0"], f"{w}.sigma_switch.sigma0",
+                                    positive=True)}
+            for key in SIGMA_SWITCH_FIELDS[1:]:
+                v = self.sigma_switch.get(key)
+                sw[key] = None if v is None else _number(v, f"{w}.sigma_switch.{key}",
+                                                         positive=True)
+            if all(sw[key] is None for key in SIGMA_SWITCH_FIELDS[1:]):
+                raise ConfigError(f"{w}.sigma_switch: give at least one of theta_radius, "
+                                  f"kappa_radius, D_radius (the ball outside which sigma acts)")
+            self.sigma_switch = sw
+
+    def bind(self, n: int, p: int, m: int, Gamma, Gamma_kappa):
+        """Lengths against the plant, and what a projection needs of the gain matrices."""
+        w = "controller.robust"
+        if self.dead_zone_weights is not None:
+            self.dead_zone_weights = _vector(self.dead_zone_weights, f"{w}.dead_zone_weights", n,
+                                             nonneg=True)
+            if self.dead_zone_weights[-1] <= 0:
+                # |z_n| must count: the kappa, D and b laws are driven by it alone
+                raise ConfigError(f"{w}.dead_zone_weights[{n - 1}]: the weight of z_n must be > 0")
+        if self.theta_bounds is not None:
+            self.theta_bounds = _bounds(self.theta_bounds, f"{w}.theta_bounds", p)
+            if not _is_diagonal(Gamma):
+                # clipping each entry is the Gamma^-1-weighted projection (which keeps the
+                # Lyapunov function (29) non-increasing) only for a diagonal gain
+                raise ConfigError(f"{w}.theta_bounds: box projection needs a diagonal "
+                                  f"controller.Gamma")
+        if self.kappa_bounds is not None:
+            self.kappa_bounds = _bounds(self.kappa_bounds, f"{w}.kappa_bounds", m + 1)
+            if not _is_diagonal(Gamma_kappa):
+                raise ConfigError(f"{w}.kappa_bounds: box projection needs a diagonal "
+                                  f"controller.Gamma_kappa")
+        return self
+
+    @property
+    def active(self) -> bool:
+        """True when any option changes the paper's laws (28)."""
+        return bool(self.dead_zone or self.sigma or self.kappa_max is not None
+                    or self.theta_bounds is not None or self.kappa_bounds is not None
+                    or self.D_max is not None or self.sigma_switch is not None)
 
     def to_dict(self):
-        return {"dead_zone": self.dead_zone, "sigma": self.sigma, "kappa_max": self.kappa_max}
+        return {"dead_zone": self.dead_zone, "dead_zone_on": self.dead_zone_on,
+                "dead_zone_weights": (None if self.dead_zone_weights is None
+                                      else list(self.dead_zone_weights)),
+                "sigma": self.sigma, "kappa_max": self.kappa_max,
+                "theta_bounds": (None if self.theta_bounds is None
+                                 else [list(b) for b in self.theta_bounds]),
+                "kappa_bounds": (None if self.kappa_bounds is None
+                                 else [list(b) for b in self.kappa_bounds]),
+                "D_max": self.D_max,
+                "sigma_switch": None if self.sigma_switch is None else dict(self.sigma_switch)}
 
 
 @dataclass
@@ -405,7 +508,7 @@ class ControllerConfig:
         if self.robust is None:
             self.robust = RobustConfig()
         if not isinstance(self.robust, RobustConfig):
-            _check_keys(self.robust, {"dead_zone", "sigma", "kappa_max"}, f"{w}.robust")
+            _check_keys(self.robust, set(ROBUST_FIELDS), f"{w}.robust")
             self.robust = RobustConfig(**self.robust)
         if self.delay is None:
             self.delay = DelayConfig()
@@ -413,6 +516,19 @@ class ControllerConfig:
             _check_keys(self.delay, {"predictor", "widen_layer", "freeze_when_late"},
                         f"{w}.delay")
             self.delay = DelayConfig(**self.delay)
+        self.robust.bind(n, p, m, self.Gamma, self.Gamma_kappa)
+        rb = self.robust
+        # a projection keeps an estimate in its box only if it starts there (as b_hat0 above)
+        for name, start, box in (("theta_hat0", self.theta_hat0, rb.theta_bounds),
+                                 ("kappa_hat0", self.kappa_hat0, rb.kappa_bounds)):
+            for k, (v, (lo, hi)) in enumerate(zip(start, box or ())):
+                if not lo <= v <= hi:
+                    raise ConfigError(f"{w}.{name}[{k}]: {v:g} is outside the projection "
+                                      f"interval [{lo:g}, {hi:g}] of {w}.robust."
+                                      f"{name[:-1].replace('_hat', '')}_bounds[{k}]")
+        if rb.D_max is not None and self.D_hat0 > rb.D_max:
+            raise ConfigError(f"{w}.D_hat0: {self.D_hat0:g} is above {w}.robust.D_max = "
+                              f"{rb.D_max:g} (D_hat is projected onto [0, D_max])")
         return self
 
     @property

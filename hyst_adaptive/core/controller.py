@@ -9,7 +9,15 @@ import numpy as np
 from hyst_adaptive.core.backstepping import BacksteppingDesign
 from hyst_adaptive.core.config import Scenario
 
-__all__ = ["AdaptiveController", "ControlSample", "sign_function"]
+__all__ = ["AdaptiveController", "ControlSample", "sign_function", "switching_sigma", "LAWS",
+           "ACTIVITY_NAMES"]
+
+#: the update laws of (28), in the order of the activity flags
+LAWS = ("theta", "kappa", "D", "b")
+#: per-sample adaptation activity: for each law frozen (dead zone or stale input), projected
+#: (the step was clipped onto its bound), sigma (leakage active); then "stale" (input stale)
+ACTIVITY_NAMES = (tuple(f"{law}_frozen" for law in LAWS) + tuple(f"{law}_projected" for law in LAWS)
+                  + tuple(f"{law}_sigma" for law in LAWS) + ("stale",))
 
 
 def sign_function(mode: str, epsilon: float):
@@ -21,6 +29,22 @@ def sign_function(mode: str, epsilon: float):
     if mode == "sat":
         return lambda z: max(-1.0, min(1.0, z / epsilon))
     raise ValueError(f"unknown sign realisation {mode!r}")
+
+
+def switching_sigma(norm: float, radius: float, sigma0: float) -> float:
+    """Switching sigma (Ioannou & Kokotovic): no leakage inside the known ball ||.|| <= M, so no
+    bias there; a continuous ramp to sigma0 between M and 2M; sigma0 beyond."""
+    if norm <= radius:
+        return 0.0
+    if norm <= 2.0 * radius:
+        return sigma0 * (norm / radius - 1.0)
+    return sigma0
+
+
+def _clip(values, box):
+    """values clipped onto the box [(lo, hi), ...]; and whether any entry moved."""
+    out = [lo if v < lo else (hi if v > hi else v) for v, (lo, hi) in zip(values, box)]
+    return out, out != values
 
 
 @dataclass
@@ -40,7 +64,13 @@ class AdaptiveController:
     """Estimates theta_hat (p), kappa_hat (m+1), D_hat, b_hat and the law that uses them.
 
     ``compute(x, r)`` evaluates the law at the sample; ``update(sample, dt)`` advances the
-    estimates over the period by forward Euler of (28). ``step`` does both.
+    estimates over the period by forward Euler of (28) with the robust options of
+    ``controller.robust``; ``hold()`` records a sample at which the estimates do not move (stale
+    input). ``step`` does compute and update.
+
+    After each update ``activity`` holds the flags of :data:`ACTIVITY_NAMES` for that sample
+    (``frozen``, ``projected``, ``sigma`` per law in :data:`LAWS`, then ``stale``), and
+    ``frozen`` / ``projected`` / ``leaking`` the same per law as lists of 4 bools.
     """
 
     def __init__(self, scenario: Scenario, design: BacksteppingDesign | None = None):
@@ -50,12 +80,27 @@ class AdaptiveController:
         self.n, self.p, self.m = scenario.n, scenario.p, scenario.m
         self.Gamma_kappa = np.array(ctrl.Gamma_kappa, dtype=float)
         self._Gk = [list(map(float, row)) for row in ctrl.Gamma_kappa]
+        self._G = [list(map(float, row)) for row in ctrl.Gamma]
         self.Gamma_b, self.eta_d = ctrl.Gamma_b, ctrl.eta_d
         self.b_lo, self.b_hi = ctrl.b_bounds
         self.s = sign_function(ctrl.sign.mode, ctrl.sign.epsilon)
-        self.dead_zone = ctrl.robust.dead_zone
-        self.sigma = ctrl.robust.sigma
-        self.kappa_max = ctrl.robust.kappa_max
+        rb = ctrl.robust
+        self.dead_zone = rb.dead_zone
+        self.dead_zone_on = rb.dead_zone_on
+        # for n = 1 every mode tests |z_1|; the z_n mode tests nothing else
+        self._zn_only = rb.dead_zone_on == "z_n" or self.n == 1
+        self._weights = (list(rb.dead_zone_weights) if rb.dead_zone_weights is not None
+                         else [1.0] * self.n)
+        self.sigma = rb.sigma
+        self.kappa_max = rb.kappa_max
+        self.theta_box = None if rb.theta_bounds is None else [tuple(b) for b in rb.theta_bounds]
+        self.kappa_box = None if rb.kappa_bounds is None else [tuple(b) for b in rb.kappa_bounds]
+        self.D_max = rb.D_max
+        sw = rb.sigma_switch or {}
+        self.sigma0 = sw.get("sigma0", 0.0)
+        self.theta_radius = sw.get("theta_radius")
+        self.kappa_radius = sw.get("kappa_radius")
+        self.D_radius = sw.get("D_radius")
         self.reset()
 
     def set_epsilon(self, epsilon: float) -> None:
@@ -72,6 +117,8 @@ class AdaptiveController:
         self.D_hat = float(c.D_hat0)
         self.b_hat = float(c.b_hat0)
         self.projection_active = False
+        #: flags of ACTIVITY_NAMES for the last sample (frozen, projected, sigma per law; stale)
+        self.activity = [False] * len(ACTIVITY_NAMES)
 
     @property
     def theta_hat(self) -> np.ndarray:
@@ -107,30 +154,99 @@ class AdaptiveController:
         return ControlSample(uc=uc, z=list(z), alpha=alpha, omega=omega, tau=list(tau),
                              beta=beta, h_n=h_n)
 
+    # ------------------------------------------------------------------ the update laws
+    @property
+    def frozen(self) -> list[bool]:
+        """Per law (LAWS): no update at the last sample (dead zone or stale input)."""
+        return self.activity[0:4]
+
+    @property
+    def projected(self) -> list[bool]:
+        """Per law (LAWS): the last update was clipped onto its bound."""
+        return self.activity[4:8]
+
+    @property
+    def leaking(self) -> list[bool]:
+        """Per law (LAWS): sigma-leakage acted in the last update."""
+        return self.activity[8:12]
+
+    @property
+    def stale(self) -> bool:
+        return self.activity[12]
+
+    def hold(self) -> None:
+        """No adaptation at this sample: the input in use is stale (links policy)."""
+        self.projection_active = False
+        self.activity = [True, True, True, True] + [False] * 8 + [True]
+
     def update(self, s: ControlSample, dt: float) -> None:
         zn = s.z[-1]
-        if abs(zn) <= self.dead_zone:          # robust option: no adaptation inside the dead zone
-            self.projection_active = False
-            return
-        # update laws (28), forward Euler over the period
-        self.D_hat += dt * self.eta_d * abs(zn)                       # D_hat' = eta_d |z_n|
-        G = self._Gk
-        kappa = self._kappa
-        if self.sigma:                         # sigma-modification: -sigma Gamma_k kappa_hat
-            drive = [w * zn + self.sigma * k for w, k in zip(s.omega, kappa)]
+        azn = abs(zn)
+        # dead zone: which laws are frozen at this sample (RobustConfig.dead_zone_on)
+        d = self.dead_zone
+        if not d:
+            f_th = f_zn = False
+        elif self._zn_only:
+            f_th = f_zn = azn <= d
         else:
-            drive = [w * zn for w in s.omega]
-        kappa = [k - dt * sum(g * d for g, d in zip(row, drive))     # kappa_hat' = -Gamma_k omega z_n
-                 for k, row in zip(kappa, G)]
-        if self.kappa_max is not None:
-            norm = math.sqrt(sum(k * k for k in kappa))
-            if norm > self.kappa_max:
-                kappa = [k * self.kappa_max / norm for k in kappa]
-        self._kappa = kappa
-        self._theta = [th + dt * ta for th, ta in zip(self._theta, s.tau)]   # theta_hat' = tau_n
-        b_new = self.b_hat + dt * self.Gamma_b * abs(zn) * s.beta     # b_hat' = proj(Gamma_b |z_n| beta)
-        self.projection_active = not (self.b_lo <= b_new <= self.b_hi)
-        self.b_hat = min(self.b_hi, max(self.b_lo, b_new))
+            f_th = math.sqrt(sum(w * v * v for w, v in zip(self._weights, s.z))) <= d
+            f_zn = f_th if self.dead_zone_on == "norm" else azn <= d
+        p_th = p_k = p_D = p_b = l_th = l_k = l_D = False
+        if not f_zn:
+            # D_hat' = eta_d |z_n| (28); switching sigma: - eta_d sigma D_hat outside its ball
+            sD = (switching_sigma(self.D_hat, self.D_radius, self.sigma0)
+                  if self.D_radius is not None else 0.0)
+            if sD:
+                l_D = True
+                self.D_hat += dt * self.eta_d * (azn - sD * self.D_hat)
+            else:
+                self.D_hat += dt * self.eta_d * abs(zn)
+            if self.D_max is not None and not 0.0 <= self.D_hat <= self.D_max:
+                p_D = True
+                self.D_hat = min(self.D_max, max(0.0, self.D_hat))
+            # kappa_hat' = -Gamma_k (omega z_n + sigma kappa_hat) (28); sigma fixed and/or switching
+            G = self._Gk
+            kappa = self._kappa
+            sig = self.sigma
+            if self.kappa_radius is not None:
+                sig += switching_sigma(math.sqrt(sum(k * k for k in kappa)), self.kappa_radius,
+                                       self.sigma0)
+            if sig:
+                l_k = True
+                drive = [w * zn + sig * k for w, k in zip(s.omega, kappa)]
+            else:
+                drive = [w * zn for w in s.omega]
+            kappa = [k - dt * sum(g * d for g, d in zip(row, drive))
+                     for k, row in zip(kappa, G)]
+            if self.kappa_box is not None:
+                kappa, p_k = _clip(kappa, self.kappa_box)
+            if self.kappa_max is not None:
+                norm = math.sqrt(sum(k * k for k in kappa))
+                if norm > self.kappa_max:
+                    kappa = [k * self.kappa_max / norm for k in kappa]
+                    p_k = True
+            self._kappa = kappa
+        if not f_th:
+            # theta_hat' = tau_n (28); switching sigma: - sigma Gamma theta_hat outside its ball
+            theta = self._theta
+            st = (switching_sigma(math.sqrt(sum(v * v for v in theta)), self.theta_radius,
+                                  self.sigma0) if self.theta_radius is not None else 0.0)
+            if st:
+                l_th = True
+                theta = [th + dt * (ta - st * sum(g * v for g, v in zip(row, theta)))
+                         for th, ta, row in zip(theta, s.tau, self._G)]
+            else:
+                theta = [th + dt * ta for th, ta in zip(theta, s.tau)]
+            if self.theta_box is not None:
+                theta, p_th = _clip(theta, self.theta_box)
+            self._theta = theta
+        if not f_zn:
+            # b_hat' = proj(Gamma_b |z_n| beta) (28): clipped onto [b_min, b_max]
+            b_new = self.b_hat + dt * self.Gamma_b * abs(zn) * s.beta
+            p_b = not (self.b_lo <= b_new <= self.b_hi)
+            self.b_hat = min(self.b_hi, max(self.b_lo, b_new))
+        self.projection_active = p_b
+        self.activity = [f_th, f_zn, f_zn, f_zn, p_th, p_k, p_D, p_b, l_th, l_k, l_D, False, False]
 
     def step(self, x, r, dt: float) -> ControlSample:
         sample = self.compute(x, r)

@@ -404,6 +404,8 @@ def controller_response(ctrl, x_view, state: str, r, dt: float, safe_command):
     s = ctrl.compute(x_view, r)
     if state == "fresh":
         ctrl.update(s, dt)
+    else:
+        ctrl.hold()          # adaptation frozen on a stale state (recorded as such)
     return s, (s.uc if state != "safe" else list(safe_command))
 
 

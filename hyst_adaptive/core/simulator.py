@@ -21,7 +21,7 @@ import numpy as np
 
 from hyst_adaptive.core.actuator import HystereticActuator
 from hyst_adaptive.core.config import Scenario
-from hyst_adaptive.core.controller import AdaptiveController
+from hyst_adaptive.core.controller import ACTIVITY_NAMES, AdaptiveController
 from hyst_adaptive.core.delay import DelayCompensation
 from hyst_adaptive.core.faultplan import ACTIVATION_TOLERANCE, FaultPlan
 from hyst_adaptive.core.links import LinkSet, actuator_input, controller_response
@@ -50,6 +50,10 @@ class SimResult:
     alpha: np.ndarray      # (N+1,) final virtual control
     projection: np.ndarray  # (N+1,) bool: b_hat projection active
     estimate_names: list
+    #: per-sample adaptation activity, controller.ACTIVITY_NAMES -> (N+1,) bool: for each law
+    #: (theta, kappa, D, b) ``<law>_frozen`` (dead zone or stale input), ``<law>_projected``
+    #: (its step was clipped onto a bound), ``<law>_sigma`` (leakage active); ``stale``
+    adaptation: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
     #: link fault start/end and receiver state changes (links.link_*_event), by time
     link_events: list = field(default_factory=list)
@@ -94,15 +98,19 @@ def _bounded(x, uc, ctrl) -> bool:
 
 
 def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = None,
-             progress_every: float = 0.5, timing: LoopTiming | None = None) -> SimResult:
+             progress_every: float = 0.5, timing: LoopTiming | None = None,
+             design=None) -> SimResult:
     """Run the scenario to its duration; stops early (``diverged_at``) if anything blows up.
 
     ``timing`` (core.timing): the loop's ticks and delays, to model the realtime stack (each
     output applied from its arrival, part-way through a period); None or zero delay is the
-    lockstep discretization, exactly as the node stack runs in lockstep."""
+    lockstep discretization, exactly as the node stack runs in lockstep.
+    ``design``: a BacksteppingDesign of the same plant and gains to reuse (its derivation takes
+    seconds at n = 4); by default it is derived from the scenario."""
     if timing is not None and not timing.is_lockstep:
-        return _simulate_timed(scenario, timing, progress, progress_every)
-    loop = ClosedLoop(scenario)
+        return _simulate_timed(scenario, timing, progress, progress_every, design)
+    loop = ClosedLoop(scenario, AdaptiveController(scenario, design) if design is not None
+                      else None)
     sim = scenario.simulation
     n, m = scenario.n, scenario.m
     N = sim.steps
@@ -119,6 +127,7 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
     EST = np.empty((N + 1, q))
     ALPHA = np.empty(N + 1)
     PROJ = np.zeros(N + 1, dtype=bool)
+    ACT = np.zeros((N + 1, len(ACTIVITY_NAMES)), dtype=bool)
     events = []
     x = list(loop.x)
     diverged = None
@@ -170,6 +179,7 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
                 uv = actuator_input(uv, st, comm.safe_command[i])
                 U[k, i], V[k, i] = a.step(uv) if math.isfinite(uv) else (math.nan, math.nan)
         PROJ[k] = ctrl.projection_active
+        ACT[k] = ctrl.activity
         if not _bounded(x, UC[k], ctrl):
             diverged = t
             last = k
@@ -191,6 +201,7 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
     sl = slice(0, last + 1)
     return SimResult(scenario=scenario, t=T[sl], x=X[sl], r=R[sl], z=Z[sl], uc=UC[sl], u=U[sl],
                      v=V[sl], estimates=EST[sl], alpha=ALPHA[sl], projection=PROJ[sl],
+                     adaptation={nm: ACT[sl, j] for j, nm in enumerate(ACTIVITY_NAMES)},
                      estimate_names=ctrl.estimate_names(), events=events,
                      link_events=[] if links is None else sorted(
                          links.events + links.state_events(), key=lambda e: e["t"]),
@@ -198,8 +209,8 @@ def simulate(scenario: Scenario, progress: Callable[[int, int], None] | None = N
                      wall_time=_time.perf_counter() - wall0)
 
 
-def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_every
-                    ) -> SimResult:
+def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_every,
+                    design=None) -> SimResult:
     """The twin of the sensor-driven realtime chain (docs/node_stack.md, "Modes and time").
 
     At each plant tick t_k the state is sampled; the controller computes at once with the
@@ -212,7 +223,8 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
                          "communication.faults is not supported with a loop timing (the "
                          "recorded timing of a realtime run already holds their effect on "
                          "when outputs arrived)")
-    loop = ClosedLoop(scenario)
+    loop = ClosedLoop(scenario, AdaptiveController(scenario, design) if design is not None
+                      else None)
     sim = scenario.simulation
     n, m, dt = scenario.n, scenario.m, sim.dt
     K = timing.samples(sim.steps, dt)
@@ -228,6 +240,7 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
     EST = np.empty((K, q))
     ALPHA = np.empty(K)
     PROJ = np.zeros(K, dtype=bool)
+    ACT = np.zeros((K, len(ACTIVITY_NAMES)), dtype=bool)
     events = []
     pending = sorted(loop.faults.entries, key=lambda e: e.fault.time)
     x = list(loop.x)
@@ -269,6 +282,7 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
                 heapq.heappush(arrivals, (t + d, seq, i, U[k, i], t))
                 seq += 1
         PROJ[k] = ctrl.projection_active
+        ACT[k] = ctrl.activity
         if not _bounded(x, UC[k], ctrl):
             diverged, last = t, k
             break
@@ -297,5 +311,6 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
     sl = slice(0, last + 1)
     return SimResult(scenario=scenario, t=T[sl], x=X[sl], r=R[sl], z=Z[sl], uc=UC[sl], u=U[sl],
                      v=V[sl], estimates=EST[sl], alpha=ALPHA[sl], projection=PROJ[sl],
+                     adaptation={nm: ACT[sl, j] for j, nm in enumerate(ACTIVITY_NAMES)},
                      estimate_names=ctrl.estimate_names(), events=events, link_events=[],
                      diverged_at=diverged, wall_time=_time.perf_counter() - wall0)

@@ -45,6 +45,8 @@ def _load(path, dt=None, duration=None):
         if duration is not None:
             changes["duration"] = duration
         sc = sc.replace(**changes)
+    for w in sc.warnings:      # the paper's assumptions the scenario breaks (config.paper_checks)
+        print(f"hyst-adaptive: warning: {w}", file=sys.stderr)
     return sc
 
 

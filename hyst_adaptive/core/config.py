@@ -25,6 +25,7 @@ from hyst_adaptive.core.links import CommConfig, LinkError
 __all__ = [
     "ConfigError", "PlantConfig", "ActuatorConfig", "ControllerConfig", "SignConfig",
     "RobustConfig", "DelayConfig", "SimulationConfig", "Scenario", "load_scenario", "yaml_load",
+    "paper_checks", "check_h_n", "derived_state_range",
 ]
 
 SIGN_MODES = ("sign", "tanh", "sat")
@@ -449,6 +450,8 @@ class ControllerConfig:
     sign: SignConfig = field(default_factory=SignConfig)
     robust: RobustConfig = field(default_factory=RobustConfig)
     delay: DelayConfig = field(default_factory=DelayConfig)
+    #: expected range of each state [lo, hi] for the config checks (h_n bound); None: derived
+    state_range: tuple | None = None
 
     def bind(self, plant: PlantConfig):
         """Validate against the plant (vector lengths, bounds) and resolve defaults."""
@@ -517,6 +520,8 @@ class ControllerConfig:
                         f"{w}.delay")
             self.delay = DelayConfig(**self.delay)
         self.robust.bind(n, p, m, self.Gamma, self.Gamma_kappa)
+        if self.state_range is not None:
+            self.state_range = _bounds(self.state_range, f"{w}.state_range", n)
         rb = self.robust
         # a projection keeps an estimate in its box only if it starts there (as b_hat0 above)
         for name, start, box in (("theta_hat0", self.theta_hat0, rb.theta_bounds),
@@ -543,13 +548,15 @@ class ControllerConfig:
                 "h_n": dict(self.h_n) if isinstance(self.h_n, dict) else _expr_text(self.h_n),
                 "theta_hat0": list(self.theta_hat0), "kappa_hat0": list(self.kappa_hat0),
                 "D_hat0": self.D_hat0, "b_hat0": self.b_hat0, "sign": self.sign.to_dict(),
-                "robust": self.robust.to_dict(), "delay": self.delay.to_dict()}
+                "robust": self.robust.to_dict(), "delay": self.delay.to_dict(),
+                "state_range": (None if self.state_range is None
+                                else [list(b) for b in self.state_range])}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerConfig":
         _check_keys(d, {"K", "Gamma", "Gamma_kappa", "Gamma_b", "eta_d", "b_min", "b_max", "h_n",
                         "theta_hat0", "kappa_hat0", "D_hat0", "b_hat0", "sign", "robust",
-                        "delay"},
+                        "delay", "state_range"},
                     "controller", {"K", "b_min", "b_max"})
         return cls(**d)
 
@@ -586,6 +593,143 @@ class SimulationConfig:
     def to_dict(self):
         return {"dt": self.dt, "duration": self.duration, "integrator": self.integrator,
                 "substeps": self.substeps}
+
+
+# ----------------------------------------------------------------------------- paper checks
+#: samples of the state range in the h_n check (a grid of about this many points)
+H_N_CHECK_POINTS = 20000
+#: the derived state range: the hull of x0 and y_r^(i-1)(t) over the run, widened by this much
+STATE_RANGE_MARGIN = 1.0
+
+
+def derived_state_range(plant: "PlantConfig", reference_expr, duration: float):
+    """Where the states are expected when no ``controller.state_range`` is given.
+
+    Once the errors z_i are small, x_1 ~ y_r and x_i ~ alpha_{i-1} + y_r^(i-1); the virtual controls
+    are not known before the run, so for i >= 2 this is only a guess. The hull of x0_i and
+    y_r^(i-1)(t) over [0, duration] (1001 samples), widened by STATE_RANGE_MARGIN on each side.
+    """
+    t = np.linspace(0.0, duration, 1001)
+    out = []
+    d = reference_expr
+    for i in range(plant.n):
+        f = sp.lambdify([T], d, modules="numpy")
+        with np.errstate(all="ignore"):
+            y = np.broadcast_to(np.asarray(f(t), dtype=float), t.shape)
+        y = y[np.isfinite(y)]
+        lo = min([plant.x0[i], *([float(y.min())] if y.size else [])])
+        hi = max([plant.x0[i], *([float(y.max())] if y.size else [])])
+        out.append((lo - STATE_RANGE_MARGIN, hi + STATE_RANGE_MARGIN))
+        d = sp.diff(d, T)
+    return tuple(out)
+
+
+def _grid(box, points: int) -> list[np.ndarray]:
+    k = max(3, int(round(points ** (1.0 / len(box)))))
+    axes = [np.linspace(lo, hi, k) for lo, hi in box]
+    return [a.ravel() for a in np.meshgrid(*axes, indexing="ij")]
+
+
+def check_h_n(plant: "PlantConfig", ctrl: "ControllerConfig", reference_expr,
+              duration: float) -> list[str]:
+    """h_n(x) >= (b_max - b_min) beta(x) + delta(x) (eqs. 21-22), the bound the proof of
+    Theorem 1 uses. Refused (ConfigError) when it fails at x0, where the run starts; a warning when
+    it fails elsewhere in the expected state range (sampled on a grid), or when it cannot be checked
+    there. The automatic h_n of eq. (22) is sqrt(bound^2 + epsilon) >= bound: nothing to check."""
+    if isinstance(ctrl.h_n, dict):
+        return []
+    xs = state_symbols(plant.n)
+    lo_b, hi_b = ctrl.b_bounds
+    beta = sum(be ** 2 for be in plant.beta_expr) / 2          # beta(x), eq. (19)
+    need = (hi_b - lo_b) * beta + plant.delta_expr             # eq. (21)
+    at0 = dict(zip(xs, plant.x0))
+    h0 = complex(ctrl.h_n_expr.subs(at0).evalf())
+    n0 = complex(need.subs(at0).evalf())
+    if n0.imag == 0 and math.isfinite(n0.real) and h0.real < n0.real:
+        raise ConfigError(
+            f"controller.h_n: h_n(x0) = {h0.real:.6g} is below (b_max - b_min) beta(x0) + "
+            f"delta(x0) = {n0.real:.6g} (b_max - b_min = {hi_b - lo_b:g}, beta(x0) = "
+            f"{complex(beta.subs(at0).evalf()).real:.6g}); eqs. (21)-(22) need h_n >= that bound. "
+            f"Raise h_n or use {{auto: true, epsilon: 0.01}} (eq. 22)")
+    given = ctrl.state_range is not None
+    box = ctrl.state_range if given else derived_state_range(plant, reference_expr, duration)
+    where = ("controller.state_range" if given else
+             f"the derived state range (x0 and y_r^(i-1) over the run, +-{STATE_RANGE_MARGIN:g}; "
+             f"set controller.state_range to check the range you expect)")
+    shown = ", ".join(f"x{i + 1} in [{lo:.4g}, {hi:.4g}]" for i, (lo, hi) in enumerate(box))
+    pts = _grid(box, H_N_CHECK_POINTS)
+    try:
+        f = sp.lambdify(xs, [ctrl.h_n_expr, need], modules="numpy")
+        with np.errstate(all="ignore"):
+            hv, nv = (np.broadcast_to(np.asarray(v, dtype=float), pts[0].shape)
+                      for v in f(*pts))
+    except (TypeError, ValueError) as exc:      # e.g. complex values numpy cannot cast
+        return [f"controller.h_n: cannot check h_n >= (b_max - b_min) beta(x) + delta(x) over "
+                f"{where} ({shown}): evaluating the expressions there failed ({exc})"]
+    ok = np.isfinite(hv) & np.isfinite(nv)
+    out = []
+    if not ok.all():
+        out.append(f"controller.h_n: cannot check h_n >= (b_max - b_min) beta(x) + delta(x) at "
+                   f"{int((~ok).sum())} of {ok.size} sampled points of {where} ({shown}): h_n or "
+                   f"the bound is not a finite real number there")
+    gap = np.where(ok, hv - nv, np.inf)
+    if ok.any() and gap.min() < 0:
+        j = int(np.argmin(gap))
+        at = ", ".join(f"x{i + 1} = {p[j]:.4g}" for i, p in enumerate(pts))
+        out.append(f"controller.h_n: h_n is below (b_max - b_min) beta(x) + delta(x) at "
+                   f"{int((gap < 0).sum())} of {ok.size} sampled points of {where} ({shown}); "
+                   f"worst at {at}: h_n = {hv[j]:.6g} < {nv[j]:.6g} (eqs. 21-22: the proof of "
+                   f"Theorem 1 needs h_n >= that bound)")
+    return out
+
+
+def _ideal_kappas(scenario: "Scenario"):
+    """(t_from, kappa of eq. 32) for each interval between the scheduled failures."""
+    m = scenario.m
+    c = [a.c for a in scenario.actuators]
+    b = scenario.plant.b
+    rho, u_k = [1.0] * m, [0.0] * m
+    out = []
+    t_from = 0.0
+    faults = sorted(scenario.faults, key=lambda f: f.time)
+    for k in range(len(faults) + 1):
+        S = sum(rho[i] * c[i] * b[i] for i in range(m) if rho[i] > 0)
+        if S > 0:
+            kappa = [1.0 / S] + [(-b[i] * u_k[i] / S) if rho[i] == 0.0 else 0.0
+                                 for i in range(m)]
+            out.append((t_from, kappa))
+        if k < len(faults):
+            f = faults[k]
+            rho[f.actuator - 1], u_k[f.actuator - 1] = f.rho, f.u_stuck
+            t_from = f.time
+    return out
+
+
+def paper_checks(scenario: "Scenario") -> list[str]:
+    """Warnings about assumptions of the paper the scenario's true values break (the run is still
+    allowed: that is how robustness is studied), and the h_n check (see check_h_n)."""
+    plant, ctrl = scenario.plant, scenario.controller
+    out = check_h_n(plant, ctrl, scenario.reference_expr, scenario.simulation.duration)
+    for i, (bi, lo, hi) in enumerate(zip(plant.b, ctrl.b_min, ctrl.b_max)):
+        if not lo <= bi <= hi:
+            out.append(f"plant.b[{i}]: the true b_{i + 1} = {bi:g} is outside [b_{i + 1}min, "
+                       f"b_{i + 1}max] = [{lo:g}, {hi:g}] (controller.b_min/b_max): Assumption 2 "
+                       f"is violated, the projection of b_hat may exclude the true b")
+    rb = ctrl.robust
+    if rb.theta_bounds is not None:
+        for j, (th, (lo, hi)) in enumerate(zip(plant.theta, rb.theta_bounds)):
+            if not lo <= th <= hi:
+                out.append(f"plant.theta[{j}]: the true theta_{j + 1} = {th:g} is outside "
+                           f"controller.robust.theta_bounds[{j}] = [{lo:g}, {hi:g}]: the "
+                           f"projection keeps theta_hat away from it")
+    if rb.kappa_bounds is not None:
+        for t_from, kappa in _ideal_kappas(scenario):
+            for j, (kv, (lo, hi)) in enumerate(zip(kappa, rb.kappa_bounds)):
+                if not lo <= kv <= hi:
+                    out.append(f"controller.robust.kappa_bounds[{j}]: [{lo:g}, {hi:g}] excludes "
+                               f"the ideal kappa[{j}] = {kv:.6g} of eq. (32) from t = {t_from:g} s "
+                               f"(true b, c, rho and stuck values)")
+    return out
 
 
 # ----------------------------------------------------------------------------- scenario
@@ -641,6 +785,9 @@ class Scenario:
             self.comm = self.communication.bind(m, self.simulation.dt)
         except LinkError as exc:
             raise ConfigError(str(exc)) from None
+        #: what the scenario breaks of the paper's assumptions (the run is allowed; the CLI
+        #: prints these)
+        self.warnings: list[str] = paper_checks(self)
 
     @property
     def n(self):

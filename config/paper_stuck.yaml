@@ -28,11 +28,20 @@ controller:
   kappa_hat0: [0.0, 0.0, 0.0]
   D_hat0: 0.0
   b_hat0: 0.6
-  # Shipped default realisation of sign(z_n) at dt = 1 ms: boundary layer tanh(z_n / 0.005), and a
-  # dead zone |z_n| <= 0.0025 on the update laws (no adaptation inside it) so that kappa_hat stays
-  # bounded on long runs. config/paper_stuck_sign.yaml is the paper-exact law (sign, no dead zone).
-  sign: {mode: tanh, epsilon: 0.005}
-  robust: {dead_zone: 0.0025, sigma: 0.0, kappa_max: null}
+  # Shipped default realisation (docs/adaptation.md): boundary layer tanh(z_n / 0.02), stable at
+  # dt = 1 ms with one sample of command delay; dead zone ||z|| <= 0.004 on the update laws (no
+  # law frozen while any z_i is outside it); projections onto known bounds.
+  # config/paper_stuck_sign.yaml is the paper-exact law.
+  sign: {mode: tanh, epsilon: 0.02}
+  robust:
+    dead_zone: 0.004
+    dead_zone_on: norm
+    # kappa_1 = 1/sum(rho_i c_i b_i) <= 1/(c b_min) = 0.632 while one actuator stays healthy
+    # (c = 3.1635, b_min = 0.5); |kappa_2i| = b_i |u_ki| / sum <= 1.5 * 5 / 1.58 < 5 for stuck
+    # values |u_k| <= 5 (eq. 32)
+    kappa_bounds: [[0.0, 0.632], [-5.0, 5.0], [-5.0, 5.0]]
+    theta_bounds: [[-5.0, 5.0]]
+    D_max: 8.0              # D <= 1/2 sum ((c - B1)/alpha)^2 = 7.94 (hysteresis, eq. 19) + 0
 reference: "sin(t)"
 faults:
   - {actuator: 2, time: 2.0, stuck: 4.5}

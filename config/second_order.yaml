@@ -29,8 +29,16 @@ controller:
   b_max: [1.5, 1.5]
   h_n: {auto: true, epsilon: 0.01}
   b_hat0: 0.6
-  sign: {mode: tanh, epsilon: 0.005}
-  robust: {dead_zone: 0.0025}
+  # shipped default realisation (docs/adaptation.md)
+  sign: {mode: tanh, epsilon: 0.02}
+  robust:
+    dead_zone: 0.004
+    dead_zone_on: norm
+    # kappa_1 = 1/sum(rho_i c_i b_i) <= 1/(rho_min c b_min) = 1.265 for rho_min = 0.5 (one actuator
+    # keeps at least half its effectiveness); |kappa_2i| <= 1.5 * 2 / 0.79 < 4 for |u_k| <= 2
+    kappa_bounds: [[0.0, 1.265], [-4.0, 4.0], [-4.0, 4.0]]
+    theta_bounds: [[-3.0, 3.0], [-3.0, 3.0]]
+    D_max: 8.0              # 1/2 sum ((c - B1)/alpha)^2 = 7.94, no external disturbance
 reference: "0.5*sin(t)"
 faults:
   - {actuator: 2, time: 5.0, stuck: 1.0}

@@ -31,8 +31,15 @@ controller:
   b_max: [1.5, 1.5, 1.5]
   h_n: {auto: true, epsilon: 0.01}
   b_hat0: 0.6
-  sign: {mode: tanh, epsilon: 0.005}
-  robust: {dead_zone: 0.0025}
+  # shipped default realisation (docs/adaptation.md)
+  sign: {mode: tanh, epsilon: 0.02}
+  robust:
+    dead_zone: 0.004
+    dead_zone_on: norm
+    # as in second_order.yaml: rho_min = 0.5, |u_k| <= 2
+    kappa_bounds: [[0.0, 1.265], [-4.0, 4.0], [-4.0, 4.0], [-4.0, 4.0]]
+    theta_bounds: [[-3.0, 3.0]]
+    D_max: 12.0             # 1/2 sum ((c - B1)/alpha)^2 = 11.9 for three actuators
 reference: "0.5*sin(t)"
 faults:
   - {actuator: 3, time: 4.0, stuck: -0.5}

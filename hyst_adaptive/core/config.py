@@ -257,10 +257,14 @@ class SignConfig:
     ``sign``: the paper-exact discontinuous sign. ``tanh``: tanh(z_n / epsilon). ``sat``:
     saturation z_n / epsilon clipped to [-1, 1]. The smooth forms trade the ideal switching that
     the theorem assumes for a boundary layer of width ~epsilon (no chattering in a sampled loop).
+
+    Default tanh with epsilon = 0.02: the boundary layer's slope (D_hat + b_hat beta + h_n)/epsilon
+    sets the sampled loop's gain; at dt = 1 ms epsilon = 0.005 is close to the stability edge and
+    diverges with one sample of command delay, 0.02 holds 1 ms (docs/adaptation.md).
     """
 
     mode: str = "tanh"
-    epsilon: float = 0.005
+    epsilon: float = 0.02
 
     def __post_init__(self):
         if self.mode not in SIGN_MODES:
@@ -303,14 +307,14 @@ class RobustConfig:
     Dead zone (``dead_zone`` > 0): no adaptation while the error is inside the zone. What is tested
     (``dead_zone_on``):
 
-    * ``per_law``: each law by the errors that drive it. theta_hat' = tau_n is driven by
-      z_1..z_n (eqs. 12, 15, 24), so it is frozen only while ||z||_w <= dead_zone; kappa_hat, D_hat
-      and b_hat are driven by z_n alone and are frozen while |z_n| <= dead_zone. A large z_1 (a
-      wrong theta_hat) therefore keeps theta_hat adapting however tightly the boundary layer holds
-      z_n.
-    * ``norm``: every law frozen while ||z||_w <= dead_zone.
-    * ``z_n`` (default): every law frozen while |z_n| <= dead_zone; for n >= 2 it can freeze
-      theta_hat for good while z_1 is large (issue 11).
+    * ``norm`` (default): every law frozen while ||z||_w <= dead_zone: no law is frozen while any
+      z_i is outside the zone, however tightly the boundary layer holds z_n.
+    * ``per_law``: each law by the errors that drive it. theta_hat' = tau_n is driven by z_1..z_n
+      (eqs. 12, 15, 24), so it is frozen while ||z||_w <= dead_zone; kappa_hat, D_hat and b_hat
+      are driven by z_n alone and are frozen while |z_n| <= dead_zone. (Measured: for n >= 2 this
+      also stops kappa_hat learning what z_n, held small by the boundary layer, still tells it.)
+    * ``z_n``: every law frozen while |z_n| <= dead_zone (the earlier default; for n >= 2 it can
+      freeze theta_hat for good while z_1 is large, issue 11).
 
     ``dead_zone_weights`` (n numbers >= 0, default all 1): ||z||_w = sqrt(sum_i w_i z_i^2).
     ``sigma``: fixed leakage -sigma Gamma_k kappa_hat on the kappa law. ``kappa_max``: projection of
@@ -320,10 +324,15 @@ class RobustConfig:
     sigma-modification {sigma0, theta_radius, kappa_radius, D_radius}: leakage on an estimate only
     while it is outside its known ball (Ioannou): sigma = 0 inside radius M, sigma0 (|.|/M - 1)
     between M and 2M, sigma0 beyond.
+
+    Default: ``norm`` with 0.004 (epsilon / 5 of the default boundary layer): the paper's laws keep
+    adapting on anything larger, and once every z_i is inside the zone D_hat and b_hat (which only
+    grow) and kappa_hat stop instead of creeping (docs/adaptation.md). Bounds are scenario
+    knowledge and default to none.
     """
 
-    dead_zone: float = 0.0025
-    dead_zone_on: str = "z_n"
+    dead_zone: float = 0.004
+    dead_zone_on: str = "norm"
     dead_zone_weights: tuple | None = None
     sigma: float = 0.0
     kappa_max: float | None = None

@@ -104,7 +104,7 @@ def flags(c, kind):
 # ----------------------------------------------------------------------------- (a) gates
 GATES = [
     # mode, weights, z, (theta, kappa, D, b) frozen; dead zone 0.01
-    ("per_law", None, [0.1, 0.001], (False, True, True, True)),   # z_1 large, z_n held: theta adapts
+    ("per_law", None, [0.1, 0.001], (False, True, True, True)),   # z_1 large, z_n held
     ("per_law", None, [0.001, 0.02], (False, False, False, False)),
     ("per_law", None, [0.006, 0.006], (True, True, True, True)),  # ||z|| = 0.0085 inside
     ("per_law", None, [0.0, 0.01], (True, True, True, True)),     # on the edge: inside (<=)
@@ -359,7 +359,8 @@ def test_h_n_check_over_a_given_state_range():
 def test_h_n_check_says_why_it_cannot_check():
     d = with_(BASE1, "controller.h_n", "8 + 0.38*sin(x1) + sqrt(x1 + 0.5)")
     [w] = Scenario.from_dict(d).warnings
-    assert w.startswith("controller.h_n: cannot check h_n >= (b_max - b_min) beta(x) + delta(x) at ")
+    assert w.startswith("controller.h_n: cannot check h_n >= (b_max - b_min) beta(x) + delta(x) "
+                        "at ")
     assert "not a finite real number there" in w
 
 
@@ -444,7 +445,8 @@ BOUNDED = {"theta_bounds": [[-3.0, 3.0]], "kappa_bounds": [[0.0, 2.0], [-4.0, 4.
            "D_max": 8.0}
 
 
-@pytest.mark.parametrize("path, value, message", RULES, ids=[f"{p}={v!r}"[:60] for p, v, _ in RULES])
+@pytest.mark.parametrize("path, value, message", RULES,
+                         ids=[f"{p}={v!r}"[:60] for p, v, _ in RULES])
 def test_robust_fields_are_validated(path, value, message):
     base = copy.deepcopy(BASE2)
     if path.split(".")[1] != "robust" or path.endswith("dead_zon"):

@@ -36,10 +36,10 @@ controller:
   robust:
     dead_zone: 0.004
     dead_zone_on: norm
-    # kappa_1 = 1/sum(rho_i c_i b_i) <= 1/(c b_min) = 0.632 while one actuator stays healthy
-    # (c = 3.1635, b_min = 0.5); |kappa_2i| = b_i |u_ki| / sum <= 1.5 * 5 / 1.58 < 5 for stuck
-    # values |u_k| <= 5 (eq. 32)
-    kappa_bounds: [[0.0, 0.632], [-5.0, 5.0], [-5.0, 5.0]]
+    # kappa_1 = 1/sum(rho_i c_i b_i) <= 1/(rho_min c b_min) = 1.265 for rho_min = 0.5 (one actuator
+    # keeps at least half its effectiveness; c = 3.1635, b_min = 0.5); |kappa_2i| = b_i |u_ki| / sum
+    # <= 1.5 * 5 / 0.79 < 10 for stuck values |u_k| <= 5 (eq. 32)
+    kappa_bounds: [[0.0, 1.265], [-10.0, 10.0], [-10.0, 10.0]]
     theta_bounds: [[-5.0, 5.0]]
     D_max: 8.0              # D <= 1/2 sum ((c - B1)/alpha)^2 = 7.94 (hysteresis, eq. 19) + 0
 reference: "sin(t)"

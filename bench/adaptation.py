@@ -36,11 +36,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hyst_adaptive.backstepping import BacksteppingDesign  # noqa: E402
-from hyst_adaptive.config import Scenario, load_scenario  # noqa: E402
-from hyst_adaptive.controller import LAWS  # noqa: E402
-from hyst_adaptive.metrics import last_fraction, max_abs, rms, total_variation_per_s  # noqa: E402
-from hyst_adaptive.simulator import simulate  # noqa: E402
+from hyst_adaptive.core.backstepping import BacksteppingDesign  # noqa: E402
+from hyst_adaptive.core.config import Scenario, load_scenario  # noqa: E402
+from hyst_adaptive.core.controller import LAWS  # noqa: E402
+from hyst_adaptive.analysis.metrics import last_fraction, max_abs, rms, total_variation_per_s  # noqa: E402
+from hyst_adaptive.core.simulator import simulate  # noqa: E402
 
 SHIPPED = ("paper_normal", "paper_stuck", "second_order", "third_order", "fourth_order")
 #: TV(u_c)/s over the last quarter above this (and 10x the undelayed run) counts as chattering

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 import yaml
 
-from hyst_adaptive import cli
-from hyst_adaptive.config import ConfigError, RobustConfig, Scenario, load_scenario
-from hyst_adaptive.controller import (ACTIVITY_NAMES, LAWS, AdaptiveController, ControlSample,
+from hyst_adaptive.cli import app as cli
+from hyst_adaptive.core.config import ConfigError, RobustConfig, Scenario, load_scenario
+from hyst_adaptive.core.controller import (ACTIVITY_NAMES, LAWS, AdaptiveController, ControlSample,
                                       switching_sigma)
-from hyst_adaptive.simulator import simulate
+from hyst_adaptive.core.simulator import simulate
 
 ACT = {"alpha": 1.0, "c": 3.1635, "B1": 0.345}
 OFF = {"dead_zone": 0.0, "sigma": 0.0, "kappa_max": None, "theta_bounds": None,
@@ -266,9 +266,10 @@ def test_flags_match_the_signals(runs):
         np.testing.assert_array_equal(a["D_frozen"], zn_in)
         np.testing.assert_array_equal(a["theta_frozen"], zn_in if mode == "z_n" else norm_in)
         np.testing.assert_array_equal(res.projection, a["b_projected"])
-        # a frozen theta_hat does not move over the period that follows
-        k = np.nonzero(a["theta_frozen"][1:])[0] + 1
-        np.testing.assert_array_equal(res.estimates[k, 0], res.estimates[k - 1, 0])
+        # a frozen theta_hat does not move over the period that follows (estimates[k] are the
+        # values used at t_k, the flags of k describe the update to estimates[k + 1])
+        k = np.nonzero(a["theta_frozen"][:-1])[0]
+        np.testing.assert_array_equal(res.estimates[k + 1, 0], res.estimates[k, 0])
 
 
 def test_theta_keeps_adapting_while_z1_is_large(runs):

@@ -276,7 +276,10 @@ def test_theorem_check_fails_when_the_controller_is_wrong(tmp_path, monkeypatch)
         self.D_hat = 2 * before - self.D_hat
     monkeypatch.setattr(AdaptiveController, "update", wrong_sign_of_D_hat)
     bag = tmp_path / "wrong.mcap"
-    res = simulate_to(bag, short_scenario(duration=4.0, dt=0.002))
+    sc = short_scenario(duration=4.0, dt=0.002)
+    c = sc.to_dict()["controller"]
+    c["robust"]["D_max"] = None     # the projection onto [0, D_max] would clip the wrong D_hat
+    res = simulate_to(bag, sc.replace(controller=c))
     monkeypatch.undo()
     assert res.diverged_at is None and np.max(np.abs(res.z[res.t > 2.5, 0])) < 0.05
     r = analyze_file(bag)

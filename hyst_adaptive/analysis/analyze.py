@@ -91,7 +91,8 @@ def estimate_report(d: RunData) -> dict:
 # ----------------------------------------------------------------------------- one run
 def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = None,
                 theorem_rtol: float = THEOREM_RTOL, theorem_atol: float = THEOREM_ATOL,
-                keep_trace: bool = False) -> dict:
+                keep_trace: bool = False, tracking_tol: float | None = None,
+                tracking_settle: float | None = None) -> dict:
     rec, sc = d.rec, d.scenario
     t = d.t
     # each signal's metrics on its own topic's samples (by stamp): a message dropped on
@@ -101,7 +102,8 @@ def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = N
     tu, uc = d.own[TOPIC_COMMAND]
     last = M.last_fraction(tz)
     end = rec.end
-    s = summarize(d)                     # the headline numbers and verdict, as simulate prints
+    # the headline numbers and verdicts, as simulate prints
+    s = summarize(d, tracking_tol, tracking_settle)
     duration = sc.simulation.duration
     complete = bool(end is not None and end.get("complete", "true") == "true"
                     and not rec.truncated and d.t_last_controller >= duration - 1e-9)
@@ -137,8 +139,11 @@ def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = N
     bv = s["verdict"]
     th, trace = theorem_check(d, rtol=theorem_rtol, atol=theorem_atol)
     r["bounded"] = bv["bounded"]
+    r["tracks"] = s["tracks"]
+    r["exit_status"] = s["exit_status"]
     r["theorem_holds"] = th.get("holds")
-    r["verdicts"] = {"bounded": bv, "theorem": th}
+    r["verdicts"] = {"bounded": bv, "tracking": s["tracking"], "theorem": th}
+    r["adaptation"] = s["adaptation"]
     r["timing"] = timing_report(rec, d.dt)
     r["deadlines"] = deadline_report(rec)
     r["links"] = link_report(d)
@@ -150,12 +155,14 @@ def analyze_run(d: RunData, band: float = DEFAULT_BAND, window: float | None = N
 def analyze_file(path, band: float = DEFAULT_BAND, window: float | None = None,
                  progress: Callable[[int, int], None] | None = None,
                  theorem_rtol: float = THEOREM_RTOL, theorem_atol: float = THEOREM_ATOL,
-                 keep: bool = False):
+                 keep: bool = False, tracking_tol: float | None = None,
+                 tracking_settle: float | None = None):
     """Analyse one recording; returns the run dict (and the RunData if ``keep``)."""
     t0 = time.perf_counter()
     d = load_run(path, progress=progress)
     t1 = time.perf_counter()
     r = analyze_run(d, band=band, window=window, theorem_rtol=theorem_rtol,
-                    theorem_atol=theorem_atol, keep_trace=keep)
+                    theorem_atol=theorem_atol, keep_trace=keep, tracking_tol=tracking_tol,
+                    tracking_settle=tracking_settle)
     r["analysis_wall_s"] = {"read": t1 - t0, "metrics": time.perf_counter() - t1}
     return (r, d) if keep else r

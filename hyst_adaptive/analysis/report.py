@@ -122,6 +122,9 @@ def comparison_rows(runs: list) -> list[tuple[str, list]]:
         ("b_hat in bounds", [r.get("b_hat_within_bounds") for r in runs]),
         ("projection active share", [r.get("projection_active_share") for r in runs]),
         ("bounded", [r["bounded"] for r in runs]),
+        ("tracks", [r.get("tracks") for r in runs]),
+        ("max |y - y_r| after last fault", [(r["verdicts"].get("tracking") or {}).get(
+            "max_abs_error") for r in runs]),
         ("theorem check", [_theorem_label(r) for r in runs]),
     ]
     worst = [_timing_worst(r) for r in runs]
@@ -184,6 +187,12 @@ def format_run(r) -> str:
         lines.append(f"  b_hat          : in [{r['b_hat_bounds'][0]:g}, {r['b_hat_bounds'][1]:g}]: "
                      f"{fmt(r['b_hat_within_bounds'])}; projection active "
                      f"{100 * (r['projection_active_share'] or 0):.2f} % of the time")
+    ad = r.get("adaptation")
+    if ad is not None:
+        from hyst_adaptive.analysis.adaptation import format_adaptation
+        lines.append(f"  adaptation     : {format_adaptation(ad)}")
+        for w in ad.get("warnings", []):
+            lines.append(f"    WARNING: {w}")
     lines.append("  kappa_hat drift: " + "  ".join(
         f"{k} {fmt(v)}" for k, v in r["kappa_hat_growth_last25"].items()) + " over the last 25%")
     bv = r["verdicts"]["bounded"]
@@ -198,6 +207,10 @@ def format_run(r) -> str:
         extra.append("recording marked diverged")
     lines.append(f"  bounded        : {fmt(bv['bounded'])}" + (f" ({'; '.join(extra)})"
                                                               if extra else ""))
+    tr = r["verdicts"].get("tracking")
+    if tr is not None:
+        from hyst_adaptive.analysis.summary import format_tracking
+        lines.append(f"  tracks         : {format_tracking(tr)}")
     lines.append(f"  theorem check  : {_theorem_label(r)}")
     th = r["verdicts"]["theorem"]
     if th.get("gaps"):
@@ -347,6 +360,10 @@ def _blocks(runs, figures):
         b.append(("p", f"**bounded: {fmt(bv['bounded'])}**. Rule: {bv['rule']}."
                   + (f" Growing signals: {', '.join(bv['growing'])}." if bv["growing"] else "")
                   + (f" Non-finite: {', '.join(bv['nonfinite'])}." if bv["nonfinite"] else "")))
+        tr = r["verdicts"].get("tracking")
+        if tr is not None:
+            from hyst_adaptive.analysis.summary import format_tracking
+            b.append(("p", f"**tracks: {format_tracking(tr)}**. Rule: {tr['rule']}."))
         if th.get("checked"):
             b.append(("p", f"**Theorem 1 check: {_theorem_label(r)}.** Tolerance: "
                            f"{th['tolerance_rule']}. D bound used: {fmt(th['D_bound'])}. "

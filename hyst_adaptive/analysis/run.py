@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_STATE,
+from hyst_adaptive.record import (TOPIC_ADAPTATION, TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_STATE,
                                   TOPIC_TRACKING_ERROR, Recording, RecordingError,
                                   actuator_topic, read_recording, required_topics)
 
@@ -110,6 +110,15 @@ class RunData:
         self.z1 = self.z[:, 0]
         self.events = sorted(rec.events, key=lambda e: e["t"])
         self.recorded = self._recorded_signals()
+        #: the update laws' activity on the grid, name -> bool array (the latest flags at or
+        #: before each grid stamp); None for recordings without /controller/adaptation
+        self.adaptation = None
+        ta = rec.topics.get(TOPIC_ADAPTATION)
+        if ta is not None and ta.count:
+            st, idx = np.unique(ta.stamp_ns, return_index=True)
+            pos = np.clip(np.searchsorted(st, common, side="right") - 1, 0, st.size - 1)
+            vals = ta.values[idx[pos]] > 0.5
+            self.adaptation = {nm: vals[:, j] for j, nm in enumerate(ta.names)}
 
     def _recorded_signals(self) -> dict:
         """Every recorded sample of x, z, u_c, u, v and the estimates, by signal name (the
@@ -130,6 +139,20 @@ class RunData:
         for j, nm in enumerate(self.estimate_names):
             out[nm] = vals[:, j]
         return out
+
+    def tracking_error(self):
+        """(y - y_r on the grid, its name): x1 - y_r from the state and the reference where both
+        are known (what the plant really did, also while a link held the controller's input),
+        else the controller's z1."""
+        yr = getattr(self, "y_r", None)
+        if yr is None and self.rec is not None:
+            from hyst_adaptive.analysis.links import true_tracking_error
+            e = true_tracking_error(self)
+            if e is not None:
+                return e, "x1 - y_r"
+        if yr is not None:
+            return self.x[:, 0] - yr, "x1 - y_r"
+        return self.z[:, 0], "z1"
 
     @classmethod
     def from_simulation(cls, res) -> "RunData":
@@ -163,6 +186,10 @@ class RunData:
         names = signal_names(d.n, d.m, d.p)
         d.names = {topic: names[topic] for topic in d.values}
         d.events = sorted(res.events, key=lambda e: e["t"])
+        d.link_events = sorted(res.link_events, key=lambda e: e["t"])
+        d.adaptation = ({nm: np.asarray(v, dtype=bool) for nm, v in res.adaptation.items()}
+                        if getattr(res, "adaptation", None) else None)
+        d.y_r = np.asarray(res.r, dtype=float)[:, 0]
         d.recorded = {}
         for prefix, arr in (("x", d.x), ("z", d.z), ("uc", d.uc), ("u", d.u), ("v", d.v)):
             for i in range(arr.shape[1]):

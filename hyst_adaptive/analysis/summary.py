@@ -4,24 +4,42 @@
 ``load_run`` for a recording from ``launch`` or any other source) and returns the numbers that
 ``simulate`` and ``launch`` print and ``analyze`` reports: RMS and max |z1| over the run and its
 last quarter, total variation of each u_ci per second, max |z1| after each fault, the final
-estimates, and the "bounded" verdict (``verdict.bounded_verdict``).
+estimates, the "bounded" verdict (``verdict.bounded_verdict``), the "tracks" verdict
+(``verdict.tracking_verdict``) and the exit status they give (``verdict.verdict_exit_status``).
 """
 from __future__ import annotations
 
 import numpy as np
 
+from hyst_adaptive.analysis.adaptation import adaptation_report, format_adaptation
 from hyst_adaptive.analysis.metrics import (fault_windows, last_fraction, max_abs, rms,
                                             total_variation_rate)
 from hyst_adaptive.analysis.run import GAP_FACTOR, RunData
-from hyst_adaptive.analysis.verdict import bounded_verdict
+from hyst_adaptive.analysis.verdict import bounded_verdict, tracking_verdict, verdict_exit_status
 from hyst_adaptive.record import TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR
 
-__all__ = ["summarize", "format_summary"]
+__all__ = ["summarize", "format_summary", "format_tracking"]
 
 
-def summarize(d: RunData) -> dict:
+def format_tracking(tr: dict) -> str:
+    """One line: yes / NO / not judged, with the numbers against the tolerance."""
+    w0 = tr["window"][0]
+    nums = ""
+    if tr.get("max_abs_error") is not None and w0 is not None:
+        nums = (f"max |{tr.get('signal', 'y - y_r')}| {tr['max_abs_error']:.3e}, rms "
+                f"{tr['rms_error']:.3e} after t = {w0:.4g} s, tolerance {tr['tolerance']:g}")
+    if tr["tracks"] is None:
+        return f"not judged ({tr['reason']})"
+    if tr["tracks"]:
+        return f"yes ({nums})"
+    return f"NO ({tr['reason']}{'; ' + nums if nums and 'exceeds' not in tr['reason'] else ''})"
+
+
+def summarize(d: RunData, tracking_tol: float | None = None,
+              tracking_settle: float | None = None) -> dict:
     """Numbers for the summary of one run (all plain floats / lists, JSON-ready, but for the
-    ``verdict`` dict). Each signal's numbers come from its own topic's samples."""
+    ``verdict`` dict). Each signal's numbers come from its own topic's samples.
+    ``tracking_tol`` / ``tracking_settle`` override the scenario's ``tracking`` section."""
     tz, zz = d.own[TOPIC_TRACKING_ERROR]
     z1 = zz[:, 0]
     tu, uc = d.own[TOPIC_COMMAND]
@@ -35,6 +53,7 @@ def summarize(d: RunData) -> dict:
                        "value": float(ev["value"]), "source": ev.get("source", "schedule"),
                        "max_abs_z1_after": max_abs(z1[sel]) if sel.any() else None})
     verdict = bounded_verdict(d)
+    tracking = tracking_verdict(d, verdict["bounded"], tracking_tol, tracking_settle)
     duration = d.scenario.simulation.duration
     diverged_at = verdict["diverged_at"]
     t_end = float(d.t[-1])
@@ -55,6 +74,9 @@ def summarize(d: RunData) -> dict:
         "final_estimates": dict(zip(d.estimate_names, np.asarray(est[-1]).tolist()))
         if len(est) else {},
         "verdict": verdict,
+        "tracks": tracking["tracks"], "tracking": tracking,
+        "adaptation": adaptation_report(d, tracking["tolerance"]),
+        "exit_status": verdict_exit_status(verdict["bounded"], tracking["tracks"]),
     }
 
 
@@ -70,6 +92,9 @@ def format_summary(s: dict, title: str = "") -> str:
     if not s["bounded"] and s.get("growing"):
         why = f" (growing over the last quarter: {', '.join(s['growing'])})"
     lines.append(f"  bounded        : {'yes' if s['bounded'] else 'NO'}{why}")
+    tr = s.get("tracking")
+    if tr is not None:
+        lines.append(f"  tracks         : {format_tracking(tr)}")
     lines.append(f"  |z1| whole run : rms {s['rms_z1']:.3e}   max {s['max_abs_z1']:.3e}")
     lines.append(f"  |z1| last 25%  : rms {s['rms_z1_last25']:.3e}   max {s['max_abs_z1_last25']:.3e}")
     tv = "  ".join(f"uc{i + 1} {v:.3g}" for i, v in enumerate(s["tv_uc_per_s"]))
@@ -86,4 +111,9 @@ def format_summary(s: dict, title: str = "") -> str:
                      f"{row['held_s']:.4g} s, safe command {row['safe_s']:.4g} s")
     est = "  ".join(f"{k} {v:.4g}" for k, v in s["final_estimates"].items())
     lines.append(f"  final estimates: {est}")
+    ad = s.get("adaptation")
+    if ad is not None and ad.get("recorded"):
+        lines.append(f"  adaptation     : {format_adaptation(ad)}")
+        for w in ad["warnings"]:
+            lines.append(f"  WARNING        : {w}")
     return "\n".join(lines)

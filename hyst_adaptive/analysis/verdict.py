@@ -1,4 +1,6 @@
-"""The "bounded" verdict: one rule for ``simulate``, ``launch`` and ``analyze`` (docs/analysis.md)."""
+"""The verdicts of a run, one code for ``simulate``, ``launch`` and ``analyze`` (docs/analysis.md):
+``bounded`` (every signal finite, below the limit, not growing) and ``tracks`` (|y - y_r| inside
+the scenario's tolerance after the last fault has settled), and the exit status they give."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,7 +10,9 @@ from hyst_adaptive.analysis.metrics import json_float
 from hyst_adaptive.analysis.run import RunData
 from hyst_adaptive.core.simulator import DIVERGENCE_LIMIT
 
-__all__ = ["BOUND_LIMIT", "GROWTH_FACTOR", "GROWTH_FLOOR", "BOUNDED_RULE", "bounded_verdict"]
+__all__ = ["BOUND_LIMIT", "GROWTH_FACTOR", "GROWTH_FLOOR", "BOUNDED_RULE", "bounded_verdict",
+           "TRACKING_RULE", "TRACKING_MIN_SAMPLES", "tracking_window_start", "tracking_rule",
+           "tracking_verdict", "EXIT_NOT_BOUNDED", "EXIT_NOT_TRACKING", "verdict_exit_status"]
 
 #: a state, command or estimate at or beyond this stops ``simulate`` and fails the verdict
 BOUND_LIMIT = DIVERGENCE_LIMIT
@@ -59,3 +63,99 @@ def bounded_verdict(d: RunData) -> dict:
             "growth_segment": [json_float(t_last_fault), json_float(t[-1])], "marked_diverged": bool(diverged),
             "diverged_at": json_float(end.get("diverged_at")) if diverged and end.get(
                 "diverged_at") not in (None, "None", "") else None}
+
+
+# ----------------------------------------------------------------------------- tracks
+#: fewer samples than this in the window after the last fault: tracking is not judged
+TRACKING_MIN_SAMPLES = 20
+#: exit statuses of the verdicts (simulate, launch, analyze)
+EXIT_NOT_BOUNDED = 3
+EXIT_NOT_TRACKING = 5
+TRACKING_RULE = ("tracks = bounded, and max |y - y_r| <= tracking.tolerance from "
+                 "tracking.settle seconds after the last fault (an actuator failure, or the end "
+                 "of a link fault; t = 0 when there is none) to the end of the run; not judged "
+                 f"(null) when that window holds fewer than {TRACKING_MIN_SAMPLES} samples or a "
+                 "link fault lasts to the end")
+
+
+def tracking_window_start(fault_times, link_events, settle: float):
+    """Start of the tracking window: ``settle`` after the last actuator fault or link-fault end
+    (after 0 when there is none). None, with the reason, when a link fault never ends."""
+    last = max([0.0, *(float(t) for t in fault_times)])
+    for ev in link_events or ():
+        if ev.get("event", "fault") != "fault":
+            continue
+        if ev.get("phase") == "end":
+            last = max(last, float(ev["t"]))
+        elif ev.get("phase") == "start":
+            dur = ev.get("duration")
+            if dur is not None and float(dur) < 0:
+                return None, (f"the link fault on {ev.get('link')} from t = {float(ev['t']):g} s "
+                              f"lasts to the end of the run")
+            if dur is not None:
+                last = max(last, float(ev["t"]) + float(dur))
+    return last + settle, ""
+
+
+def tracking_rule(t, e, t_start, tolerance: float, bounded: bool = True, reason: str = "",
+                  signal: str = "y - y_r") -> dict:
+    """The rule on arrays: ``e`` the tracking error y - y_r at times ``t``; ``t_start`` the window
+    start (None: not judged, ``reason`` says why). The batch engine applies the same rule to its
+    online sums, so keep both in step."""
+    t = np.asarray(t, dtype=float)
+    e = np.asarray(e, dtype=float)
+    t_end = float(t[-1]) if t.size else float("nan")
+    out = {"tracks": None, "tolerance": float(tolerance), "rule": TRACKING_RULE,
+           "window": [json_float(t_start), json_float(t_end)], "samples": 0,
+           "rms_error": None, "max_abs_error": None, "reason": reason}
+    if t_start is not None:
+        sel = t >= t_start - 1e-9
+        k = int(sel.sum())
+        out["samples"] = k
+        if k:
+            w = e[sel]
+            out["max_abs_error"] = json_float(float(np.max(np.abs(w))) if np.all(np.isfinite(w))
+                                              else float("inf"))
+            out["rms_error"] = json_float(float(np.sqrt(np.mean(w * w))))
+        if k < TRACKING_MIN_SAMPLES:
+            out["reason"] = (f"only {k} samples after t = {t_start:g} s (the last fault + the "
+                             f"settling window): too few to judge")
+    if not bounded:
+        out["tracks"] = False
+        out["reason"] = "the run is not bounded"
+    elif t_start is not None and out["samples"] >= TRACKING_MIN_SAMPLES:
+        mx = out["max_abs_error"]
+        out["tracks"] = bool(mx is not None and mx <= tolerance)
+        if not out["tracks"]:
+            out["reason"] = (f"max |{signal}| = {mx:.3e} after t = {t_start:g} s exceeds the "
+                             f"tolerance {tolerance:g}")
+    return out
+
+
+def tracking_verdict(d: RunData, bounded: bool, tolerance: float | None = None,
+                     settle: float | None = None) -> dict:
+    """``tracks`` of one run: the scenario's ``tracking`` (or the given tolerance / settle) on
+    the tracking error y - y_r (x1 - y_r where the reference was recorded, else z1)."""
+    cfg = d.scenario.tracking
+    tol = cfg.tolerance if tolerance is None else float(tolerance)
+    settle = cfg.settle if settle is None else float(settle)
+    link_events = getattr(d, "link_events", None)
+    if link_events is None:
+        link_events = list(getattr(d.rec, "link_events", []) or []) if d.rec is not None else []
+    t_start, reason = tracking_window_start([ev["t"] for ev in d.events
+                                             if ev.get("kind") != "repair"], link_events, settle)
+    e, signal = d.tracking_error()
+    out = tracking_rule(d.t, e, t_start, tol, bounded, reason, signal)
+    out["settle"] = settle
+    out["signal"] = signal
+    return out
+
+
+def verdict_exit_status(bounded: bool, tracks) -> int:
+    """0 bounded and tracking (or tracking not judged), 3 not bounded, 5 bounded but not
+    tracking: one rule for simulate, launch and analyze."""
+    if not bounded:
+        return EXIT_NOT_BOUNDED
+    if tracks is False:
+        return EXIT_NOT_TRACKING
+    return 0

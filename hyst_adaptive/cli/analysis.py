@@ -62,6 +62,8 @@ def analysis_document(runs: list, band: float, window) -> dict:
 
 def cmd_analyze(args) -> int:
     from hyst_adaptive.analysis.analyze import analyze_file
+    from hyst_adaptive.analysis.verdict import EXIT_NOT_BOUNDED, EXIT_NOT_TRACKING
+    from hyst_adaptive.cli.app import tracking_args
     from hyst_adaptive.analysis.report import format_comparison, format_run, write_report
     from hyst_adaptive.record import RecordingError
     if args.band is not None and not args.band > 0:
@@ -95,6 +97,11 @@ def cmd_analyze(args) -> int:
     elif args.report:
         rp = Path(args.report)
         check_output_dir(rp.with_name(rp.stem + "_figures"), option="--report (its figures)")
+    try:
+        tol, settle = tracking_args(args)
+    except ValueError as exc:
+        print(f"hyst-adaptive: error: {exc}", file=sys.stderr)
+        return 2
     band = args.band
     from hyst_adaptive.analysis.analyze import DEFAULT_BAND
     band = DEFAULT_BAND if band is None else band
@@ -105,7 +112,8 @@ def cmd_analyze(args) -> int:
         try:
             r, d = analyze_file(bag, band=band, window=args.window, progress=prog,
                                 theorem_rtol=args.theorem_rtol,
-                                theorem_atol=args.theorem_tol, keep=True)
+                                theorem_atol=args.theorem_tol, keep=True,
+                                tracking_tol=tol, tracking_settle=settle)
         except RecordingError as exc:
             print(f"hyst-adaptive: error: {exc}", file=sys.stderr)
             return 2
@@ -122,6 +130,15 @@ def cmd_analyze(args) -> int:
         if r["drops"]["any"]:
             from hyst_adaptive.analysis.report import drops_label
             print(f"hyst-adaptive: warning: {bag}: {drops_label(r)}", file=sys.stderr)
+        for w in (r.get("adaptation") or {}).get("warnings", []):
+            print(f"hyst-adaptive: warning: {bag}: {w}", file=sys.stderr)
+        th = r["verdicts"]["theorem"]
+        for iv in th.get("violations", []):
+            # the theorem is a check of the realisation, not a verdict: a warning with its size
+            print(f"hyst-adaptive: warning: {bag}: theorem check: W rose by "
+                  f"{iv['max_increase']:.3g} over [{iv['t_start']:g}, {iv['t_end']:g}] s, "
+                  f"tolerance {iv['tolerance']:.3g} ({iv['max_increase'] / iv['tolerance']:.3g}"
+                  f"x)", file=sys.stderr)
         if r["truncated"]:
             print(f"hyst-adaptive: warning: {bag} is truncated "
                   f"({r['truncation']['reason']} at byte {r['truncation']['offset']}); "
@@ -158,7 +175,9 @@ def cmd_analyze(args) -> int:
     if args.report:
         write_report(args.report, runs, figures)
         print(f"  report         : {args.report}")
-    return 0 if all(r["bounded"] for r in runs) else 3
+    if not all(r["bounded"] for r in runs):
+        return EXIT_NOT_BOUNDED
+    return EXIT_NOT_TRACKING if any(r["tracks"] is False for r in runs) else 0
 
 
 def cmd_replay(args) -> int:
@@ -227,7 +246,7 @@ def register(sub, add_command) -> None:
     a = add_command(
         sub, "analyze", "0 analysed (also a truncated recording, with a warning); 2 a file is "
         "unreadable or not a recording, a bad option, or an output that cannot be written; "
-        "3 a run is not bounded",
+        "3 a run is not bounded; 5 every run is bounded, but one does not track",
         help="control metrics, fault recovery, verdicts and timing of recordings",
         description="Analyse hyst_adaptive MCAP recordings (the scenario comes from the MCAP "
                     "metadata).")
@@ -240,6 +259,8 @@ def register(sub, add_command) -> None:
     a.add_argument("--band", type=float, metavar="EPS",
                    help="recovery band: recovered when |z1| <= EPS for the rest of the window "
                         "(default 0.02)")
+    from hyst_adaptive.cli.app import add_tracking_options
+    add_tracking_options(a)
     a.add_argument("--theorem-tol", type=float, default=1e-3, metavar="A",
                    help="theorem check: allowed rise of W = V + int sum K z^2 within an "
                         "interval between failures, absolute (default 1e-3)")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -110,6 +111,27 @@ def _check_outputs(args, names=("out", "json")) -> None:
         check_output_dir(Path(args.plots), option="--plots")
 
 
+def add_tracking_options(p: argparse.ArgumentParser) -> None:
+    """--tracking-tol / --tracking-settle: simulate, launch and analyze alike."""
+    p.add_argument("--tracking-tol", type=float, metavar="TOL",
+                   help="largest |y - y_r| after the last fault that counts as tracking "
+                        "(default: the scenario's tracking.tolerance, 0.02 unless set)")
+    p.add_argument("--tracking-settle", type=float, metavar="S",
+                   help="settling window after the last fault before tracking is judged [s] "
+                        "(default: the scenario's tracking.settle, 1 s unless set)")
+
+
+def tracking_args(args) -> tuple:
+    """The tracking overrides of the command line, checked (a ConfigError naming the option)."""
+    from hyst_adaptive.core.config import ConfigError
+    tol, settle = getattr(args, "tracking_tol", None), getattr(args, "tracking_settle", None)
+    if tol is not None and not (math.isfinite(tol) and tol > 0):
+        raise ConfigError(f"--tracking-tol: must be a number > 0, got {tol:g}")
+    if settle is not None and not (math.isfinite(settle) and settle >= 0):
+        raise ConfigError(f"--tracking-settle: must be a number >= 0, got {settle:g}")
+    return tol, settle
+
+
 def cmd_simulate(args) -> int:
     from hyst_adaptive.core.config import ConfigError
     from hyst_adaptive.record import write_simulation
@@ -117,6 +139,7 @@ def cmd_simulate(args) -> int:
     from hyst_adaptive.analysis.run import RunData
     from hyst_adaptive.analysis.summary import format_summary, summarize
     sc = _load(args.config, args.dt, args.duration)
+    tracking = tracking_args(args)
     out = Path(args.out) if args.out else None
     _check_outputs(args)
     check_memory(sc, args)
@@ -143,7 +166,7 @@ def cmd_simulate(args) -> int:
         if "loop timing" in str(exc):
             raise ConfigError(str(exc)) from None
         raise
-    summ = summarize(RunData.from_simulation(res))
+    summ = summarize(RunData.from_simulation(res), *tracking)
     if res.link_events:
         from hyst_adaptive.core.links import link_summary
         summ["links"] = link_summary(res.link_events, float(res.t[0]), float(res.t[-1]))
@@ -162,7 +185,7 @@ def cmd_simulate(args) -> int:
         print(f"  plots          : {', '.join(str(f) for f in files)}")
     if args.json:
         Path(args.json).write_text(json.dumps(summ, indent=2))
-    return 0 if summ["bounded"] else 3
+    return summ["exit_status"]             # 0, 3 not bounded, 5 bounded but not tracking
 
 
 def _twin_scenario(sc, timing):
@@ -198,9 +221,10 @@ def version_text() -> str:
 EXIT_STATUS = {
     "hyst-adaptive": "0 ok; 2 bad input (the message names the field or option); each command "
                      "lists its own statuses in its --help",
-    "simulate": "0 the run is bounded; 2 bad input (scenario, option, an output path that "
-                "cannot be written, a run too large for memory); 3 the run is not bounded; "
-                "130 Ctrl-C",
+    "simulate": "0 the run is bounded and tracks (or tracking is not judged); 2 bad input "
+                "(scenario, option, an output path that cannot be written, a run too large "
+                "for memory); 3 the run is not bounded; 5 bounded but it does not track "
+                "(|y - y_r| above the tracking tolerance after the last fault); 130 Ctrl-C",
     "check": "0 the scenario is valid; 2 it is not (the message names the field)",
 }
 
@@ -244,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = add_command(sub, "simulate", EXIT_STATUS["simulate"],
                     help="closed-loop simulation in one process")
     s.add_argument("config", help="scenario YAML (see config/)")
-    s.add_argument("--out", help="write the run as MCAP (recording format v1)")
+    s.add_argument("--out", help="write the run as MCAP (docs/recording.md)")
     s.add_argument("--plots", metavar="DIR", help="write PNG figures (paper Figs. 1-6) here")
     s.add_argument("--duration", type=float, help="override simulation.duration [s]")
     s.add_argument("--dt", type=float, help="override simulation.dt [s]")
@@ -258,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "of a realtime recording (its /plant/inputs): the twin of that run")
     s.add_argument("--json", metavar="FILE", help="write the summary numbers as JSON")
     s.add_argument("--quiet", action="store_true", help="no progress output")
+    add_tracking_options(s)
     s.set_defaults(func=cmd_simulate)
     c = add_command(sub, "check", EXIT_STATUS["check"],
                     help="validate a scenario and print it resolved")

@@ -40,9 +40,11 @@ def _node_params(items) -> dict:
 
 
 def cmd_launch(args) -> int:
+    from hyst_adaptive.cli.app import tracking_args
     from hyst_adaptive.record import check_output, check_output_dir
     from hyst_adaptive.stack.launcher import launch_stack
     _domain(args)
+    tol, settle = tracking_args(args)
     out = Path(args.out) if args.out else None      # checked by launch_stack before any node
     # the other outputs before any node too: a bad path must not cost the run
     if args.json:
@@ -56,7 +58,8 @@ def cmd_launch(args) -> int:
                        startup_timeout=args.startup_timeout, timeout=args.timeout,
                        node_params=_node_params(args.param), log_dir=args.log_dir,
                        stamps=args.stamps,
-                       foxglove=args.foxglove, foxglove_host=args.foxglove_host)
+                       foxglove=args.foxglove, foxglove_host=args.foxglove_host,
+                       tracking_tol=tol, tracking_settle=settle)
     if args.plots and res.out is not None and res.out.exists():
         from hyst_adaptive.analysis.plots import plot_recording
         files = plot_recording(res.out, args.plots)
@@ -245,9 +248,10 @@ def cmd_faults(args) -> int:
     return 0
 
 
-LAUNCH_EXIT = ("0 complete and bounded; 1 a node died, or the start barrier failed; 2 bad "
-               "input (scenario, option, parameter, an output that cannot be written); 3 "
-               "completed, not bounded; 4 the recording could not be written; 124 --timeout "
+LAUNCH_EXIT = ("0 complete, bounded and tracking (or tracking not judged); 1 a node died, or "
+               "the start barrier failed; 2 bad input (scenario, option, parameter, an output "
+               "that cannot be written); 3 completed, not bounded; 4 the recording could not "
+               "be written; 5 completed and bounded, but it does not track; 124 --timeout "
                "reached; 130 Ctrl-C")
 INJECT_EXIT = ("0 accepted (inject) / listed (faults); 1 refused, with the reason; 2 options "
                "that do not go together, or a bad --domain-id; 4 no fault injector answered "
@@ -290,6 +294,8 @@ def register(sub, add_command) -> None:
                          "port (default 8765; 0 = any free port)")
     la.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
                     help="address the live view binds (default %(default)s)")
+    from hyst_adaptive.cli.app import add_tracking_options
+    add_tracking_options(la)
     la.set_defaults(func=cmd_launch)
 
     lf = add_command(sub, "launch-file", "0 written; 2 an invalid scenario or an output that "

@@ -25,7 +25,7 @@ from hyst_adaptive.core.links import CommConfig, LinkError
 __all__ = [
     "ConfigError", "PlantConfig", "ActuatorConfig", "ControllerConfig", "SignConfig",
     "RobustConfig", "DelayConfig", "SimulationConfig", "Scenario", "load_scenario", "yaml_load",
-    "paper_checks", "check_h_n", "derived_state_range",
+    "paper_checks", "check_h_n", "derived_state_range", "TrackingConfig",
 ]
 
 SIGN_MODES = ("sign", "tanh", "sat")
@@ -604,6 +604,28 @@ class SimulationConfig:
                 "substeps": self.substeps}
 
 
+@dataclass
+class TrackingConfig:
+    """What "the run tracks" means (docs/analysis.md, "Verdict tracks").
+
+    Theorem 1 bounds every signal and drives z into a residual set around 0 whose size the
+    design sets (the boundary layer epsilon, the dead zone, the disturbance); ``tolerance`` is
+    the size of that set the user accepts for |y - y_r|, checked from ``settle`` seconds after
+    the last fault (actuator failure, or the end of a link fault) to the end of the run."""
+
+    #: largest |y - y_r| accepted after the settling window [same unit as y]
+    tolerance: float = 0.02
+    #: settling window after the last fault [s] (after t = 0 when there is none)
+    settle: float = 1.0
+
+    def __post_init__(self):
+        self.tolerance = _number(self.tolerance, "tracking.tolerance", positive=True)
+        self.settle = _number(self.settle, "tracking.settle", nonneg=True)
+
+    def to_dict(self):
+        return {"tolerance": self.tolerance, "settle": self.settle}
+
+
 # ----------------------------------------------------------------------------- paper checks
 #: samples of the state range in the h_n check (a grid of about this many points)
 H_N_CHECK_POINTS = 20000
@@ -778,6 +800,8 @@ class Scenario:
     description: str = ""
     #: links, their faults and the stale-input policy as written (``comm``: resolved)
     communication: CommConfig = field(default_factory=CommConfig)
+    #: the tracking verdict's tolerance and settling window
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
     def __post_init__(self):
         m = self.plant.m
@@ -814,7 +838,8 @@ class Scenario:
     def from_dict(cls, data: dict) -> "Scenario":
         data = copy.deepcopy(data)
         _check_keys(data, {"name", "description", "plant", "actuators", "controller",
-                           "reference", "faults", "simulation", "communication"}, "scenario",
+                           "reference", "faults", "simulation", "communication", "tracking"},
+                    "scenario",
                     {"plant", "actuators", "controller"})
         plant = PlantConfig.from_dict(data["plant"])
         acts = data["actuators"]
@@ -836,10 +861,13 @@ class Scenario:
             raise ConfigError(str(exc)) from None
         sim = data.get("simulation") or {}
         _check_keys(sim, {"dt", "duration", "integrator", "substeps"}, "simulation")
+        tracking = data.get("tracking") or {}
+        _check_keys(tracking, {"tolerance", "settle"}, "tracking")
         return cls(plant=plant, actuators=actuators, controller=controller,
                    reference=data.get("reference", "0"), faults=faults,
                    simulation=SimulationConfig(**sim), name=str(data.get("name", "scenario")),
-                   description=str(data.get("description", "")), communication=comm)
+                   description=str(data.get("description", "")), communication=comm,
+                   tracking=TrackingConfig(**tracking))
 
     def to_dict(self) -> dict:
         return {"name": self.name, "description": self.description,
@@ -849,7 +877,8 @@ class Scenario:
                 "reference": _expr_text(self.reference),
                 "faults": [_fault_to_dict(f) for f in self.faults],
                 "simulation": self.simulation.to_dict(),
-                "communication": self.communication.to_dict()}
+                "communication": self.communication.to_dict(),
+                "tracking": self.tracking.to_dict()}
 
     def replace(self, **changes) -> "Scenario":
         """A validated copy with top-level sections or simulation fields changed.

@@ -248,6 +248,9 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
     arrivals: list = []                     # heap of (arrival time, seq, actuator, u, sample t)
     # as the realtime controller: the law (plain at d = 0) behind the delay-aware options
     comp = DelayCompensation(scenario, ctrl, ref)
+    # the plant's first tick, as the realtime controller sees it on /plant/inputs: from the
+    # next tick on an output not yet arrived is late
+    comp.loop.tick(timing.tick(0, dt))
     seq = 0
     diverged = None
     last = K - 1

@@ -22,6 +22,7 @@ from hyst_adaptive.record.topics import (CLOCK, DIAG_QOS, DIAGNOSTIC_ARRAY, END_
                                          TOPIC_DIAGNOSTICS, TOPIC_ESTIMATES,
                                          TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, TOPIC_PLAN,
                                          TOPIC_PLANT_INPUTS, plant_input_names,
+                                         TOPIC_ADAPTATION, adaptation_names,
                                          TOPIC_REFERENCE, TOPIC_START, TOPIC_STATE,
                                          TOPIC_TRACKING_ERROR, Qos, actuator_topic,
                                          required_topics, signal_names, step_qos, topic_qos)
@@ -87,6 +88,8 @@ __all__ = [
     "msgdef",
     "parse_joint_state",
     "plant_input_names",
+    "TOPIC_ADAPTATION",
+    "adaptation_names",
     "plan_from_statuses",
     "plan_statuses",
     "read_raw_messages",

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 __all__ = [
     "FORMAT_VERSION", "READABLE_FORMAT_VERSIONS", "METADATA_NAME", "END_METADATA_NAME", "RUN_METADATA_NAME",
     "TOPIC_CLOCK", "TOPIC_REFERENCE", "TOPIC_STATE", "TOPIC_TRACKING_ERROR", "TOPIC_COMMAND",
-    "TOPIC_ESTIMATES", "TOPIC_PLANT_INPUTS", "plant_input_names", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "TOPIC_PLAN", "TOPIC_START",
+    "TOPIC_ESTIMATES", "TOPIC_ADAPTATION", "adaptation_names", "TOPIC_PLANT_INPUTS", "plant_input_names", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "TOPIC_PLAN", "TOPIC_START",
     "TOPIC_DIAGNOSTICS", "EVENT_TOPICS", "JOINT_STATE", "CLOCK", "DIAGNOSTIC_ARRAY",
     "actuator_topic", "signal_names", "required_topics", "Qos", "STEP_QOS", "LOCKSTEP_QOS",
     "LATEST_QOS", "LATCHED_QOS", "EVENTS_QOS", "DIAG_QOS", "step_qos", "topic_qos",
@@ -40,6 +40,9 @@ TOPIC_STATE = "/plant/state"
 TOPIC_TRACKING_ERROR = "/controller/tracking_error"
 TOPIC_COMMAND = "/controller/command"
 TOPIC_ESTIMATES = "/controller/estimates"
+#: per sample, the update laws' activity at t_k (core.controller ACTIVITY_NAMES: each law
+#: frozen / projected / leaking, the input stale) as 0.0 / 1.0; files before it lack the topic
+TOPIC_ADAPTATION = "/controller/adaptation"
 #: realtime: at each plant tick, for each actuator the sample time of the output in force and
 #: when it reached the plant (run time [s]): every sample's loop delay, exactly
 TOPIC_PLANT_INPUTS = "/plant/inputs"
@@ -79,6 +82,12 @@ def signal_names(n: int, m: int, p: int) -> dict[str, list[str]]:
     for i in range(1, m + 1):
         names[actuator_topic(i)] = ["u", "v"]
     return names
+
+
+def adaptation_names() -> list[str]:
+    """The names of /controller/adaptation (the controller's activity flags, in order)."""
+    from hyst_adaptive.core.controller import ACTIVITY_NAMES
+    return list(ACTIVITY_NAMES)
 
 
 def plant_input_names(m: int) -> list[str]:

@@ -30,7 +30,8 @@ from hyst_adaptive.record.events import (diagnostic_array, fault_event_status,
 from hyst_adaptive.record.qos import QOS_KEY, offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME,
                                          FORMAT_VERSION, JOINT_STATE, METADATA_NAME,
-                                         TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
+                                         TOPIC_ADAPTATION, TOPIC_CLOCK, TOPIC_COMMAND,
+                                         TOPIC_ESTIMATES, adaptation_names,
                                          TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, TOPIC_REFERENCE,
                                          TOPIC_STATE, TOPIC_TRACKING_ERROR, actuator_topic,
                                          signal_names, topic_qos)
@@ -189,6 +190,11 @@ def write_simulation(result, path, source: str = "simulate") -> Path:
                      (TOPIC_TRACKING_ERROR, result.z), (TOPIC_COMMAND, result.uc)]
     act = [(actuator_topic(i + 1), np.stack([result.u[:, i], result.v[:, i]], axis=1))
            for i in range(m)]
+    activity = getattr(result, "adaptation", None) or {}
+    if activity:
+        a_names = adaptation_names()
+        enc[TOPIC_ADAPTATION] = JointStateEncoder(a_names)
+        flags = np.column_stack([np.asarray(activity[nm], dtype=float) for nm in a_names])
     try:
         for k in range(result.samples):
             ns = time_ns(result.t[k])
@@ -206,6 +212,9 @@ def write_simulation(result, path, source: str = "simulate") -> Path:
                         diagnostic_array(lns, [link_event_status(lev)]), lns)
             for topic, arr in act:
                 w.write_raw(topic, JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
+            if activity:
+                w.write_raw(TOPIC_ADAPTATION, JOINT_STATE,
+                            enc[TOPIC_ADAPTATION].encode(ns, flags[k].tolist()), ns)
             w.write_raw(TOPIC_ESTIMATES, JOINT_STATE,
                         enc[TOPIC_ESTIMATES].encode(ns, result.estimates[k].tolist()), ns)
     finally:
@@ -216,10 +225,11 @@ def write_simulation(result, path, source: str = "simulate") -> Path:
 
 
 def estimate_recording_bytes(scenario: Scenario) -> int:
-    """Upper estimate of the stack's MCAP size: (6 + m) messages per step (/clock, reference,
-    state, tracking error, command, estimates, one output per actuator) of 48 B each."""
+    """Upper estimate of the stack's MCAP size: (7 + m) messages per step (/clock, reference,
+    state, tracking error, command, estimates, adaptation, one output per actuator) of 48 B
+    each."""
     steps = scenario.simulation.steps + 1
-    return steps * (6 + scenario.m) * BYTES_PER_MESSAGE + RECORDING_OVERHEAD
+    return steps * (7 + scenario.m) * BYTES_PER_MESSAGE + RECORDING_OVERHEAD
 
 
 def check_output(path, need: int | None = None, option: str = "--out") -> Path:

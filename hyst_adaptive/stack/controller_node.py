@@ -47,11 +47,13 @@ class ControllerNode(StackNode):
         self._est = R.JointStateEncoder(names[R.TOPIC_ESTIMATES])
         self._ref = R.JointStateEncoder(names[R.TOPIC_REFERENCE])
         self._z = R.JointStateEncoder(names[R.TOPIC_TRACKING_ERROR])
+        self._act = R.JointStateEncoder(R.adaptation_names())
         qos = M.step_qos(self.lockstep)
         self.cmd_pub = self.create_publisher(JointState, R.TOPIC_COMMAND, qos)
         self.est_pub = self.create_publisher(JointState, R.TOPIC_ESTIMATES, qos)
         self.ref_pub = self.create_publisher(JointState, R.TOPIC_REFERENCE, qos)
         self.z_pub = self.create_publisher(JointState, R.TOPIC_TRACKING_ERROR, qos)
+        self.act_pub = self.create_publisher(JointState, R.TOPIC_ADAPTATION, qos)
         self.state_in = self.drive(R.TOPIC_STATE, names[R.TOPIC_STATE], "plant_to_controller",
                                    sc.plant.x0, self._on_sample)
         self.blown_up_at = None         # sample time where the law's output was not finite
@@ -96,6 +98,10 @@ class ControllerNode(StackNode):
             if not (_finite(uc) and _finite(self.ctrl.estimates())):
                 self._report_blow_up(t)     # overflowed to inf/NaN without raising
         self.cmd_pub.publish(self._cmd.encode(ns, uc))    # first: the loop waits for it
+        # the update laws' activity at t_k (before the estimates: the lockstep recorder
+        # finishes on the last sample's estimates)
+        self.act_pub.publish(self._act.encode(ns, [1.0 if f else 0.0
+                                                   for f in self.ctrl.activity]))
         self.est_pub.publish(self._est.encode(ns, est))
         self.ref_pub.publish(self._ref.encode(ns, r))
         self.z_pub.publish(self._z.encode(ns, z))

@@ -180,13 +180,14 @@ def _pdeathsig():
         pass
 
 
-def summary_from_recording(path) -> dict:
-    """The run summary (analysis ``summarize``: the same numbers and verdict as ``simulate``
+def summary_from_recording(path, tracking_tol: float | None = None,
+                           tracking_settle: float | None = None) -> dict:
+    """The run summary (analysis ``summarize``: the same numbers and verdicts as ``simulate``
     and ``analyze``) of a recording."""
     from hyst_adaptive.analysis.run import load_run
     from hyst_adaptive.analysis.summary import summarize
     d = load_run(path)
-    s = summarize(d)
+    s = summarize(d, tracking_tol, tracking_settle)
     s["recording_complete"] = (d.end or {}).get("complete")
     return s
 
@@ -292,7 +293,8 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
                  log_dir=None, stream="stderr", on_running=None,
                  summary: bool = True, follow_state: bool = False,
                  stamps: str = "ros", foxglove: int | None = None,
-                 foxglove_host: str = "127.0.0.1") -> LaunchResult:
+                 foxglove_host: str = "127.0.0.1", tracking_tol: float | None = None,
+                 tracking_settle: float | None = None) -> LaunchResult:
     """Run one scenario through the node stack and return the result (status 0 = complete).
 
     ``on_running(result)`` is called the moment the run starts (the plant's /stack/start);
@@ -300,6 +302,7 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
     for a given sample (``result.wait_for_sample``) and act there, and ``result.request_stop()``
     ends the run as Ctrl-C does. ``foxglove``: also serve the topics live on this WebSocket
     port (0: a free one) with ``foxglove_bridge_node``, in its own process (also when composed).
+    ``tracking_tol`` / ``tracking_settle`` override the scenario's tracking verdict.
     """
     if stream == "stderr":                     # looked up now: the CLI may have wrapped it
         stream = sys.stderr
@@ -307,6 +310,12 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
     scenario = load_scenario(config)
     if dt or duration:
         scenario = scenario.replace(**{k: v for k, v in (("dt", dt), ("duration", duration)) if v})
+    tracking = (tracking_tol, tracking_settle)
+    if tracking != (None, None):               # validated now, not after the run
+        from hyst_adaptive.core.config import TrackingConfig
+        tc = scenario.tracking
+        TrackingConfig(tc.tolerance if tracking_tol is None else tracking_tol,
+                       tc.settle if tracking_settle is None else tracking_settle)
     if mode not in ("lockstep", "realtime"):
         raise ConfigError(f"--mode: must be lockstep or realtime, got {mode!r}")
     if out is None:
@@ -330,7 +339,7 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
         viewer = (foxglove_host, free_port(foxglove_host, int(foxglove)))
     run = _launch_composed if composed else _launch_processes
     return run(scenario, config, out, common, node_params, timeout, stream, log_dir, on_running,
-               summary, follow_state, viewer)
+               summary, follow_state, viewer, tracking)
 
 
 def free_port(host: str, port: int) -> int:
@@ -362,12 +371,13 @@ def _start_viewer(viewer, logs: Path, stream):
     return proc
 
 
-def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) -> LaunchResult:
+def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool,
+                   tracking=(None, None)) -> LaunchResult:
     from hyst_adaptive.analysis.summary import format_summary
     if res.out is None or not res.out.exists():
         return res
     try:
-        s = summary_from_recording(res.out)
+        s = summary_from_recording(res.out, *tracking)
     except Exception as exc:       # a recording cut short may hold too little to summarize
         _log(stream, f"launch: cannot summarize {res.out}: {exc}")
         return res
@@ -382,13 +392,14 @@ def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) ->
                     f"{rate:,.0f} steps/s) [{title}]")
         print(format_summary(s, head))
         print(f"  recording      : {res.out}")
-    if res.status == 0 and not s["bounded"]:
-        res.status = 3
+    if res.status == 0:
+        res.status = s["exit_status"]      # 3 not bounded, 5 bounded but not tracking
     return res
 
 
 def _launch_processes(scenario, config, out, common, node_params, timeout, stream, log_dir,
-                      on_running, summary, follow_state, viewer=None) -> LaunchResult:
+                      on_running, summary, follow_state, viewer=None,
+                      tracking=(None, None)) -> LaunchResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -530,7 +541,7 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
                 _log(stream, f"launch: {role} exited with {describe_exit(code)} while stopping")
     res.wall_time = time.perf_counter() - t0
     return _finish_result(res, scenario, stream, f"node stack, {common['mode']}, "
-                          f"{len(procs)} processes", summary)
+                          f"{len(procs)} processes", summary, tracking)
 
 
 def _set_run_time(res: LaunchResult, started, finished, stopped) -> None:
@@ -610,7 +621,8 @@ def build_composed(scenario, config, out, common, node_params, context):
 
 
 def _launch_composed(scenario, config, out, common, node_params, timeout, stream, log_dir,
-                     on_running, summary, follow_state, viewer=None) -> LaunchResult:
+                     on_running, summary, follow_state, viewer=None,
+                     tracking=(None, None)) -> LaunchResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.task import Future
@@ -705,4 +717,4 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
             _stop_all({"foxglove": viewer_proc}, stream)
     res.wall_time = time.perf_counter() - t0
     return _finish_result(res, scenario, stream, f"node stack, {common['mode']}, composed",
-                          summary)
+                          summary, tracking)

@@ -96,7 +96,9 @@ class RecorderNode(StackNode):
         if not out.resolve().parent.is_dir():
             raise ConfigError(f"parameter output: directory {out.resolve().parent} does not exist")
         names = R.signal_names(sc.n, sc.m, sc.p)
-        self.step_topics = [R.TOPIC_CLOCK] + [t for t in names]
+        # the adaptation activity counts as a step topic: the lockstep run is complete only
+        # once every sample's flags are in too
+        self.step_topics = [R.TOPIC_CLOCK] + [t for t in names] + [R.TOPIC_ADAPTATION]
         self.counts = {t: 0 for t in self.step_topics}
         self.events = 0
         self.expected_events = 0
@@ -250,7 +252,7 @@ class RecorderNode(StackNode):
                 write(topic, datatype, data, self.now_stamp() if self.epoch_ns else 0, stamp)
             if count:
                 counts[topic] += 1
-                if lockstep and topic == R.TOPIC_ESTIMATES:
+                if lockstep and topic in (R.TOPIC_ESTIMATES, R.TOPIC_ADAPTATION):
                     self._check_done()
             elif event:
                 self.events += 1

@@ -23,7 +23,7 @@ from hyst_adaptive.cli import main
 from stack_support import CONFIG, ROOT
 
 HYST = str(ROOT / ".venv" / "bin" / "hyst-adaptive")
-DOCUMENTED = (0, 2, 3)
+DOCUMENTED = (0, 2, 3, 5)
 BASE = yaml.safe_load(CONFIG.read_text())
 WORK = Path(tempfile.mkdtemp(prefix="hyst_adaptive_fuzz_"))
 

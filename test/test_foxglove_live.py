@@ -64,7 +64,16 @@ def watch(port: int, want: int, report: dict, deadline: float) -> None:
             if isinstance(msg, bytes) and msg[0] == 0x01:      # message data
                 sub, log_time = struct.unpack_from("<IQ", msg, 1)
                 msgs.append((sub, log_time, msg[13:]))
+            elif isinstance(msg, str):     # channels the viewer discovers later are advertised
+                doc = json.loads(msg)      # then: keep them, whatever the discovery order
+                if doc.get("op") == "advertise":
+                    report["advertised"] += [ch["topic"] for ch in doc["channels"]]
         report["messages"] = msgs
+        need = {TOPIC, R.TOPIC_STATE, R.TOPIC_COMMAND}
+        while not need <= set(report["advertised"]):   # discovery may lag the first messages
+            msg = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+            if isinstance(msg, str) and json.loads(msg).get("op") == "advertise":
+                report["advertised"] += [ch["topic"] for ch in json.loads(msg)["channels"]]
 
 
 @pytest.mark.timeout(240)

@@ -75,7 +75,7 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     assert report["inject"][0] == 0, report["inject"]
     assert "accepted: link controller_to_actuator_1" in report["inject"][1]
     assert report["bad"][0] == 1 and "does not exist" in report["bad"][1], report["bad"]
-    assert res.status in (0, 3), res.message          # 3: diverged is a verdict, not a crash
+    assert res.status in (0, 3, 5), res.message       # 3, 5: verdicts, not a crash
 
     rec = read_recording(out)
     faults = {(e["link"], e["phase"], e["source"]): e["t"] for e in rec.link_events
@@ -97,10 +97,12 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     assert OUTAGE[0] < held < OUTAGE[0] + 0.25, st
     assert HOLD - 0.002 <= safe - held <= HOLD + 0.25, (held, safe)
     cmd = rec[TOPIC_COMMAND]
-    during = (cmd.t > safe + 0.01) & (cmd.t < OUTAGE[0] + OUTAGE[1] - 0.01)
-    # ~135 samples at 2 ms if no tick is missed; a loaded machine misses many, so only ask
-    # that the window is not empty: what matters is that every command in it is safe
-    assert during.sum() >= 5
+    during = (cmd.t >= safe - 1e-6) & (cmd.t < OUTAGE[0] + OUTAGE[1] - 0.01)
+    # the poll that saw the input go safe published the safe command at that instant (stamped
+    # `safe`), so there is at least that one however few ticks a loaded machine lets the
+    # controller run (~135 at 2 ms when none is missed); what matters is that every command
+    # from then to the end of the outage is the safe one
+    assert during.sum() >= 1, (safe, cmd.t[(cmd.t > OUTAGE[0]) & (cmd.t < sum(OUTAGE) + 0.1)])
     np.testing.assert_array_equal(cmd.values[during], 0.0)       # the safe command
 
     r = analyze_file(out)

@@ -53,8 +53,10 @@ def test_todays_writer_writes_the_same_messages(old, tmp_path):
     res = simulate(Scenario.from_dict(old.scenario_dict))
     new = read_recording(write_simulation(res, tmp_path / "new.mcap"))
     assert new.metadata["format_version"] == FORMAT_VERSION == "2"
-    assert sorted(new.topics) == sorted(old.topics)
-    assert new.message_count == old.message_count
+    # format 2 adds /controller/adaptation (one message per sample); the rest is unchanged
+    assert sorted(new.topics) == sorted([*old.topics, "/controller/adaptation"])
+    assert new.message_count == old.message_count + res.samples
+    assert new["/controller/adaptation"].count == res.samples
     for topic, tc in old.topics.items():
         nc = new[topic]
         assert (nc.datatype, nc.names, nc.count) == (tc.datatype, tc.names, tc.count), topic

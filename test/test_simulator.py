@@ -143,7 +143,8 @@ def test_recording_opens_with_an_independent_reader(paper_run, recording):
             act2[st.sec * 10 ** 9 + st.nanosec] = list(msg.ros_msg.position)
     N = res.samples
     want = {TOPIC_CLOCK: N, TOPIC_REFERENCE: N, TOPIC_STATE: N, TOPIC_TRACKING_ERROR: N,
-            TOPIC_COMMAND: N, TOPIC_ESTIMATES: N, TOPIC_FAULT_EVENTS: 1}
+            TOPIC_COMMAND: N, TOPIC_ESTIMATES: N, TOPIC_FAULT_EVENTS: 1,
+            "/controller/adaptation": N}
     want.update({actuator_topic(i + 1): N for i in range(sc.m)})
     assert counts == want
     for k in (0, 1, N // 2, N - 1):

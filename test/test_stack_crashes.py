@@ -235,7 +235,7 @@ def test_slow_disk_drops_and_counts_without_blocking(tmp_path, monkeypatch):
     res = launch_stack(CONFIG, out=out, duration=duration, log_dir=tmp_path / "logs",
                        summary=False, timeout=120.0, stream=sys.stderr,
                        node_params={"recorder": {"write_delay": delay, "queue_limit": limit}})
-    assert res.status in (0, 3), res.message
+    assert res.status in (0, 3, 5), res.message       # 3, 5: verdicts, not a crash
     rec = read_recording(out)
     end = rec.end
     steps = int(round(duration / 0.001))

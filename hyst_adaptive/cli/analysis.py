@@ -63,7 +63,7 @@ def analysis_document(runs: list, band: float, window) -> dict:
 def cmd_analyze(args) -> int:
     from hyst_adaptive.analysis.analyze import analyze_file
     from hyst_adaptive.analysis.verdict import EXIT_NOT_BOUNDED, EXIT_NOT_TRACKING
-    from hyst_adaptive.cli.app import tracking_args
+    from hyst_adaptive.cli.options import tracking_args
     from hyst_adaptive.analysis.report import format_comparison, format_run, write_report
     from hyst_adaptive.record import RecordingError
     if args.band is not None and not args.band > 0:
@@ -135,10 +135,11 @@ def cmd_analyze(args) -> int:
         th = r["verdicts"]["theorem"]
         for iv in th.get("violations", []):
             # the theorem is a check of the realisation, not a verdict: a warning with its size
-            print(f"hyst-adaptive: warning: {bag}: theorem check: W rose by "
-                  f"{iv['max_increase']:.3g} over [{iv['t_start']:g}, {iv['t_end']:g}] s, "
-                  f"tolerance {iv['tolerance']:.3g} ({iv['max_increase'] / iv['tolerance']:.3g}"
-                  f"x)", file=sys.stderr)
+            rise, tol = iv["max_increase"], iv["tolerance"]
+            size = (f"{rise:.3g}, tolerance {tol:.3g} ({rise / tol:.3g}x)"
+                    if rise is not None and tol else f"{rise} (not finite), tolerance {tol}")
+            print(f"hyst-adaptive: warning: {bag}: theorem check: W rose by {size} over "
+                  f"[{iv['t_start']:g}, {iv['t_end']:g}] s", file=sys.stderr)
         if r["truncated"]:
             print(f"hyst-adaptive: warning: {bag} is truncated "
                   f"({r['truncation']['reason']} at byte {r['truncation']['offset']}); "
@@ -259,7 +260,7 @@ def register(sub, add_command) -> None:
     a.add_argument("--band", type=float, metavar="EPS",
                    help="recovery band: recovered when |z1| <= EPS for the rest of the window "
                         "(default 0.02)")
-    from hyst_adaptive.cli.app import add_tracking_options
+    from hyst_adaptive.cli.options import add_tracking_options
     add_tracking_options(a)
     a.add_argument("--theorem-tol", type=float, default=1e-3, metavar="A",
                    help="theorem check: allowed rise of W = V + int sum K z^2 within an "

@@ -3,7 +3,8 @@ launcher's own node list, so the two cannot drift: the shipped file is what ``hy
 launch-file`` writes now, and run against stand-ins for ``launch``/``launch_ros`` (not on PyPI,
 so the real ones cannot run here) it starts every node of ``launcher.node_specs`` with the ROS
 arguments ``launch`` gives it: the one ``/**`` parameter file with the common parameters, the
-actuators' namespace remaps and indices, the recorder's output."""
+actuators' namespace remaps and indices, the recorder's output; with the ``namespace`` launch
+argument, the namespaces ``launch --namespace`` gives them."""
 from __future__ import annotations
 
 import ast
@@ -57,7 +58,9 @@ def fake_launch(monkeypatch, tmp_path):
     return tmp_path
 
 
-def test_launch_file_starts_what_the_launcher_starts(fake_launch, tmp_path):
+@pytest.mark.parametrize("namespace, stack_ns", [("", "/"), ("rig1", "/rig1"),
+                                                 ("/lab/rig_2", "/lab/rig_2")])
+def test_launch_file_starts_what_the_launcher_starts(fake_launch, tmp_path, namespace, stack_ns):
     ns: dict = {}
     exec(compile(SHIPPED.read_text(), str(SHIPPED), "exec"), ns)
     entities = ns["generate_launch_description"]()
@@ -66,12 +69,14 @@ def test_launch_file_starts_what_the_launcher_starts(fake_launch, tmp_path):
     (opaque,) = [e for e in entities if type(e).__name__ == "OpaqueFunction"]
     sc = load_scenario(CONFIG)
     common = common_params(CONFIG, sc)
-    assert set(declared) == set(common) | {"output"}
+    assert set(declared) == set(common) | {"output", "namespace"}
+    assert declared["namespace"] == ""
     assert declared["scenario"].endswith("share/hyst_adaptive/config/paper_stuck.yaml")
-    cfg = dict(declared, scenario=str(CONFIG), output=str(tmp_path / "run.mcap"))
+    cfg = dict(declared, scenario=str(CONFIG), output=str(tmp_path / "run.mcap"),
+               namespace=namespace)
     context = types.SimpleNamespace(launch_configurations=cfg)
     nodes = opaque.kw["function"](context)
-    specs = node_specs(sc, tmp_path / "run.mcap")
+    specs = node_specs(sc, tmp_path / "run.mcap", namespace=stack_ns)
     assert len(nodes) == len(specs)
     for node, spec in zip(nodes, specs):
         assert node.kw["package"] == "hyst_adaptive"
@@ -89,10 +94,13 @@ def test_launch_file_starts_what_the_launcher_starts(fake_launch, tmp_path):
     text = SHIPPED.read_text()
     for s in specs:                                # every executable is a console script
         assert s.module.rsplit(".", 1)[1] in (ROOT / "setup.py").read_text()
-    assert "__ns:=/actuator_1" in text and "__ns:=/actuator_2" in text and "output:=" in text
+    assert "'actuator_1'" in text and "'actuator_2'" in text and "output:=" in text
+    if stack_ns != "/":
+        assert {s.namespace for s in specs} == {stack_ns, f"{stack_ns}/actuator_1",
+                                                f"{stack_ns}/actuator_2"}
 
 
 def test_launch_file_for_another_shape(tmp_path):
     third = ROOT / "config" / "third_order.yaml"
     text = launch_file_text(third, load_scenario(third))
-    assert "__ns:=/actuator_3" in text and "'third_order.yaml'" in text
+    assert "'actuator_3'" in text and "'third_order.yaml'" in text

@@ -15,7 +15,8 @@ import json
 import re
 
 from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_TRACKING_ERROR,
-                                  actuator_topic, signal_names)
+                                  actuator_topic, in_namespace, normalize_namespace,
+                                  signal_names)
 
 __all__ = ["PAPER_SHAPE", "foxglove_layout", "layout_paths", "PATH_RE"]
 
@@ -31,18 +32,23 @@ def _series(topic: str, names: list[str], which=None):
     return [fl.PlotSeries(value=f"{topic}.position[{k}]", label=names[k]) for k in idx]
 
 
-def foxglove_layout(n: int, m: int, p: int) -> str:
-    """The layout (JSON text, sorted and indented, so the shipped file diffs cleanly)."""
+def foxglove_layout(n: int, m: int, p: int, namespace: str = "/") -> str:
+    """The layout (JSON text, sorted and indented, so the shipped file diffs cleanly); the
+    topics under ``namespace`` (a recording's or a live stack's, "/" for none)."""
     import foxglove.layouts as fl
     names = signal_names(n, m, p)
+    ns = normalize_namespace(namespace)
+
+    def full(topic: str) -> str:
+        return in_namespace(ns, topic)
     panels = [
-        ("Tracking error z1 (Figs. 1, 4)", _series(TOPIC_TRACKING_ERROR,
+        ("Tracking error z1 (Figs. 1, 4)", _series(full(TOPIC_TRACKING_ERROR),
                                                    names[TOPIC_TRACKING_ERROR], [0])),
-        ("Commands u_c (Figs. 2, 5)", _series(TOPIC_COMMAND, names[TOPIC_COMMAND])),
+        ("Commands u_c (Figs. 2, 5)", _series(full(TOPIC_COMMAND), names[TOPIC_COMMAND])),
         ("Actuator outputs u (Figs. 3, 6)",
-         [fl.PlotSeries(value=f"{actuator_topic(i)}.position[0]", label=f"u{i}")
+         [fl.PlotSeries(value=f"{full(actuator_topic(i))}.position[0]", label=f"u{i}")
           for i in range(1, m + 1)]),
-        ("Estimates", _series(TOPIC_ESTIMATES, names[TOPIC_ESTIMATES])),
+        ("Estimates", _series(full(TOPIC_ESTIMATES), names[TOPIC_ESTIMATES])),
     ]
     layout = fl.Layout(content=fl.SplitContainer(direction="column", items=[
         fl.SplitItem(content=fl.PlotPanel(title=title, config=fl.PlotConfig(

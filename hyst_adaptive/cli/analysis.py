@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+from hyst_adaptive.cli.stack import namespace_type
+
 __all__ = ["register", "cmd_analyze", "cmd_replay", "analysis_document"]
 
 
@@ -174,7 +176,7 @@ def cmd_replay(args) -> int:
         stats = replay(args.bag, rate=args.rate, topics=args.topics, loop=args.loop,
                        clock=not args.no_clock, wait_subscribers=args.wait_subscribers,
                        wait_timeout=args.wait_timeout, start=args.start,
-                       verbose=not args.quiet)
+                       verbose=not args.quiet, namespace=args.namespace)
     except KeyboardInterrupt:
         print("hyst-adaptive: replay interrupted", file=sys.stderr)
         return 130
@@ -187,8 +189,9 @@ def cmd_replay(args) -> int:
     return 0
 
 
-def _shape(source) -> tuple[int, int, int]:
-    """(n, m, p) of a scenario YAML or of a recording's scenario."""
+def _shape(source) -> tuple[tuple[int, int, int], str]:
+    """(n, m, p) of a scenario YAML or of a recording's scenario, and the recording's
+    namespace ("/" for a scenario)."""
     from hyst_adaptive.core.config import Scenario, load_scenario
     path = Path(source)
     try:
@@ -200,23 +203,27 @@ def _shape(source) -> tuple[int, int, int]:
     if magic == b"\x89MCAP0\r\n":
         from hyst_adaptive.record import RecordingError, read_recording
         try:
-            sc = Scenario.from_dict(read_recording(path).scenario_dict)
+            rec = read_recording(path)
+            sc = Scenario.from_dict(rec.scenario_dict)
         except ValueError as exc:
             raise RecordingError(str(exc)) from None
-    else:
-        sc = load_scenario(path)
-    return sc.n, sc.m, sc.p
+        return (sc.n, sc.m, sc.p), rec.namespace
+    sc = load_scenario(path)
+    return (sc.n, sc.m, sc.p), "/"
 
 
 def cmd_foxglove_layout(args) -> int:
     from hyst_adaptive.analysis.layout import PAPER_SHAPE, foxglove_layout
-    shape = _shape(args.source) if args.source else PAPER_SHAPE
-    text = foxglove_layout(*shape)
+    shape, namespace = _shape(args.source) if args.source else (PAPER_SHAPE, "/")
+    if args.namespace is not None:
+        namespace = args.namespace
+    text = foxglove_layout(*shape, namespace=namespace)
     if args.out:
         from hyst_adaptive.record import check_output
         check_output(Path(args.out), option="--out")
         Path(args.out).write_text(text)
-        print(f"foxglove layout for n={shape[0]}, m={shape[1]}, p={shape[2]}: {args.out}",
+        print(f"foxglove layout for n={shape[0]}, m={shape[1]}, p={shape[2]}"
+              + ("" if namespace == "/" else f", namespace {namespace}") + f": {args.out}",
               file=sys.stderr)
     else:
         sys.stdout.write(text)
@@ -268,6 +275,9 @@ def register(sub, add_command) -> None:
     r.add_argument("--wait-timeout", type=float, default=5.0, metavar="S",
                    help="give up waiting for subscribers after S seconds (default 5)")
     r.add_argument("--quiet", action="store_true", help="no progress or summary output")
+    r.add_argument("--namespace", type=namespace_type, metavar="NS",
+                   help="republish under this ROS namespace instead of the recorded one "
+                        "('/' for the plain names; default: the names recorded)")
     r.set_defaults(func=cmd_replay)
 
     fl = add_command(
@@ -279,4 +289,7 @@ def register(sub, add_command) -> None:
     fl.add_argument("source", nargs="?", metavar="SCENARIO_OR_BAG",
                     help="scenario YAML or MCAP recording whose shape to use")
     fl.add_argument("--out", metavar="FILE", help="write here (default: stdout)")
+    fl.add_argument("--namespace", type=namespace_type, metavar="NS",
+                    help="topics under this ROS namespace (default: the recording's; none "
+                         "for a scenario)")
     fl.set_defaults(func=cmd_foxglove_layout)

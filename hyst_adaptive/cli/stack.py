@@ -12,7 +12,21 @@ from pathlib import Path
 
 from hyst_adaptive.stack.client import INJECTOR, InjectorClient, list_faults
 
-__all__ = ["register", "cmd_launch", "cmd_inject", "cmd_faults"]
+__all__ = ["register", "cmd_launch", "cmd_inject", "cmd_faults", "namespace_type"]
+
+
+def namespace_type(text: str) -> str:
+    """argparse type of ``--namespace``: the absolute namespace, or an error naming the value
+    (exit status 2 before anything starts)."""
+    import argparse
+
+    from hyst_adaptive.record import normalize_namespace
+    try:
+        return normalize_namespace(text, "namespace")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{exc} (a ROS namespace: tokens of letters, digits "
+                                         f"and '_' not starting with a digit, e.g. rig1 or "
+                                         f"/lab/rig1)") from None
 
 
 
@@ -56,7 +70,8 @@ def cmd_launch(args) -> int:
                        startup_timeout=args.startup_timeout, timeout=args.timeout,
                        node_params=_node_params(args.param), log_dir=args.log_dir,
                        stamps=args.stamps,
-                       foxglove=args.foxglove, foxglove_host=args.foxglove_host)
+                       foxglove=args.foxglove, foxglove_host=args.foxglove_host,
+                       namespace=args.namespace)
     if args.plots and res.out is not None and res.out.exists():
         from hyst_adaptive.analysis.plots import plot_recording
         files = plot_recording(res.out, args.plots)
@@ -141,7 +156,7 @@ def cmd_inject(args) -> int:
               "--link NAME with --drop/--delay/--outage/--clear", file=sys.stderr)
         return 2
     try:
-        with InjectorClient(args.node, args.timeout) as client:
+        with InjectorClient(args.node, args.timeout, args.namespace) as client:
             m = len(client.list_faults()["actuators"])
             if not 1 <= args.actuator <= m:
                 print(f"refused: actuator {args.actuator} does not exist (there are {m} "
@@ -203,7 +218,7 @@ def _inject_link(args) -> int:
                   "--clear", file=sys.stderr)
             return 2
     try:
-        with InjectorClient(args.node, args.timeout) as client:
+        with InjectorClient(args.node, args.timeout, args.namespace) as client:
             from hyst_adaptive.core.links import LinkError, link_index
             try:
                 link_index(args.link, len(client.list_faults()["actuators"]))
@@ -237,7 +252,7 @@ def _inject_link(args) -> int:
 def cmd_faults(args) -> int:
     _domain(args)
     try:
-        h = list_faults(args.timeout, args.node)
+        h = list_faults(args.timeout, args.node, args.namespace)
     except TimeoutError as exc:
         print(f"hyst-adaptive faults: {exc}", file=sys.stderr)
         return 4
@@ -270,6 +285,10 @@ def register(sub, add_command) -> None:
     la.add_argument("--composed", action="store_true",
                     help="all nodes in this one process on one executor")
     la.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
+    la.add_argument("--namespace", type=namespace_type, default="/", metavar="NS",
+                    help="run the whole stack in this ROS namespace (e.g. rig1): its topics, "
+                         "services and clock under /NS, so that stacks in different namespaces "
+                         "share a domain")
     la.add_argument("--executor", choices=("events", "single"), default="events",
                     help="events = rclpy.experimental.EventsExecutor (default, fastest here)")
     la.add_argument("--duration", type=float, help="override simulation.duration [s]")
@@ -330,6 +349,9 @@ def register(sub, add_command) -> None:
     inj.add_argument("--clear", action="store_true", help="link: end its fault now")
     inj.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
     inj.add_argument("--node", default=INJECTOR, help="fault injector node (default %(default)s)")
+    inj.add_argument("--namespace", type=namespace_type, default="/", metavar="NS",
+                     help="the stack's namespace (launch --namespace NS): the injector is "
+                          "/NS/fault_injector")
     inj.add_argument("--timeout", type=float, default=10.0)
     inj.set_defaults(func=cmd_inject)
 
@@ -337,6 +359,8 @@ def register(sub, add_command) -> None:
                      help="list the health of every actuator of a running stack")
     fa.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: the environment's)")
     fa.add_argument("--node", default=INJECTOR, help="fault injector node (default %(default)s)")
+    fa.add_argument("--namespace", type=namespace_type, default="/", metavar="NS",
+                    help="the stack's namespace (launch --namespace NS)")
     fa.add_argument("--timeout", type=float, default=10.0)
     fa.add_argument("--json", action="store_true", help="print the raw JSON")
     fa.set_defaults(func=cmd_faults)

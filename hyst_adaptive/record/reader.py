@@ -18,6 +18,12 @@ with numpy as fixed-offset columns: a float64 sample costs 8 bytes in ``values``
 per *message* for the three int64 time stamps, not a Python object per value. Messages whose
 layout differs from the topic's are decoded one by one.
 
+Namespaces: a stack run in a ROS namespace is recorded under its full topic names
+(``/rig1/plant/state``) with the namespace in the metadata (``namespace``). The reader strips
+it, so that a namespaced recording and a plain one read alike (``Recording.topics`` by the
+table's names, ``Recording.namespace`` the namespace); a file without the key (recorded by
+another tool) has its namespace found from its topic names (``topics.find_namespace``).
+
 Nothing is ever written: the file is opened ``rb``.
 """
 from __future__ import annotations
@@ -38,9 +44,10 @@ from hyst_adaptive.record.cdr import (RejectedInput, joint_state_layout, parse_d
 from hyst_adaptive.record.events import fault_event_from_values, link_event_from_values
 from hyst_adaptive.record.qos import QOS_KEY, parse_offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE,
-                                         METADATA_NAME, RUN_METADATA_NAME, TOPIC_CLOCK,
-                                         TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, TOPIC_START,
-                                         TOPIC_STATE, Qos)
+                                         METADATA_NAME, NAMESPACE_KEY, RUN_METADATA_NAME,
+                                         TOPIC_CLOCK, TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS,
+                                         TOPIC_START, TOPIC_STATE, Qos, find_namespace,
+                                         in_namespace, normalize_namespace, strip_namespace)
 
 
 class RecordingError(ValueError):
@@ -129,6 +136,8 @@ class Recording:
     #: the absolute time [ns] of the run's t = 0, subtracted from absolute time columns on
     #: reading (0: the file's times were relative already)
     time_origin_ns: int = 0
+    #: the ROS namespace the stack ran in ("/": none); ``topics`` are named without it
+    namespace: str = "/"
 
     @property
     def scenario_dict(self) -> dict:
@@ -462,6 +471,44 @@ def _shifted(tc: TopicData, origin: int) -> TopicData:
                      offered_qos=tc.offered_qos)
 
 
+def _namespace_of(meta: dict | None, topics, path) -> str:
+    """The recorded stack's namespace: the metadata key, else found from the topic names."""
+    recorded = (meta or {}).get(NAMESPACE_KEY)
+    if recorded is None:
+        return find_namespace(topics)
+    try:
+        return normalize_namespace(recorded)
+    except ValueError as exc:
+        raise RecordingError(f"{path}: metadata '{METADATA_NAME}': {exc}") from None
+
+
+def _strip_channels(channels, ns: str) -> None:
+    """Name the channels by the table's names (``ns`` stripped); a channel outside ``ns`` keeps
+    its name unless one of the stack's has it."""
+    if ns == "/":
+        return
+    stripped = {strip_namespace(ns, c.topic) for c in channels if c.topic.startswith(ns + "/")}
+    for c in channels:
+        if c.topic.startswith(ns + "/"):
+            c.topic = strip_namespace(ns, c.topic)
+        elif c.topic in stripped:
+            c.topic = "(outside the namespace) " + c.topic
+
+
+def _strip_end(end: dict | None, ns: str) -> dict | None:
+    """The end record with the recorder's ``dropped_by_topic`` keys by the table's names."""
+    if ns == "/" or not end or not end.get("dropped_by_topic"):
+        return end
+    try:
+        counts = json.loads(end["dropped_by_topic"])
+    except json.JSONDecodeError:
+        return end                   # analysis/drops.py reports the malformed value
+    if not isinstance(counts, dict):
+        return end
+    return dict(end, dropped_by_topic=json.dumps(
+        {strip_namespace(ns, k): v for k, v in counts.items()}, sort_keys=True))
+
+
 def _recording_path(path) -> Path:
     """``path`` as a Path, or RecordingError if it is missing or a directory."""
     path = Path(path)
@@ -489,6 +536,8 @@ def read_recording(path, progress: Callable[[int, int], None] | None = None,
                 else f"metadata records: {', '.join(sorted(sc.metadata))}")
         raise RecordingError(f"{path}: not a hyst_adaptive recording (no '{METADATA_NAME}' "
                              f"metadata record; {what})")
+    namespace = _namespace_of(meta, [c.topic for c in sc.channels.values()], path)
+    _strip_channels(sc.channels.values(), namespace)
     topics, events, link_events = {}, [], []
     try:
         for c in sc.channels.values():
@@ -514,18 +563,20 @@ def read_recording(path, progress: Callable[[int, int], None] | None = None,
                      messages_read=sc.message_count, data_section_complete=sc.data_end)
     return Recording(
         path=path, file_size=size, metadata=dict(meta or {}),
-        end=sc.metadata.get(END_METADATA_NAME), topics=topics, events=events,
+        end=_strip_end(sc.metadata.get(END_METADATA_NAME), namespace), topics=topics,
+        events=events,
         link_events=sorted(link_events, key=lambda e: e["t"]),
         truncated=trunc is not None, truncation=trunc,
         other_metadata={k: v for k, v in sc.metadata.items()
                         if k not in (METADATA_NAME, END_METADATA_NAME)},
-        message_count=sc.message_count, time_origin_ns=origin)
+        message_count=sc.message_count, time_origin_ns=origin, namespace=namespace)
 
 
 @dataclass
 class RawMessages:
     """Undecoded messages (for replay): ``messages`` = [(log_ns, publish_ns, topic, bytes)]
-    sorted by log time (stable), ``types`` = {topic: datatype}."""
+    sorted by log time (stable), ``types`` = {topic: datatype}, by the names recorded (full
+    names: ``namespace`` not stripped)."""
 
     path: Path
     metadata: dict
@@ -534,6 +585,8 @@ class RawMessages:
     truncation: dict | None
     #: {topic: Qos offered when it was recorded (None: the file does not say)}
     qos: dict = field(default_factory=dict)
+    #: the ROS namespace the stack ran in ("/": none), as ``Recording.namespace``
+    namespace: str = "/"
 
 
 class _RawRecords(_Records):
@@ -541,13 +594,26 @@ class _RawRecords(_Records):
         super().__init__(path, None)
         self.topics = None if topics is None else set(topics)
         self.raw: list = []
+        self.namespace = "/"           # the metadata's, once read (it precedes the channels)
+
+    def _record(self, rec):
+        super()._record(rec)
+        if type(rec) is Metadata and rec.name == METADATA_NAME:
+            try:
+                self.namespace = normalize_namespace(rec.metadata.get(NAMESPACE_KEY))
+            except ValueError:
+                pass                   # refused with the reason once the file is read
+
+    def wanted(self, topic: str) -> bool:
+        """``topic`` is selected: given by its recorded name or by the table's name."""
+        keep = self.topics
+        return keep is None or topic in keep or strip_namespace(self.namespace, topic) in keep
 
     def _messages(self, cids, logs, pubs, datas):
-        keep = self.topics
         topic_of = {cid: self._channel_of(cid).topic for cid in set(cids)}
+        keep = {cid for cid, t in topic_of.items() if self.wanted(t)}
         self.raw.extend((lg, pb, topic_of[cid], data)
-                        for cid, lg, pb, data in zip(cids, logs, pubs, datas)
-                        if keep is None or topic_of[cid] in keep)
+                        for cid, lg, pb, data in zip(cids, logs, pubs, datas) if cid in keep)
         self.message_count += len(cids)
         self.last_log = max(self.last_log or 0, max(logs))
 
@@ -562,16 +628,18 @@ def read_raw_messages(path, topics=None, require_hyst: bool = True) -> RawMessag
         raise RecordingError(f"{path}: not a hyst_adaptive recording (no '{METADATA_NAME}' "
                              f"metadata record)")
     types = {c.topic: c.datatype for c in sc.channels.values()}
+    namespace = _namespace_of(meta, list(types), path)
     if topics is not None:
-        missing = [t for t in topics if t not in types]
+        full = {t: (t if t in types else in_namespace(namespace, t)) for t in topics}
+        missing = [t for t, f in full.items() if f not in types]
         if missing:
             raise RecordingError(f"{path}: recording has no topic(s) {', '.join(missing)} "
                                  f"(present: {', '.join(sorted(types))})")
-        types = {t: types[t] for t in topics}
+        types = {f: types[f] for f in full.values()}
     sc.raw.sort(key=lambda r: r[0])
     trunc = None if sc.truncation is None else dict(
         sc.truncation, file_size=size,
         last_log_time_s=None if sc.last_log is None else sc.last_log * 1e-9)
     qos = {c.topic: c.qos for c in sc.channels.values() if c.topic in types}
     return RawMessages(path=path, metadata=dict(meta or {}), types=types, messages=sc.raw,
-                       truncation=trunc, qos=qos)
+                       truncation=trunc, qos=qos, namespace=namespace)

@@ -9,6 +9,7 @@ profiles from it and a recording can say what the publishers offered.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 __all__ = [
@@ -18,6 +19,8 @@ __all__ = [
     "TOPIC_DIAGNOSTICS", "EVENT_TOPICS", "JOINT_STATE", "CLOCK", "DIAGNOSTIC_ARRAY",
     "actuator_topic", "signal_names", "required_topics", "Qos", "STEP_QOS", "LOCKSTEP_QOS",
     "LATEST_QOS", "LATCHED_QOS", "EVENTS_QOS", "DIAG_QOS", "step_qos", "topic_qos",
+    "NAMESPACE_KEY", "stack_topics", "is_stack_topic", "normalize_namespace", "in_namespace",
+    "strip_namespace", "find_namespace",
 ]
 
 #: 2 (issue 11): /controller/estimates at t_k holds the estimates the law used at t_k, before
@@ -33,6 +36,9 @@ END_METADATA_NAME = "hyst_adaptive.end"
 #: MCAP metadata record written when a realtime run starts: ``epoch_ns`` (wall time of t = 0)
 #: and ``stamps`` (ros: stamps are wall-clock ROS time; run: seconds since t = 0)
 RUN_METADATA_NAME = "hyst_adaptive.run"
+#: key of the ``hyst_adaptive`` metadata record: the ROS namespace of the recorded stack ("/"
+#: for none); the channels carry the full names under it (``/rig1/plant/state``)
+NAMESPACE_KEY = "namespace"
 
 TOPIC_CLOCK = "/clock"
 TOPIC_REFERENCE = "/reference"
@@ -64,6 +70,87 @@ DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 def actuator_topic(i: int) -> str:
     """/actuator_<i>/output, i from 1."""
     return f"/actuator_{i}/output"
+
+
+def stack_topics() -> frozenset:
+    """Every fixed topic name of the table above (each ``TOPIC_*`` of this module, so that a
+    topic added here is known to the namespace handling at once); actuator outputs are
+    ``is_stack_topic``'s pattern."""
+    return frozenset(v for k, v in globals().items()
+                     if k.startswith("TOPIC_") and isinstance(v, str))
+
+
+_ACTUATOR_RE = re.compile(r"^/actuator_[1-9][0-9]*/output$")
+
+
+def is_stack_topic(topic: str) -> bool:
+    """``topic`` is a name of the table (un-namespaced: ``/plant/state``,
+    ``/actuator_2/output``)."""
+    return topic in stack_topics() or bool(_ACTUATOR_RE.match(topic))
+
+
+# ----------------------------------------------------------------------------- namespaces
+#: a namespace token (rmw's rule: letters, digits and underscores, not starting with a digit)
+_TOKEN_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+#: rmw's limit on a namespace (RMW_NAMESPACE_MAX_LENGTH less room for a node name)
+_NAMESPACE_MAX = 255 - 1
+
+
+def normalize_namespace(ns: str | None, what: str = "namespace") -> str:
+    """The absolute form of a ROS namespace: None, "" and "/" are the root "/"; ``rig1`` is
+    ``/rig1`` (as ``-r __ns:=`` and ``ros2 launch`` take it). Raises ValueError naming ``what``
+    and the value for a name ROS refuses (rmw's rules: tokens of letters, digits and
+    underscores not starting with a digit, no empty token such as ``rig//x``, no trailing
+    "/")."""
+    if ns is None or ns in ("", "/"):
+        return "/"
+    if not isinstance(ns, str):
+        raise ValueError(f"{what}: must be a string, got {ns!r}")
+    full = ns if ns.startswith("/") else "/" + ns
+    if len(full) > _NAMESPACE_MAX:
+        raise ValueError(f"{what} {ns!r}: longer than {_NAMESPACE_MAX} characters")
+    if full.endswith("/"):
+        raise ValueError(f"{what} {ns!r}: must not end with '/'")
+    for token in full[1:].split("/"):
+        if not token:
+            raise ValueError(f"{what} {ns!r}: empty token (repeated '/')")
+        if not _TOKEN_RE.match(token):
+            why = ("starts with a digit" if token[0].isdigit() else
+                   "has characters other than letters, digits and '_'")
+            raise ValueError(f"{what} {ns!r}: token {token!r} {why}")
+    return full
+
+
+def in_namespace(ns: str, topic: str) -> str:
+    """The full name of the table's ``topic`` in the stack namespace ``ns`` (absolute, e.g.
+    "/rig1"): ``in_namespace("/rig1", "/plant/state") == "/rig1/plant/state"``."""
+    return topic if ns in ("", "/") else ns.rstrip("/") + topic
+
+
+def strip_namespace(ns: str, topic: str) -> str:
+    """The table name of ``topic`` recorded in namespace ``ns``; a topic outside ``ns`` is
+    returned unchanged."""
+    if ns in ("", "/"):
+        return topic
+    prefix = ns.rstrip("/")
+    return topic[len(prefix):] if topic.startswith(prefix + "/") else topic
+
+
+def find_namespace(topics) -> str:
+    """The namespace of a stack from the names it published (a recording without the metadata
+    key): the prefix under which most of ``topics`` are names of the table; "/" when they are
+    the table's own names (or none is)."""
+    votes: dict[str, int] = {}
+    for topic in topics:
+        if is_stack_topic(topic):
+            votes["/"] = votes.get("/", 0) + 1
+        for i in range(1, len(topic)):
+            if topic[i] == "/" and is_stack_topic(topic[i:]):
+                votes[topic[:i]] = votes.get(topic[:i], 0) + 1
+    if not votes:
+        return "/"
+    # ties go to the shorter prefix (the root first): a name of the table is never taken apart
+    return max(sorted(votes, key=len), key=lambda ns: votes[ns])
 
 
 def signal_names(n: int, m: int, p: int) -> dict[str, list[str]]:

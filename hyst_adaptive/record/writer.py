@@ -30,10 +30,11 @@ from hyst_adaptive.record.events import (diagnostic_array, fault_event_status,
 from hyst_adaptive.record.qos import QOS_KEY, offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME,
                                          FORMAT_VERSION, JOINT_STATE, METADATA_NAME,
-                                         TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
+                                         NAMESPACE_KEY, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_ESTIMATES,
                                          TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS, TOPIC_REFERENCE,
                                          TOPIC_STATE, TOPIC_TRACKING_ERROR, actuator_topic,
-                                         signal_names, topic_qos)
+                                         in_namespace, normalize_namespace, signal_names,
+                                         strip_namespace, topic_qos)
 
 __all__ = ["RecordingWriter", "write_simulation", "check_output", "check_output_dir",
            "estimate_recording_bytes",
@@ -55,10 +56,15 @@ class RecordingWriter:
 
     Every channel carries the QoS its publishers offer (``offered_qos_profiles``, rosbag2's
     form, record/qos.py) for the run's ``mode`` (``extra["mode"]``: lockstep, realtime or
-    simulate)."""
+    simulate).
+
+    ``namespace``: the ROS namespace of the recorded stack, stored as the metadata key
+    ``namespace``; the topics are written under their full names (``/rig1/plant/state``, the
+    caller's), and the reader strips the namespace again."""
 
     def __init__(self, path, scenario_dict: dict, source: str, extra: dict | None = None,
-                 chunk_size: int = 1 << 20):
+                 chunk_size: int = 1 << 20, namespace: str = "/"):
+        self.namespace = normalize_namespace(namespace)
         self._serialize = typestore().serialize_cdr
         self.path = Path(path)
         self._fh = open(self.path, "wb")
@@ -70,7 +76,7 @@ class RecordingWriter:
         meta = {"format_version": FORMAT_VERSION, "source": source,
                 "scenario": json.dumps(scenario_dict),
                 "created": _dt.datetime.now(_dt.timezone.utc).isoformat(),
-                "tool_version": __version__}
+                "tool_version": __version__, NAMESPACE_KEY: self.namespace}
         meta.update({k: str(v) for k, v in (extra or {}).items()})
         self.mode = str((extra or {}).get("mode", "lockstep"))
         self._w.add_metadata(METADATA_NAME, meta)
@@ -90,7 +96,8 @@ class RecordingWriter:
                                               msgdef(datatype).encode())
                 self._schemas[datatype] = sid
             ch = self._w.register_channel(topic, MessageEncoding.CDR, sid, metadata={
-                QOS_KEY: offered_qos_profiles(topic_qos(topic, self.mode))})
+                QOS_KEY: offered_qos_profiles(topic_qos(strip_namespace(self.namespace, topic),
+                                                        self.mode))})
             self._channels[topic] = ch
         return ch
 
@@ -171,13 +178,16 @@ class RecordingWriter:
             os.close(fd)
 
 
-def write_simulation(result, path, source: str = "simulate") -> Path:
-    """Write a SimResult in the recording format (same topics, types and stamps as the nodes)."""
+def write_simulation(result, path, source: str = "simulate", namespace: str = "/") -> Path:
+    """Write a SimResult in the recording format (same topics, types and stamps as the nodes;
+    ``namespace``: under it, as the stack's recorder in that namespace writes them)."""
     sc = result.scenario
     n, m, p = sc.n, sc.m, sc.p
     names = signal_names(n, m, p)
     w = RecordingWriter(path, sc.to_dict(), source,
-                        extra={"dt": sc.simulation.dt, "mode": "simulate"})
+                        extra={"dt": sc.simulation.dt, "mode": "simulate"}, namespace=namespace)
+    full = {t: in_namespace(w.namespace, t)
+            for t in (*names, TOPIC_CLOCK, TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS)}
     ev_by_step: dict[int, list] = {}
     for ev in result.events:
         ev_by_step.setdefault(ev["step"], []).append(ev)
@@ -194,19 +204,19 @@ def write_simulation(result, path, source: str = "simulate") -> Path:
             ns = time_ns(result.t[k])
             cbuf = bytearray(clock)
             struct.pack_into("<iI", cbuf, 4, ns // 1_000_000_000, ns % 1_000_000_000)
-            w.write_raw(TOPIC_CLOCK, CLOCK, bytes(cbuf), ns)
+            w.write_raw(full[TOPIC_CLOCK], CLOCK, bytes(cbuf), ns)
             for topic, arr in vector_topics:
-                w.write_raw(topic, JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
+                w.write_raw(full[topic], JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
             for ev in ev_by_step.get(k, ()):
-                w.write(TOPIC_FAULT_EVENTS, DIAGNOSTIC_ARRAY,
+                w.write(full[TOPIC_FAULT_EVENTS], DIAGNOSTIC_ARRAY,
                         diagnostic_array(ns, [fault_event_status(ev)]), ns)
             while link_events and link_events[-1][0] <= ns:
                 lns, lev = link_events.pop()
-                w.write(TOPIC_LINK_EVENTS, DIAGNOSTIC_ARRAY,
+                w.write(full[TOPIC_LINK_EVENTS], DIAGNOSTIC_ARRAY,
                         diagnostic_array(lns, [link_event_status(lev)]), lns)
             for topic, arr in act:
-                w.write_raw(topic, JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
-            w.write_raw(TOPIC_ESTIMATES, JOINT_STATE,
+                w.write_raw(full[topic], JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
+            w.write_raw(full[TOPIC_ESTIMATES], JOINT_STATE,
                         enc[TOPIC_ESTIMATES].encode(ns, result.estimates[k].tolist()), ns)
     finally:
         w.close({"complete": "true" if result.diverged_at is None else "diverged",

@@ -1,7 +1,8 @@
 """actuator_node: one hysteretic actuator (eq. 2) with its failure map (eq. 4).
 
 Run one process per actuator, each in its own namespace with its ``index``:
-``ros2 run hyst_adaptive actuator_node --ros-args -r __ns:=/actuator_2 -p index:=2 ...``.
+``ros2 run hyst_adaptive actuator_node --ros-args -r __ns:=/actuator_2 -p index:=2 ...``
+(in a stack namespace: ``-r __ns:=/rig1/actuator_2``; its topics are the stack's, one level up).
 For each sample of its element u_ci of /controller/command it moves the core's
 ``HystereticActuator`` and publishes /actuator_<i>/output (u, v); its health goes to
 /diagnostics.
@@ -18,6 +19,7 @@ realtime: at run time t) sets the failure map.
 """
 from __future__ import annotations
 
+import re
 import sys
 
 from sensor_msgs.msg import JointState
@@ -32,6 +34,9 @@ from hyst_adaptive.stack.base import ERROR, OK, WARN, StackNode, run_node
 from hyst_adaptive.stack.params import declare
 
 __all__ = ["ActuatorNode", "main"]
+
+#: the last token of an actuator's own namespace
+_OWN_NAMESPACE = re.compile(r"^actuator_[1-9][0-9]*$")
 
 
 class ActuatorNode(StackNode):
@@ -49,9 +54,10 @@ class ActuatorNode(StackNode):
             raise ConfigError(f"parameter index: {self.index} is not an actuator of the scenario "
                               f"(1..{sc.m})")
         self.role = f"actuator_{self.index}"
-        ns = self.get_namespace()
-        if ns not in ("/", f"/actuator_{self.index}"):
-            self.get_logger().warning(f"namespace {ns}: expected /actuator_{self.index}")
+        ns, want = self.get_namespace(), R.in_namespace(self.stack_namespace,
+                                                        f"/actuator_{self.index}")
+        if ns not in (self.stack_namespace, want):
+            self.get_logger().warning(f"namespace {ns}: expected {want}")
         self.actuator = HystereticActuator(sc.actuators[self.index - 1], self.index)
         self.plan = FaultPlan(sc.m, self.dt)
         self._applied = None               # (fault, step) of the plan entry in force
@@ -65,6 +71,13 @@ class ActuatorNode(StackNode):
             f"controller_to_actuator_{self.index}", (self.actuator.hysteresis.uc,),
             self._on_sample, select=lambda uc: (uc[col],))
         self._safe = self.cmd_in.comm.safe_command[col]
+
+    def _stack_namespace(self) -> str:
+        """The namespace above this node's ``actuator_<i>`` (``/rig1`` for ``/rig1/actuator_2``):
+        the stack's, which its command and output topics are named under."""
+        ns = self.get_namespace()
+        head, _, last = ns.rpartition("/")
+        return (head or "/") if _OWN_NAMESPACE.match(last) else ns
 
     @property
     def samples(self) -> int:

@@ -5,6 +5,8 @@ overridable parameters, loads the scenario with the core's ``load_scenario`` and
 state on ``/diagnostics`` (``waiting`` until every topic it needs is matched, then ``ready``,
 ``running`` once the plant has started the run, ``finished``). The plant starts the run when
 every node of the stack reports ready (the start barrier), by publishing ``/stack/start``.
+Every topic is named relative to the stack's namespace (``StackNode.stack_topic``), so one
+``-r __ns:=/rig1`` per node moves a whole stack (docs/node_stack.md, "Namespaces").
 """
 from __future__ import annotations
 
@@ -71,6 +73,9 @@ class StackNode(Node):
                  namespace: str | None = None, parameter_overrides=None, cli_args=None):
         super().__init__(node_name, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides, cli_args=cli_args)
+        #: the namespace of this node's stack ("/" for none): every topic of the recording
+        #: format is named relative to it (``stack_topic``), so ``-r __ns:=/rig1`` moves it
+        self.stack_namespace = self._stack_namespace()
         self.scenario_path = declare(
             self, "scenario", "", "Scenario YAML file, the same file `hyst-adaptive simulate` "
             "takes (plant, actuators, controller, reference, faults, simulation).", read_only=True)
@@ -222,6 +227,30 @@ class StackNode(Node):
     def step_ns(self, k: int) -> int:
         return time_ns(step_time(k, self.dt))
 
+    # ------------------------------------------------------------------ names
+    def _stack_namespace(self) -> str:
+        """The stack's namespace: this node's own (the actuators sit one level below it)."""
+        return self.get_namespace()
+
+    def stack_topic(self, topic: str) -> str:
+        """The name this node gives a topic of the recording format (record/topics.py, named
+        there without a namespace: ``/plant/state``): relative to the node's namespace
+        (``plant/state``), or in full under the stack's namespace for a node in a
+        sub-namespace of it (the actuators). Any other name is left as given (``~/...``,
+        ``/parameter_events``)."""
+        ns = getattr(self, "stack_namespace", None)     # None while rclpy builds the node
+        if ns is None or not R.is_stack_topic(topic):
+            return topic
+        return topic[1:] if ns == self.get_namespace() else R.in_namespace(ns, topic)
+
+    # every publisher and subscription of a stack node goes through these, so that a topic
+    # added to the table follows the namespace without code of its own
+    def create_publisher(self, msg_type, topic, *args, **kw):
+        return super().create_publisher(msg_type, self.stack_topic(topic), *args, **kw)
+
+    def create_subscription(self, msg_type, topic, *args, **kw):
+        return super().create_subscription(msg_type, self.stack_topic(topic), *args, **kw)
+
     # ------------------------------------------------------------------ readiness
     def missing(self) -> list[str]:
         """What this node still waits for (topics not matched yet); empty when connected."""
@@ -356,7 +385,8 @@ class StackNode(Node):
                 self.set_state("finished", self.level, detail)
             rec, now = seen["recorder"], time.monotonic()
             if rec is not None and rec[0] not in ("finished", "failed") \
-                    and now - rec[1] < RECORDER_QUIET and "recorder" in self.get_node_names():
+                    and now - rec[1] < RECORDER_QUIET and ("recorder", self.stack_namespace) \
+                    in self.get_node_names_and_namespaces():
                 seen["since"] = None
                 return                             # the recorder is still writing
             if seen["since"] is None:

@@ -1,6 +1,8 @@
 """A client of the fault injector's services, for ``hyst-adaptive inject | faults`` and tests: the
 same calls as ``ros2 param set /fault_injector ...`` (SetParametersAtomically) and ``ros2 service
 call /fault_injector/list_faults std_srvs/srv/Trigger`` (docs/node_stack.md, "Fault injection").
+A stack in a namespace has its injector there: ``namespace="/rig1"`` calls
+``/rig1/fault_injector/...``.
 """
 from __future__ import annotations
 
@@ -8,8 +10,10 @@ import itertools
 import json
 import os
 
+from hyst_adaptive.record import normalize_namespace
+
 __all__ = ["INJECTOR", "PAST_AT", "InjectorClient", "fault_parameters", "link_parameters",
-           "inject", "list_faults"]
+           "inject", "list_faults", "injector_name"]
 
 INJECTOR = "/fault_injector"
 #: the words of the injector's refusal of a requested time that has already passed
@@ -21,11 +25,12 @@ _ids = itertools.count()
 class InjectorClient:
     """Service client of the fault injector (one DDS participant for several calls)."""
 
-    def __init__(self, node: str = INJECTOR, timeout: float = 10.0):
+    def __init__(self, node: str = INJECTOR, timeout: float = 10.0,
+                 namespace: str | None = None):
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
-        self.target, self.timeout = node, timeout
+        self.target, self.timeout = injector_name(node, namespace), timeout
         self.ctx = Context()
         rclpy.init(context=self.ctx,
                    signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
@@ -151,6 +156,13 @@ class InjectorClient:
         self.close()
 
 
+def injector_name(node: str = INJECTOR, namespace: str | None = None) -> str:
+    """The injector's fully qualified name: ``node`` (``/fault_injector``) under ``namespace``
+    (``rig1`` -> ``/rig1/fault_injector``). Raises ValueError for an invalid namespace."""
+    ns = normalize_namespace(namespace, "--namespace")
+    return ("" if ns == "/" else ns) + "/" + node.lstrip("/")
+
+
 def fault_parameters(actuator: int, stuck=None, rho=None, at=None, repair=False) -> list:
     """The injector parameters of one request (see FaultInjectorNode)."""
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
@@ -182,13 +194,13 @@ def link_parameters(link: str, drop: float, delay: float, duration=None, at=None
 
 
 def inject(actuator: int, stuck=None, rho=None, at=None, repair=False, timeout=10.0,
-           node=INJECTOR) -> tuple[bool, str]:
-    with InjectorClient(node, timeout) as c:
+           node=INJECTOR, namespace: str | None = None) -> tuple[bool, str]:
+    with InjectorClient(node, timeout, namespace) as c:
         return c.inject(actuator, stuck, rho, at, repair)
 
 
-def list_faults(timeout=10.0, node=INJECTOR) -> dict:
-    with InjectorClient(node, timeout) as c:
+def list_faults(timeout=10.0, node=INJECTOR, namespace: str | None = None) -> dict:
+    with InjectorClient(node, timeout, namespace) as c:
         return c.list_faults()
 
 

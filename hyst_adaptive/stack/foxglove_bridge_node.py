@@ -12,7 +12,8 @@ subscribes to its channel, and then best effort (a reliable reader would make th
 keep-all publishers wait for it; a best-effort one is never waited for and may lose samples
 when it lags). It is not in the start barrier and never publishes. ``hyst-adaptive launch
 --foxglove [PORT]`` starts it in its own process; by hand:
-``python -m hyst_adaptive.stack.foxglove_bridge_node --ros-args -p port:=8765``.
+``python -m hyst_adaptive.stack.foxglove_bridge_node --ros-args -p port:=8765`` (with
+``-r __ns:=/rig1``: only the topics of the stack in ``/rig1``).
 """
 from __future__ import annotations
 
@@ -99,11 +100,14 @@ class FoxgloveBridgeNode(Node):
         self.create_timer(0.05, self._sync)
 
     def _discover(self) -> None:
-        """Advertise a channel for every topic of a recording-format type in the graph."""
+        """Advertise a channel for every topic of a recording-format type in the graph (in a
+        namespace: under it only, the one stack's; served under their full names)."""
         from foxglove import Channel, Schema
+        ns = self.get_namespace()
         for topic, types in self.get_topic_names_and_types():
             datatype = next((t for t in types if t in _TYPES), None)
-            if datatype is None or topic in self.channels:
+            if datatype is None or topic in self.channels or (
+                    ns != "/" and not topic.startswith(ns + "/")):
                 continue
             ch = Channel(topic, schema=Schema(name=datatype, encoding="ros2msg",
                                               data=R.msgdef(datatype).encode()),

@@ -137,16 +137,19 @@ def _param_text(v) -> str:
     return str(v)
 
 
-def node_specs(scenario: Scenario, out: Path, node_params: dict | None = None) -> list[NodeSpec]:
-    """The processes of one stack: plant, controller, m actuators, fault injector, recorder."""
+def node_specs(scenario: Scenario, out: Path, node_params: dict | None = None,
+               namespace: str = "/") -> list[NodeSpec]:
+    """The processes of one stack: plant, controller, m actuators, fault injector, recorder,
+    in ``namespace`` (the actuators one level below it, in ``actuator_<i>``)."""
     node_params = node_params or {}
-    specs = [NodeSpec("plant", NODE_MODULES["plant"]),
-             NodeSpec("controller", NODE_MODULES["controller"])]
+    ns = R.normalize_namespace(namespace, "--namespace")
+    specs = [NodeSpec("plant", NODE_MODULES["plant"], ns),
+             NodeSpec("controller", NODE_MODULES["controller"], ns)]
     for i in range(1, scenario.m + 1):
-        specs.append(NodeSpec(f"actuator_{i}", NODE_MODULES["actuator"], f"/actuator_{i}",
-                              {"index": i}))
-    specs.append(NodeSpec("fault_injector", NODE_MODULES["fault_injector"]))
-    specs.append(NodeSpec("recorder", NODE_MODULES["recorder"], params={"output": str(out)}))
+        specs.append(NodeSpec(f"actuator_{i}", NODE_MODULES["actuator"],
+                              R.in_namespace(ns, f"/actuator_{i}"), {"index": i}))
+    specs.append(NodeSpec("fault_injector", NODE_MODULES["fault_injector"], ns))
+    specs.append(NodeSpec("recorder", NODE_MODULES["recorder"], ns, {"output": str(out)}))
     for s in specs:
         key = "actuator" if s.role.startswith("actuator_") else s.role
         s.params.update(node_params.get(key, {}))
@@ -198,29 +201,31 @@ class _Monitor:
     stamp (``follow``: best effort, so it never slows the loop)."""
 
     def __init__(self, context, res: LaunchResult, follow: bool = False,
-                 ros_stamps: bool = False):
+                 ros_stamps: bool = False, namespace: str = "/"):
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
         from rosgraph_msgs.msg import Clock as ClockMsg
 
         from hyst_adaptive.stack import messages as M
         self.res = res
-        self.node = Node("launch_monitor", context=context, start_parameter_services=False)
+        # in the stack's namespace, with its topics relative: it sees its own stack only
+        self.node = Node("launch_monitor", context=context, namespace=namespace,
+                         start_parameter_services=False)
         self.states: dict[str, dict] = {}
         self.started_at: float | None = None      # perf_counter when /stack/start arrived
         self.ros_stamps = ros_stamps
         self.epoch_ns = 0                         # stamp of t = 0
         self.finished_at: float | None = None     # ... when the plant reported "finished"
-        self.sub = self.node.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS,
+        self.sub = self.node.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS[1:],
                                                  self._cb, M.DIAG_QOS)
-        self.start_sub = self.node.create_subscription(ClockMsg, R.TOPIC_START, self._on_start,
-                                                       M.LATCHED_QOS)
+        self.start_sub = self.node.create_subscription(ClockMsg, R.TOPIC_START[1:],
+                                                       self._on_start, M.LATCHED_QOS)
         self.state_sub = None
         if follow:
             from hyst_adaptive.record import TOPIC_STATE
             from sensor_msgs.msg import JointState
             self.state_sub = self.node.create_subscription(
-                JointState, TOPIC_STATE, self._on_state,
+                JointState, TOPIC_STATE[1:], self._on_state,
                 M.LATEST_QOS, raw=True)
 
     def _on_state(self, data: bytes) -> None:
@@ -292,7 +297,7 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
                  log_dir=None, stream="stderr", on_running=None,
                  summary: bool = True, follow_state: bool = False,
                  stamps: str = "ros", foxglove: int | None = None,
-                 foxglove_host: str = "127.0.0.1") -> LaunchResult:
+                 foxglove_host: str = "127.0.0.1", namespace: str | None = None) -> LaunchResult:
     """Run one scenario through the node stack and return the result (status 0 = complete).
 
     ``on_running(result)`` is called the moment the run starts (the plant's /stack/start);
@@ -300,17 +305,25 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
     for a given sample (``result.wait_for_sample``) and act there, and ``result.request_stop()``
     ends the run as Ctrl-C does. ``foxglove``: also serve the topics live on this WebSocket
     port (0: a free one) with ``foxglove_bridge_node``, in its own process (also when composed).
+    ``namespace``: run the whole stack in this ROS namespace (``rig1`` or ``/rig1``): every
+    topic and service under it, the barrier and this launcher's monitor looking at it only, so
+    that stacks in different namespaces share a domain (docs/node_stack.md, "Namespaces").
     """
     if stream == "stderr":                     # looked up now: the CLI may have wrapped it
         stream = sys.stderr
+    try:
+        namespace = R.normalize_namespace(namespace, "--namespace")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     config = Path(config).resolve()
     scenario = load_scenario(config)
     if dt or duration:
         scenario = scenario.replace(**{k: v for k, v in (("dt", dt), ("duration", duration)) if v})
     if mode not in ("lockstep", "realtime"):
         raise ConfigError(f"--mode: must be lockstep or realtime, got {mode!r}")
-    if out is None:
-        out = Path("bags") / f"{scenario.name}_{mode}.mcap"
+    if out is None:            # stacks in two namespaces do not share a default file
+        tag = "" if namespace == "/" else "_" + namespace[1:].replace("/", "_")
+        out = Path("bags") / f"{scenario.name}_{mode}{tag}.mcap"
     out = check_output(out, estimate_recording_bytes(scenario))   # before any node starts
     if domain_id is not None:
         if not 0 <= int(domain_id) <= 232:
@@ -330,7 +343,7 @@ def launch_stack(config, *, mode: str = "lockstep", out=None, composed: bool = F
         viewer = (foxglove_host, free_port(foxglove_host, int(foxglove)))
     run = _launch_composed if composed else _launch_processes
     return run(scenario, config, out, common, node_params, timeout, stream, log_dir, on_running,
-               summary, follow_state, viewer)
+               summary, follow_state, viewer, namespace=namespace)
 
 
 def free_port(host: str, port: int) -> int:
@@ -348,13 +361,15 @@ def free_port(host: str, port: int) -> int:
         return s.getsockname()[1]
 
 
-def _start_viewer(viewer, logs: Path, stream):
-    """The Foxglove bridge in its own process (off the loop's critical path)."""
+def _start_viewer(viewer, logs: Path, stream, namespace: str = "/"):
+    """The Foxglove bridge in its own process (off the loop's critical path), in the stack's
+    namespace (it then serves that namespace's topics only)."""
     host, port = viewer
     log = logs / "foxglove.log"
+    ns_args = [] if namespace == "/" else ["-r", f"__ns:={namespace}"]
     with open(log, "wb") as fh:
         proc = subprocess.Popen(
-            [sys.executable, "-m", VIEWER_MODULE, "--ros-args", "-p", f"host:={host}",
+            [sys.executable, "-m", VIEWER_MODULE, "--ros-args", *ns_args, "-p", f"host:={host}",
              "-p", f"port:={port}"], stdout=fh, stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_pdeathsig)
     _log(stream, f"launch: live view at ws://{host}:{port} (Foxglove app: Open connection -> "
@@ -388,12 +403,13 @@ def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool) ->
 
 
 def _launch_processes(scenario, config, out, common, node_params, timeout, stream, log_dir,
-                      on_running, summary, follow_state, viewer=None) -> LaunchResult:
+                      on_running, summary, follow_state, viewer=None,
+                      namespace: str = "/") -> LaunchResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     t0 = time.perf_counter()
-    specs = node_specs(scenario, out, node_params)
+    specs = node_specs(scenario, out, node_params, namespace)
     logs = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="hyst_adaptive_launch_"))
     logs.mkdir(parents=True, exist_ok=True)
     params_file = logs / "params.yaml"
@@ -415,7 +431,7 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
             _log(stream, message)
     try:
         monitor = _Monitor(ctx, res, follow_state,
-                           common["mode"] == "realtime" and common["stamps"] == "ros")
+                           common["mode"] == "realtime" and common["stamps"] == "ros", namespace)
         ex.add_node(monitor.node)
         for s in specs:
             errs[s.role] = logs / f"{s.role}.log"
@@ -424,10 +440,11 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
                     s.argv(sys.executable, str(params_file)), stdout=fh, stderr=subprocess.STDOUT,
                     stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_pdeathsig)
         if viewer is not None:
-            procs["foxglove"] = _start_viewer(viewer, logs, stream)
+            procs["foxglove"] = _start_viewer(viewer, logs, stream, namespace)
         res.pids = {r: p.pid for r, p in procs.items()}
         _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(procs)} processes "
-                     f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')}, logs {logs})")
+                     f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')}{_ns_text(namespace)}, "
+                     f"logs {logs})")
         deadline = time.monotonic() + timeout
         last_report = last_shm = time.monotonic()
         previous = _catch_sigint(res.request_stop)
@@ -577,8 +594,13 @@ def _stop_all(procs: dict, stream, grace: float = 10.0) -> dict:
     return {r: p.poll() for r, p in procs.items()}
 
 
-def build_composed(scenario, config, out, common, node_params, context):
-    """The stack's node objects, all in this process (sharing one loaded scenario)."""
+def _ns_text(namespace: str) -> str:
+    return "" if namespace == "/" else f", namespace {namespace}"
+
+
+def build_composed(scenario, config, out, common, node_params, context, namespace: str = "/"):
+    """The stack's node objects, all in this process (sharing one loaded scenario), in
+    ``namespace``."""
     from rclpy.parameter import Parameter
 
     from hyst_adaptive.stack.actuator_node import ActuatorNode
@@ -596,21 +618,25 @@ def build_composed(scenario, config, out, common, node_params, context):
         p.update(extra or {})
         return [Parameter(k, value=v) for k, v in p.items()]
 
-    nodes = [PlantNode(scenario=scenario, context=context, parameter_overrides=overrides("plant")),
-             ControllerNode(scenario=scenario, context=context,
+    ns = R.normalize_namespace(namespace, "namespace")
+    nodes = [PlantNode(scenario=scenario, context=context, namespace=ns,
+                       parameter_overrides=overrides("plant")),
+             ControllerNode(scenario=scenario, context=context, namespace=ns,
                             parameter_overrides=overrides("controller"))]
     for i in range(1, scenario.m + 1):
         nodes.append(ActuatorNode(index=i, scenario=scenario, context=context,
+                                  namespace=R.in_namespace(ns, f"/actuator_{i}"),
                                   parameter_overrides=overrides(f"actuator_{i}", {"index": i})))
-    nodes.append(FaultInjectorNode(scenario=scenario, context=context,
+    nodes.append(FaultInjectorNode(scenario=scenario, context=context, namespace=ns,
                                    parameter_overrides=overrides("fault_injector")))
-    nodes.append(RecorderNode(scenario=scenario, context=context,
+    nodes.append(RecorderNode(scenario=scenario, context=context, namespace=ns,
                               parameter_overrides=overrides("recorder", {"output": str(out)})))
     return nodes
 
 
 def _launch_composed(scenario, config, out, common, node_params, timeout, stream, log_dir,
-                     on_running, summary, follow_state, viewer=None) -> LaunchResult:
+                     on_running, summary, follow_state, viewer=None,
+                     namespace: str = "/") -> LaunchResult:
     import rclpy
     from rclpy.context import Context
     from rclpy.task import Future
@@ -630,10 +656,10 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
             logs = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(
                 prefix="hyst_adaptive_launch_"))
             logs.mkdir(parents=True, exist_ok=True)
-            viewer_proc = _start_viewer(viewer, logs, stream)
-        nodes = build_composed(scenario, config, out, common, node_params, ctx)
+            viewer_proc = _start_viewer(viewer, logs, stream, namespace)
+        nodes = build_composed(scenario, config, out, common, node_params, ctx, namespace)
         monitor = _Monitor(ctx, res, follow_state,
-                           common["mode"] == "realtime" and common["stamps"] == "ros")
+                           common["mode"] == "realtime" and common["stamps"] == "ros", namespace)
         quiet_gc()
         plant, recorder = nodes[0], nodes[-1]
         executor = make_executor(common["executor"], context=ctx)
@@ -641,7 +667,7 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
             executor.add_node(n)
         _log(stream, f"launch: {scenario.name}, {common['mode']}, {len(nodes)} nodes composed in "
                      f"one process on one {type(executor).__name__} "
-                     f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')})")
+                     f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')}{_ns_text(namespace)})")
         stop = Future()
 
         def finish(why):

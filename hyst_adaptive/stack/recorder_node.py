@@ -1,5 +1,9 @@
 """recorder_node: writes every topic of the recording format to MCAP (chunked, zstd).
 
+It records its own stack's namespace only: the topics under their full names
+(``/rig1/plant/state``) and the namespace in the metadata (``namespace``), which the reader
+strips again (docs/recording.md).
+
 Messages are taken as serialized CDR (``raw=True``, no decoding) and written with the core's
 ``RecordingWriter``; the resolved scenario goes into the MCAP metadata. Subscriptions are
 reliable with a deep history (depth 1000: depth 10 dropped messages at 1 kHz here).
@@ -107,7 +111,8 @@ class RecorderNode(StackNode):
             out, sc.to_dict(), "node_stack", chunk_size=self.chunk_size,
             extra={"dt": self.dt, "mode": self.mode, "executor": self.executor_kind,
                    "scenario_file": self.scenario_path,
-                   "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0")})
+                   "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0")},
+            namespace=self.stack_namespace)
         self.received = 0
         self.dropped = 0
         self.dropped_by_topic: dict[str, int] = {}
@@ -238,6 +243,8 @@ class RecorderNode(StackNode):
                     self._drop(item[0])
         counts = self.counts
         lockstep = self.lockstep
+        # the file has the full names, as the topics are in the graph (/rig1/plant/state)
+        name = R.in_namespace(self.stack_namespace, topic)
 
         def cb(data: bytes) -> None:
             if self.complete:
@@ -245,9 +252,9 @@ class RecorderNode(StackNode):
             stamp = R.cdr_stamp_ns(data)
             self.received += 1
             if lockstep:
-                write(topic, datatype, data, stamp, stamp)
+                write(name, datatype, data, stamp, stamp)
             else:                    # log time: when it arrived, on the stamps' clock
-                write(topic, datatype, data, self.now_stamp() if self.epoch_ns else 0, stamp)
+                write(name, datatype, data, self.now_stamp() if self.epoch_ns else 0, stamp)
             if count:
                 counts[topic] += 1
                 if lockstep and topic == R.TOPIC_ESTIMATES:

@@ -14,6 +14,11 @@ keep-all publisher would block the replay on a subscriber that does not keep up.
 without that metadata (written before it existed) gets the profiles used before: data
 reliable keep-last 1000 (the node stack's step QoS), /faults/events transient-local, /clock
 reliable keep-last 1000 (compatible with rclpy's best-effort time-source subscription).
+
+Names: the topics are republished under the names recorded (a stack run in namespace ``/rig1``
+was recorded as ``/rig1/plant/state``, its clock as ``/rig1/clock``), or, with ``namespace``,
+under that namespace instead (``/`` for the plain names): the recording's namespace is
+replaced. ``topics`` may name a topic in full or by the table's name (``/plant/state``).
 """
 from __future__ import annotations
 
@@ -79,35 +84,49 @@ def replay(path, rate: float = 1.0, topics=None, loop: bool = False, clock: bool
            wait_subscribers: int = 0, wait_timeout: float = 5.0, start: float = 0.0,
            verbose: bool = False, context: Context | None = None,
            stop: threading.Event | None = None, node_name: str = "hyst_adaptive_replay",
-           max_loops: int | None = None, ack_timeout: float = 10.0) -> dict:
+           max_loops: int | None = None, ack_timeout: float = 10.0,
+           namespace: str | None = None) -> dict:
     """Republish ``path``; returns {published, counts, topics, wall_s, loops, max_lag_s,
     truncation} (``max_lag_s``: how far publishing fell behind the paced schedule).
 
     ``context``: an initialised rclpy Context to use (default: a private one, initialised and
     shut down here). ``stop``: an Event that ends the replay early (also ends --loop).
     ``max_loops``: with ``loop``, stop after that many passes (tests). ``ack_timeout``: at the
-    end, how long to wait for the subscribers to acknowledge every message."""
+    end, how long to wait for the subscribers to acknowledge every message. ``namespace``:
+    republish under this namespace instead of the recorded one (None: the recorded names)."""
     if not rate > 0:
         raise ValueError("rate must be > 0")
+    target = None if namespace is None else R.normalize_namespace(namespace, "--namespace")
     raw = read_raw_messages(path, topics=topics)
-    types = dict(raw.types)
-    msgs = raw.messages
+    if target is None:
+        target = raw.namespace
+
+    def name(topic: str) -> str:          # the recorded stack's topics, under ``target``
+        rel = R.strip_namespace(raw.namespace, topic)
+        if rel == topic and raw.namespace != "/":
+            return topic                  # not the stack's: as recorded
+        return R.in_namespace(target, rel)
+    types = {name(t): dt for t, dt in raw.types.items()}
+    qos_of = {name(t): q for t, q in raw.qos.items()}
+    msgs = (raw.messages if target == raw.namespace else
+            [(lg, pb, name(t), data) for lg, pb, t, data in raw.messages])
+    clock_topic = R.in_namespace(target, TOPIC_CLOCK)
     if start > 0 and msgs:
         t0 = msgs[0][0] + int(start * 1e9)
         msgs = [m for m in msgs if m[0] >= t0]
     if not msgs:
         raise RecordingError(f"{path}: no messages to replay")
-    synth_clock = clock and TOPIC_CLOCK not in types
+    synth_clock = clock and clock_topic not in types
     if not clock:
-        types.pop(TOPIC_CLOCK, None)
-        msgs = [m for m in msgs if m[2] != TOPIC_CLOCK]
+        types.pop(clock_topic, None)
+        msgs = [m for m in msgs if m[2] != clock_topic]
     own = context is None
     if own:
         context = Context()
         rclpy.init(context=context)
     counts = {t: 0 for t in types}
     if synth_clock:
-        counts[TOPIC_CLOCK] = 0
+        counts[clock_topic] = 0
     loops = 0
     max_lag = 0.0
     wall_start = time.perf_counter()
@@ -116,10 +135,11 @@ def replay(path, rate: float = 1.0, topics=None, loop: bool = False, clock: bool
         try:
             pubs = {}
             for topic, dt in types.items():
-                pubs[topic] = node.create_publisher(message_class(dt), topic,
-                                                    replay_qos(topic, raw.qos.get(topic)))
+                pubs[topic] = node.create_publisher(
+                    message_class(dt), topic,
+                    replay_qos(R.strip_namespace(target, topic), qos_of.get(topic)))
             if synth_clock:
-                pubs[TOPIC_CLOCK] = node.create_publisher(message_class(CLOCK), TOPIC_CLOCK,
+                pubs[clock_topic] = node.create_publisher(message_class(CLOCK), clock_topic,
                                                           CLOCK_QOS)
             if wait_subscribers > 0:
                 deadline = time.monotonic() + wait_timeout
@@ -152,8 +172,8 @@ def replay(path, rate: float = 1.0, topics=None, loop: bool = False, clock: bool
                     elif -delay > max_lag:
                         max_lag = -delay
                     if synth_clock and lg != last_clock:
-                        pubs[TOPIC_CLOCK].publish(_clock_bytes(lg))
-                        counts[TOPIC_CLOCK] += 1
+                        pubs[clock_topic].publish(_clock_bytes(lg))
+                        counts[clock_topic] += 1
                         last_clock = lg
                     pubs[topic].publish(data)
                     counts[topic] += 1

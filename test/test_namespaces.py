@@ -252,11 +252,14 @@ def test_recorder_drop_counts_read_by_table_names(recordings, tmp_path):
     assert drop_report(load_run(out))["fault_events_dropped"] == 1
 
 
-def test_replay_selects_topics_by_either_name(recordings):
-    a = R.read_raw_messages(recordings["ns"], topics=[R.TOPIC_STATE])
-    b = R.read_raw_messages(recordings["ns"], topics=["/rig1/plant/state"])
+@pytest.mark.parametrize("which", ["ns", "bare"])
+def test_replay_selects_topics_by_either_name(recordings, which):
+    a = R.read_raw_messages(recordings[which], topics=[R.TOPIC_STATE])
+    b = R.read_raw_messages(recordings[which], topics=["/rig1/plant/state"])
+    assert a.namespace == b.namespace == "/rig1"
     assert list(a.types) == list(b.types) == ["/rig1/plant/state"]
     assert len(a.messages) == len(b.messages) > 0
+    assert {m[2] for m in a.messages} == {"/rig1/plant/state"}
     with pytest.raises(R.RecordingError, match="/nothing"):
         R.read_raw_messages(recordings["ns"], topics=["/nothing"])
 

@@ -163,3 +163,31 @@ def test_replay_cli_and_errors(bag, tmp_path, capsys):
     assert "not an MCAP file" in capsys.readouterr().err
     with pytest.raises(RecordingError, match="no topic"):
         replay(bag, topics=["/nonexistent"])
+
+
+@pytest.fixture(scope="module")
+def ns_bag(tmp_path_factory):
+    """A recording of a stack in namespace /rig1 (full names + the metadata key)."""
+    from hyst_adaptive.core.simulator import simulate
+    from hyst_adaptive.record import write_simulation
+    path = tmp_path_factory.mktemp("replay_ns") / "rig1.mcap"
+    write_simulation(simulate(short_scenario(duration=0.1, dt=0.001)), path, namespace="rig1")
+    return path
+
+
+@pytest.mark.parametrize("namespace, prefix", [(None, "/rig1"), ("rig_c", "/rig_c"),
+                                               ("/", "")],
+                         ids=["as-recorded", "another", "plain"])
+def test_replay_of_a_namespaced_recording(ns_bag, listener_factory, namespace, prefix):
+    """Republished under the recorded names, or with the recording's namespace replaced."""
+    rec = read_recording(ns_bag)
+    assert rec.namespace == "/rig1"
+    want = {prefix + t: tc for t, tc in rec.topics.items()}
+    lis = listener_factory({t: tc.datatype for t, tc in want.items()})
+    st = replay(ns_bag, rate=5.0, wait_subscribers=1, wait_timeout=30.0, namespace=namespace)
+    assert st["counts"] == {t: tc.count for t, tc in want.items()}
+    assert lis.wait_for({t: tc.count for t, tc in want.items()})
+    state = lis.got[prefix + "/plant/state"]
+    np.testing.assert_array_equal([list(m.position) for m in state], rec["/plant/state"].values)
+    np.testing.assert_array_equal([_stamp(m) for m in lis.got[prefix + "/clock"]],
+                                  rec["/clock"].stamp_ns)

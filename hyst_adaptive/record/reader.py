@@ -594,20 +594,23 @@ class _RawRecords(_Records):
         super().__init__(path, None)
         self.topics = None if topics is None else set(topics)
         self.raw: list = []
-        self.namespace = "/"           # the metadata's, once read (it precedes the channels)
+        #: the metadata's namespace once read (it precedes the channels); None: not known
+        #: (yet), every message is kept and the selection made at the end
+        self.namespace: str | None = None
 
     def _record(self, rec):
         super()._record(rec)
-        if type(rec) is Metadata and rec.name == METADATA_NAME:
+        if type(rec) is Metadata and rec.name == METADATA_NAME \
+                and rec.metadata.get(NAMESPACE_KEY) is not None:
             try:
-                self.namespace = normalize_namespace(rec.metadata.get(NAMESPACE_KEY))
+                self.namespace = normalize_namespace(rec.metadata[NAMESPACE_KEY])
             except ValueError:
                 pass                   # refused with the reason once the file is read
 
     def wanted(self, topic: str) -> bool:
-        """``topic`` is selected: given by its recorded name or by the table's name."""
-        keep = self.topics
-        return keep is None or topic in keep or strip_namespace(self.namespace, topic) in keep
+        """``topic`` may be selected: given by its recorded name or by the table's name."""
+        keep, ns = self.topics, self.namespace
+        return keep is None or ns is None or topic in keep or strip_namespace(ns, topic) in keep
 
     def _messages(self, cids, logs, pubs, datas):
         topic_of = {cid: self._channel_of(cid).topic for cid in set(cids)}
@@ -636,6 +639,8 @@ def read_raw_messages(path, topics=None, require_hyst: bool = True) -> RawMessag
             raise RecordingError(f"{path}: recording has no topic(s) {', '.join(missing)} "
                                  f"(present: {', '.join(sorted(types))})")
         types = {f: types[f] for f in full.values()}
+        if sc.namespace is None:       # kept while the namespace was not known
+            sc.raw = [r for r in sc.raw if r[2] in types]
     sc.raw.sort(key=lambda r: r[0])
     trunc = None if sc.truncation is None else dict(
         sc.truncation, file_size=size,

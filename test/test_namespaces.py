@@ -344,6 +344,28 @@ def test_nodes_created_in_a_namespace_publish_under_it(ctx, monkeypatch):
             n.destroy_node()
 
 
+def test_live_view_in_a_namespace_serves_that_stacks_topics_only(ctx):
+    pytest.importorskip("foxglove")
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+
+    from hyst_adaptive.stack.foxglove_bridge_node import FoxgloveBridgeNode
+    import rclpy
+    probe = rclpy.create_node("probe", context=ctx, start_parameter_services=False)
+    for topic in ("/rig_a/plant/state", "/rig_b/plant/state", "/plant/state"):
+        probe.create_publisher(JointState, topic, 10)
+    bridge = FoxgloveBridgeNode(context=ctx, cli_args=["--ros-args", "-r", "__ns:=/rig_a"],
+                                parameter_overrides=[Parameter("port", value=0)])
+    try:
+        assert bridge.get_namespace() == "/rig_a"
+        assert _wait(lambda: bridge._discover() or "/rig_a/plant/state" in bridge.channels)
+        assert all(t.startswith("/rig_a/") for t in bridge.channels), sorted(bridge.channels)
+    finally:
+        bridge.close()
+        bridge.destroy_node()
+        probe.destroy_node()
+
+
 # ----------------------------------------------------------------------------- two stacks
 #: two fault plans, so that a stack that heard the other one would differ from its simulate
 PLANS = {"rig_a": [{"actuator": 2, "time": 0.1, "stuck": 4.5}],

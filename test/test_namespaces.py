@@ -8,7 +8,9 @@
   the reader strips the namespace, so it reads (and analyzes) to the same numbers as a plain
   one, also without the metadata key; the Foxglove layout takes the recording's namespace;
 - nodes: a node created in a namespace publishes and subscribes under it (an actuator in
-  ``/rig_a/actuator_1`` under ``/rig_a``), and a topic added to the table later follows;
+  ``/rig_a/actuator_1`` under ``/rig_a``), and a topic added to the table later follows; the
+  live view in a namespace serves that stack's topics only; a realtime stack in a namespace
+  records its realtime-only topics under it;
 - two lockstep stacks at once on one domain, in ``rig_a`` and ``rig_b`` with different fault
   plans: composed in one process, and as two ``launch --namespace`` runs of six processes each
   with a fault injected into one of them by ``inject --namespace``; each recording equals
@@ -424,6 +426,28 @@ def test_two_composed_lockstep_stacks_on_one_domain(ctx, tmp_path):
             n.destroy_node()
     for ns, sc in scenarios.items():
         _assert_equals_simulate(tmp_path / f"{ns}.mcap", sc, "/" + ns)
+
+
+@pytest.mark.timeout(120)
+def test_a_realtime_stack_in_a_namespace(ctx, tmp_path):
+    """Realtime composed in /rig_rt: its realtime-only paths (/plant/inputs, the injector's
+    reading of /diagnostics, the recorder's run record) follow the namespace too."""
+    from hyst_adaptive.analysis.deadlines import deadline_report
+    from hyst_adaptive.stack.launcher import build_composed
+    from stack_support import spin_composed, tolerant_realtime_config
+    cfg = tolerant_realtime_config(tmp_path)
+    sc = load_scenario(cfg).replace(duration=0.6, dt=0.005)
+    out = tmp_path / "rt.mcap"
+    common = {"scenario": str(cfg), "mode": "realtime", "executor": "events",
+              "dt": 0.005, "duration": 0.6, "startup_timeout": 20.0, "stamps": "ros"}
+    assert spin_composed(ctx, build_composed(sc, cfg, out, common, {}, ctx, "rig_rt"),
+                         timeout=60.0)
+    rec = R.read_recording(out)
+    assert rec.namespace == "/rig_rt" and rec.end["complete"] == "true"
+    assert all(t.startswith("/rig_rt/") for t in R.read_raw_messages(out).types)
+    assert rec[R.TOPIC_PLANT_INPUTS].count > 0 and rec[R.TOPIC_STATE].count > 0
+    assert R.RUN_METADATA_NAME in rec.other_metadata
+    assert deadline_report(rec)["available"]
 
 
 def _stop(p: subprocess.Popen) -> None:

@@ -37,6 +37,9 @@ reference: "sin(t)"
 faults:
   - {actuator: 2, time: 2.0, stuck: 4.5}
 simulation: {dt: 0.001, duration: 20.0, integrator: rk4, substeps: 1}
+# the wide boundary layer (eps = 0.1) leaves |z1| ~ 0.36 eps ~ 0.04 while the stuck load is being
+# learned (docs/adaptation.md, point 4): this variant's accepted residual set, not the lockstep 0.02
+tracking: {tolerance: 0.05, settle: 1.0}
 communication:
   stale_after: 0.003        # s: an input older than this is stale (held; no adaptation on it)
   hold_for: 0.1             # s: then the safe command below applies

@@ -64,6 +64,14 @@ def _injector(ctx, mode):
         Parameter("mode", value=mode), Parameter("scenario", value=str(NORMAL))])
 
 
+def _run_time(prefix: str, text: str) -> float:
+    """The run time the injector quoted after ``prefix`` (``...: the run is at t = T s``)."""
+    import re
+    m = re.search(prefix + r": the run is at t = ([0-9.]+) s", text)
+    assert m, text
+    return float(m.group(1))
+
+
 @pytest.mark.timeout(180)
 def test_inject_refuses_the_past_echoes_and_warns(ctx):
     """Realtime injector whose run started 5 s ago (a /stack/start in the past)."""
@@ -85,12 +93,13 @@ def test_inject_refuses_the_past_echoes_and_warns(ctx):
         rc, out, err = run_cli(["inject", "--actuator", "1", "--rho", "0.5", "--at", "1"]
                                + common)
         assert rc == 1, (out, err)
-        assert "refused: actuator_1.at = 1 s is in the past: the run is at t = 5." in err, err
+        # the run's time when the injector answered: >= 5 s, later on a loaded machine
+        assert _run_time(r"refused: actuator_1\.at = 1 s is in the past", err) >= 5.0, err
         assert node.plan.entries == []                       # nothing changed
         rc, out, err = run_cli(["inject", "--actuator", "1", "--rho", "0.5", "--at", "1",
                                 "--or-now"] + common)
         assert rc == 0, (out, err)
-        assert "warning: actuator_1.at = 1 s is in the past: the run is at t = 5." in err
+        assert _run_time(r"warning: actuator_1\.at = 1 s is in the past", err) >= 5.0, err
         assert "injected now instead (--or-now)" in err
         e = node.plan.entries[-1]
         assert (e.actuator, e.kind, e.rho) == (1, "loss", 0.5) and e.time >= 5.0

@@ -5,6 +5,7 @@ process that checks what is carried end to end (stamps, the reference at the sta
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -274,3 +275,17 @@ def test_realtime_run_carries_the_state_stamp_end_to_end(ctx, tmp_path):
         assert np.all(arrival[seen] <= inputs.t[seen] + 1e-9)  # and before the tick reporting it
     dl = deadline_report(rec)
     assert dl["available"] and dl["loop_delay_s"]["p50"] > 0
+
+
+def test_the_launcher_prints_what_the_realtime_controller_derived():
+    """One scenario file for both modes: the realtime summary says what the controller derived
+    from its measured loop delay (its last /diagnostics report)."""
+    from hyst_adaptive.core.config import load_scenario
+    from hyst_adaptive.stack.launcher import realtime_law_line
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "config" / "paper_stuck.yaml")
+    line = realtime_law_line(sc, {"epsilon": "0.04", "loop_delay_ms": "2.500", "late_ticks": 7})
+    assert line.startswith("measured loop delay 2.5 ms; boundary layer epsilon 0.04 (the "
+                           "scenario's 0.02, widened for the loop delay")
+    assert "predictor on; late ticks 7" in line
+    assert "(the scenario's)" in realtime_law_line(sc, {"epsilon": "0.02", "loop_delay_ms": "0.4"})
+    assert realtime_law_line(sc, None) == realtime_law_line(sc, {"state": "running"}) == ""

@@ -84,6 +84,8 @@ class LaunchResult:
     run_time: float | None = None
     steps: int = 0
     pids: dict = field(default_factory=dict)
+    #: each node's last report on /diagnostics (role -> values), as the launcher saw it
+    node_reports: dict = field(default_factory=dict)
     logs: Path | None = None
     #: Fast DDS shared-memory files of killed nodes that the launcher removed
     shm_removed: list = field(default_factory=list)
@@ -387,6 +389,27 @@ def _start_viewer(viewer, logs: Path, stream, namespace: str = "/"):
     return proc
 
 
+def realtime_law_line(scenario, controller: dict | None) -> str:
+    """What the realtime controller derived from its measured loop delay (the same scenario file
+    runs in lockstep and realtime; controller.delay says what may be derived), from its last
+    report on /diagnostics; "" when it sent none."""
+    if not controller or "epsilon" not in controller:
+        return ""
+    eps0 = scenario.controller.sign.epsilon
+    try:
+        eps, delay = float(controller["epsilon"]), float(controller.get("loop_delay_ms", "nan"))
+    except ValueError:
+        return ""
+    dc = scenario.controller.delay
+    layer = (f"boundary layer epsilon {eps:g}" + (
+        f" (the scenario's {eps0:g}, widened for the loop delay: controller.delay.widen_layer)"
+        if abs(eps - eps0) > 1e-12 * eps0 else " (the scenario's)"))
+    return (f"measured loop delay {delay:.3g} ms; {layer}; predictor "
+            f"{'on' if dc.predictor else 'off'}; late ticks {controller.get('late_ticks', '?')}"
+            + (f", adaptation frozen on {controller.get('frozen_late')} of them"
+               if dc.freeze_when_late else ""))
+
+
 def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool,
                    tracking=(None, None)) -> LaunchResult:
     from hyst_adaptive.analysis.summary import format_summary
@@ -407,6 +430,9 @@ def _finish_result(res: LaunchResult, scenario, stream, title, summary: bool,
             head = (f"{scenario.name} ({res.steps} steps in {res.run_time or 0:.2f} s, "
                     f"{rate:,.0f} steps/s) [{title}]")
         print(format_summary(s, head))
+        law = realtime_law_line(scenario, res.node_reports.get("controller"))
+        if "realtime" in title and law:
+            print(f"  realtime law   : {law}")
         print(f"  recording      : {res.out}")
     if res.status == 0:
         res.status = s["exit_status"]      # 3 not bounded, 5 bounded but not tracking
@@ -544,6 +570,7 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
         codes = res.exit_codes = _stop_all(procs, stream)
         if monitor is not None:
             _set_run_time(res, monitor.started_at, monitor.finished_at, stopped)
+            res.node_reports = {r: dict(v) for r, v in monitor.states.items()}
             monitor.node.destroy_node()
         ex.shutdown()
         rclpy.try_shutdown(context=ctx)
@@ -731,6 +758,7 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
         if monitor is not None:
             _set_run_time(res, monitor.started_at, monitor.finished_at,
                           stopped or time.perf_counter())
+            res.node_reports = {r: dict(v) for r, v in monitor.states.items()}
         for n in nodes:
             n.close()
         if executor is not None:

@@ -12,7 +12,8 @@ from hyst_adaptive.analysis.analyze import analyze_file, analyze_run
 
 from hyst_adaptive.analysis.run import load_run
 from hyst_adaptive.analysis.report import format_run, write_report
-from hyst_adaptive.analysis.synth import drop_messages, short_scenario, simulate_to
+from hyst_adaptive.analysis.synth import (drop_messages, earlier_realisation, short_scenario,
+                                          simulate_to)
 from hyst_adaptive.cli import main
 from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS,
                                      TOPIC_STATE, TOPIC_TRACKING_ERROR, actuator_topic,
@@ -22,20 +23,10 @@ DT = 0.002
 CONTROLLER = [TOPIC_TRACKING_ERROR, TOPIC_COMMAND, TOPIC_ESTIMATES]
 
 
-def _earlier_realisation(sc):
-    """These checks were calibrated on the earlier default realisation (tanh eps 0.005, dead zone
-    |z_n| <= 0.0025 on every law: a chattering command at dt = 2 ms, and this file layout); pinned
-    so that they keep testing the analysis, not the shipped tuning (docs/adaptation.md)."""
-    c = sc.to_dict()["controller"]
-    c["sign"] = {"mode": "tanh", "epsilon": 0.005}
-    c["robust"] = {"dead_zone": 0.0025, "dead_zone_on": "z_n"}
-    return sc.replace(controller=c)
-
-
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     d = tmp_path_factory.mktemp("drops")
-    sc = _earlier_realisation(short_scenario(duration=2.0, dt=DT,
+    sc = earlier_realisation(short_scenario(duration=2.0, dt=DT,
                                              faults=[{"actuator": 2, "time": 1.0, "stuck": 4.5}]))
     bag = d / "full.mcap"
     res = simulate_to(bag, sc)

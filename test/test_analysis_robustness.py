@@ -8,26 +8,17 @@ from mcap.writer import Writer as McapWriter
 
 from hyst_adaptive.analysis.analyze import analyze_file
 from hyst_adaptive.record import read_recording
-from hyst_adaptive.analysis.synth import short_scenario, simulate_to, write_stamped
+from hyst_adaptive.analysis.synth import (earlier_realisation, short_scenario, simulate_to,
+                                          write_stamped)
 from hyst_adaptive.cli import main
 from hyst_adaptive.record import TOPIC_COMMAND, TOPIC_TRACKING_ERROR, RecordingError
-
-
-def _earlier_realisation(sc):
-    """These checks were calibrated on the earlier default realisation (tanh eps 0.005, dead zone
-    |z_n| <= 0.0025 on every law: a chattering command at dt = 2 ms, and this file layout); pinned
-    so that they keep testing the analysis, not the shipped tuning (docs/adaptation.md)."""
-    c = sc.to_dict()["controller"]
-    c["sign"] = {"mode": "tanh", "epsilon": 0.005}
-    c["robust"] = {"dead_zone": 0.0025, "dead_zone_on": "z_n"}
-    return sc.replace(controller=c)
 
 
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory):
     d = tmp_path_factory.mktemp("robust")
     path = d / "run.mcap"
-    res = simulate_to(path, _earlier_realisation(short_scenario(duration=4.0, dt=0.002)))
+    res = simulate_to(path, earlier_realisation(short_scenario(duration=4.0, dt=0.002)))
     return path, res
 
 

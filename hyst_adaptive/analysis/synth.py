@@ -13,7 +13,7 @@ from hyst_adaptive.record import (CLOCK, DIAGNOSTIC_ARRAY, JOINT_STATE, TOPIC_CL
                                   actuator_topic, clock_message, diagnostic_array,
                                   fault_event_status, joint_state, signal_names, typestore)
 
-__all__ = ["short_scenario", "simulate_to", "write_stamped", "drop_messages"]
+__all__ = ["short_scenario", "earlier_realisation", "simulate_to", "write_stamped", "drop_messages"]
 
 
 def short_scenario(config="config/paper_stuck.yaml", duration=4.0, dt=0.002, faults=None,
@@ -25,6 +25,17 @@ def short_scenario(config="config/paper_stuck.yaml", duration=4.0, dt=0.002, fau
         kw["faults"] = faults
     kw.update(changes)
     return sc.replace(**kw)
+
+
+def earlier_realisation(sc):
+    """``sc`` with the default realisation shipped until 2026-12-15 (tanh eps 0.005, dead zone
+    |z_n| <= 0.0025 on every law: a command that chatters at dt = 2 ms). Tests whose tolerances
+    and file layout were calibrated on it pin it, so that they keep testing the analysis and not
+    the shipped tuning (docs/adaptation.md)."""
+    c = sc.to_dict()["controller"]
+    c["sign"] = {"mode": "tanh", "epsilon": 0.005}
+    c["robust"] = {"dead_zone": 0.0025, "dead_zone_on": "z_n"}
+    return sc.replace(controller=c)
 
 
 def simulate_to(path, scenario):

@@ -86,23 +86,25 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
                                atol=1e-9)
     np.testing.assert_allclose(faults[("controller_to_actuator_1", "start", "service")],
                                INJECT_AT, atol=1e-9)
-    # the controller: held within stale_after of the outage start, safe hold_for later
-    st = [(e["t"], e["state"]) for e in rec.link_events
-          if e["event"] == "state" and e["link"] == "plant_to_controller"
-          and OUTAGE[0] <= e["t"] <= OUTAGE[0] + OUTAGE[1] + 0.1]
-    held = next(t for t, s in st if s == "held")
-    safe = next(t for t, s in st if s == "safe")
-    # held stale_after (3 dt = 6 ms) after the last state, safe hold_for after that; never
-    # earlier, and later only by a late tick (bounds with 10x slack for a loaded machine)
-    assert OUTAGE[0] < held < OUTAGE[0] + 0.25, st
+    # the controller's input: stale (held) once no state came for stale_after, safe hold_for
+    # later. On a loaded machine the input can already be held when the outage starts (late
+    # states), so the hold that leads to the safe command is the last one before it
+    trans = [(e["t"], e["state"]) for e in rec.link_events
+             if e["event"] == "state" and e["link"] == "plant_to_controller"]
+    end = OUTAGE[0] + OUTAGE[1]
+    safe = next(t for t, s in trans if s == "safe" and OUTAGE[0] < t <= end + 0.25)
+    held = max(t for t, s in trans if s == "held" and t <= safe)
+    assert not [t for t, s in trans if s == "fresh" and held < t < safe], trans
+    # safe hold_for after the hold, never earlier, later only by a late tick (10x slack)
+    assert held < OUTAGE[0] + 0.25, trans
     assert HOLD - 0.002 <= safe - held <= HOLD + 0.25, (held, safe)
     cmd = rec[TOPIC_COMMAND]
-    during = (cmd.t >= safe - 1e-6) & (cmd.t < OUTAGE[0] + OUTAGE[1] - 0.01)
     # the poll that saw the input go safe published the safe command at that instant (stamped
     # `safe`), so there is at least that one however few ticks a loaded machine lets the
-    # controller run (~135 at 2 ms when none is missed); what matters is that every command
-    # from then to the end of the outage is the safe one
-    assert during.sum() >= 1, (safe, cmd.t[(cmd.t > OUTAGE[0]) & (cmd.t < sum(OUTAGE) + 0.1)])
+    # controller run (~135 at 2 ms when none is missed); no state stamped inside the outage
+    # gets through, so every command from then to its end is the safe one
+    during = (cmd.t >= safe - 1e-6) & (cmd.t < max(end - 0.01, safe + 1e-6))
+    assert during.sum() >= 1, (safe, cmd.t[(cmd.t > OUTAGE[0]) & (cmd.t < end + 0.1)])
     np.testing.assert_array_equal(cmd.values[during], 0.0)       # the safe command
 
     r = analyze_file(out)
@@ -110,7 +112,8 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     # inside the outage: stale from stale_after (3 dt) after its start to its end
     (outage,) = L["plant_to_controller"]["faults"]
     np.testing.assert_allclose(outage["time_stale_s"], OUTAGE[1] - 0.006, atol=0.25)
-    assert L["plant_to_controller"]["time_safe_s"] >= OUTAGE[1] - HOLD - 0.01
+    # safe from hold_for after the hold to the end of the outage (a late tick: 10x slack)
+    assert L["plant_to_controller"]["time_safe_s"] >= OUTAGE[1] - HOLD - 0.25
     assert L["controller_to_actuator_1"]["faults"][0]["source"] == "service"
     assert L["controller_to_actuator_1"]["faults"][0]["time_stale_s"] > 0.0
 

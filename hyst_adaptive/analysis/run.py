@@ -109,6 +109,7 @@ class RunData:
         self.v = np.column_stack(v_cols)
         self.z1 = self.z[:, 0]
         self.events = sorted(rec.events, key=lambda e: e["t"])
+        self.link_events = list(rec.link_events)
         self.recorded = self._recorded_signals()
         #: the update laws' activity on the grid, name -> bool array (the latest flags at or
         #: before each grid stamp); None for recordings without /controller/adaptation

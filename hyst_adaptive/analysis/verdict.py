@@ -139,11 +139,8 @@ def tracking_verdict(d: RunData, bounded: bool, tolerance: float | None = None,
     cfg = d.scenario.tracking
     tol = cfg.tolerance if tolerance is None else float(tolerance)
     settle = cfg.settle if settle is None else float(settle)
-    link_events = getattr(d, "link_events", None)
-    if link_events is None:
-        link_events = list(getattr(d.rec, "link_events", []) or []) if d.rec is not None else []
     t_start, reason = tracking_window_start([ev["t"] for ev in d.events
-                                             if ev.get("kind") != "repair"], link_events, settle)
+                                             if ev.get("kind") != "repair"], d.link_events, settle)
     e, signal = d.tracking_error()
     out = tracking_rule(d.t, e, t_start, tol, bounded, reason, signal)
     out["settle"] = settle

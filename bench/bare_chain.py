@@ -110,7 +110,15 @@ def make_nodes(role: str, m: int, context, steps: int):
 def run(steps: int, m: int, processes: bool, timeout: float = 120.0) -> float:
     """Steps per second of the bare chain (composed in this process, or one process per role
     with this one the plant)."""
+    return run_measured(steps, m, processes, timeout)["steps_per_s"]
+
+
+def run_measured(steps: int, m: int, processes: bool, timeout: float = 120.0) -> dict:
+    """``steps_per_s`` and ``cpu_s``: CPU seconds of each process over the steps, by role
+    (``plant`` is this process; composed: ``composed``), read from /proc as the launcher does."""
     import rclpy
+
+    from hyst_adaptive.stack.launcher import cpu_seconds
     from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
     children = []
@@ -132,16 +140,22 @@ def run(steps: int, m: int, processes: bool, timeout: float = 120.0) -> float:
         for _ in range(20):                      # let late matches settle
             ex.spin_once(timeout_sec=0.01)
         state = plant.bare_state
+        pids = ({"plant": os.getpid()} | {r: p.pid for r, p in zip(
+            ("controller", "actuators", "recorder"), children)}) if processes else {
+            "composed": os.getpid()}
+        cpu0 = {r: cpu_seconds(p) for r, p in pids.items()}
         state["t0"] = time.perf_counter()
         plant.bare_start()
         while state["t1"] is None and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.1)
+        cpu = {r: cpu_seconds(p) - cpu0[r] for r, p in pids.items()}
         ex.shutdown()
         for n in nodes:
             n.destroy_node()
         if state["t1"] is None:
             raise RuntimeError(f"bare chain stalled at step {state['k']}")
-        return state["k"] / (state["t1"] - state["t0"])
+        return {"steps_per_s": state["k"] / (state["t1"] - state["t0"]), "steps": state["k"],
+                "cpu_s": cpu}
     finally:
         rclpy.try_shutdown(context=ctx)
         for p in children:

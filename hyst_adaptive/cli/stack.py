@@ -65,7 +65,8 @@ def cmd_launch(args) -> int:
         s = dict(res.summary)
         s.update(status=res.status, connect_time_s=res.connect_time, run_time_s=res.run_time,
                  steps_per_s=(res.steps / res.run_time if res.run_time else None),
-                 recording=str(res.out), mode=args.mode, composed=args.composed)
+                 cpu_s=res.cpu_s, recording=str(res.out), mode=args.mode,
+                 composed=args.composed)
         Path(args.json).write_text(json.dumps(s, indent=2))
     if res.status and res.out is not None and res.out.exists():
         print(f"launch: recording so far: {res.out}", file=sys.stderr)

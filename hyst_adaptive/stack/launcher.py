@@ -41,7 +41,7 @@ from hyst_adaptive.stack.shm import ShmFiles
 
 
 __all__ = ["NodeSpec", "LaunchResult", "launch_stack", "node_specs", "common_params",
-           "describe_exit",
+           "describe_exit", "cpu_seconds",
            "summary_from_recording", "check_output", "estimate_recording_bytes"]
 
 NODE_MODULES = {
@@ -95,6 +95,10 @@ class LaunchResult:
     _progress: threading.Condition = field(default_factory=threading.Condition, repr=False)
     #: stamp [s] of the newest /plant/state seen (only with ``follow_state``)
     latest_stamp: float | None = None
+    #: CPU seconds (user + system, all threads) each process used from the start of the run to
+    #: its end, by role (``launcher`` is this process; composed: ``composed``, the one process
+    #: of every node); empty where /proc cannot be read
+    cpu_s: dict = field(default_factory=dict)
 
     def request_stop(self) -> None:
         """Stop the run now, as Ctrl-C does (status 130; the recording is finalized). Safe to
@@ -171,6 +175,21 @@ def describe_exit(code: int) -> str:
     return f"exit status {code}"
 
 
+_CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` (every thread) so far, from /proc; None if
+    it cannot be read (gone, or not Linux)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            stat = fh.read()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(b")") + 2:].split()   # after "pid (comm) ": state is field 3
+    return (int(fields[11]) + int(fields[12])) / _CLK_TCK     # utime, stime (fields 14, 15)
+
+
 def _pdeathsig():
     """Child setup: own process group; SIGINT if the launcher itself dies (Linux)."""
     try:
@@ -198,7 +217,7 @@ class _Monitor:
     stamp (``follow``: best effort, so it never slows the loop)."""
 
     def __init__(self, context, res: LaunchResult, follow: bool = False,
-                 ros_stamps: bool = False):
+                 ros_stamps: bool = False, cpu=None):
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
         from rosgraph_msgs.msg import Clock as ClockMsg
@@ -211,6 +230,10 @@ class _Monitor:
         self.ros_stamps = ros_stamps
         self.epoch_ns = 0                         # stamp of t = 0
         self.finished_at: float | None = None     # ... when the plant reported "finished"
+        #: ``cpu()``: CPU seconds by role now; read at the start and at the end of the run
+        self.cpu = cpu
+        self._cpu_start: dict | None = None
+        self._cpu_end: dict | None = None
         self.sub = self.node.create_subscription(DiagnosticArray, R.TOPIC_DIAGNOSTICS,
                                                  self._cb, M.DIAG_QOS)
         self.start_sub = self.node.create_subscription(ClockMsg, R.TOPIC_START, self._on_start,
@@ -232,8 +255,18 @@ class _Monitor:
     def _on_start(self, msg) -> None:
         if self.started_at is None:
             self.started_at = time.perf_counter()
+            if self.cpu is not None:
+                self._cpu_start = self.cpu()
             if self.ros_stamps:                # realtime stamps are ROS time: t = 0 is this
                 self.epoch_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+
+    def cpu_used(self) -> dict:
+        """CPU seconds by role over the run (to now if the plant has not finished)."""
+        if self._cpu_start is None:
+            return {}
+        end = self._cpu_end if self._cpu_end is not None else self.cpu()
+        return {r: end[r] - s for r, s in self._cpu_start.items()
+                if s is not None and end.get(r) is not None}
 
     def _cb(self, msg) -> None:
         from hyst_adaptive.stack.messages import level_of, values_of
@@ -246,6 +279,8 @@ class _Monitor:
                 if (st.hardware_id == "plant" and v["state"] == "finished"
                         and self.finished_at is None):
                     self.finished_at = time.perf_counter()
+                    if self.cpu is not None:
+                        self._cpu_end = self.cpu()
                 if st.hardware_id == "plant" and "t" in v and self.res.latest_stamp is not None:
                     # the plant's own report of its sample time (every diagnostics_period):
                     # progress even if this process misses the best-effort state samples
@@ -414,8 +449,11 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
             res.message = message
             _log(stream, message)
     try:
+        me = os.getpid()
         monitor = _Monitor(ctx, res, follow_state,
-                           common["mode"] == "realtime" and common["stamps"] == "ros")
+                           common["mode"] == "realtime" and common["stamps"] == "ros",
+                           cpu=lambda: dict({r: cpu_seconds(p.pid) for r, p in procs.items()
+                                             if r != "foxglove"}, launcher=cpu_seconds(me)))
         ex.add_node(monitor.node)
         for s in specs:
             errs[s.role] = logs / f"{s.role}.log"
@@ -511,6 +549,8 @@ def _launch_processes(scenario, config, out, common, node_params, timeout, strea
         ended(130, "launch: interrupted; stopping the nodes (the recording is finalized)")
     finally:
         stopped = time.perf_counter()
+        if monitor is not None:
+            res.cpu_s = monitor.cpu_used()
         res._end()
         _restore_sigint(previous)
         codes = res.exit_codes = _stop_all(procs, stream)
@@ -632,8 +672,10 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
             logs.mkdir(parents=True, exist_ok=True)
             viewer_proc = _start_viewer(viewer, logs, stream)
         nodes = build_composed(scenario, config, out, common, node_params, ctx)
+        me = os.getpid()
         monitor = _Monitor(ctx, res, follow_state,
-                           common["mode"] == "realtime" and common["stamps"] == "ros")
+                           common["mode"] == "realtime" and common["stamps"] == "ros",
+                           cpu=lambda: {"composed": cpu_seconds(me)})
         quiet_gc()
         plant, recorder = nodes[0], nodes[-1]
         executor = make_executor(common["executor"], context=ctx)
@@ -670,6 +712,7 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
         finally:
             _restore_sigint(previous)
             stopped = time.perf_counter()
+            res.cpu_s = monitor.cpu_used()
         if res._stop.is_set():
             raise KeyboardInterrupt
         if stop.done() and stop.result() == ("recorder", WRITE_FAILED):

@@ -25,6 +25,7 @@ from hyst_adaptive.core.links import CommConfig, LinkError
 __all__ = [
     "ConfigError", "PlantConfig", "ActuatorConfig", "ControllerConfig", "SignConfig",
     "RobustConfig", "DelayConfig", "SimulationConfig", "Scenario", "load_scenario", "yaml_load",
+    "paper_checks", "check_h_n", "derived_state_range",
 ]
 
 SIGN_MODES = ("sign", "tanh", "sat")
@@ -256,10 +257,14 @@ class SignConfig:
     ``sign``: the paper-exact discontinuous sign. ``tanh``: tanh(z_n / epsilon). ``sat``:
     saturation z_n / epsilon clipped to [-1, 1]. The smooth forms trade the ideal switching that
     the theorem assumes for a boundary layer of width ~epsilon (no chattering in a sampled loop).
+
+    Default tanh with epsilon = 0.02: the boundary layer's slope (D_hat + b_hat beta + h_n)/epsilon
+    sets the sampled loop's gain; at dt = 1 ms epsilon = 0.005 is close to the stability edge and
+    diverges with one sample of command delay, 0.02 holds 1 ms (docs/adaptation.md).
     """
 
     mode: str = "tanh"
-    epsilon: float = 0.005
+    epsilon: float = 0.02
 
     def __post_init__(self):
         if self.mode not in SIGN_MODES:
@@ -271,29 +276,137 @@ class SignConfig:
         return {"mode": self.mode, "epsilon": self.epsilon}
 
 
+DEAD_ZONE_ON = ("z_n", "norm", "per_law")
+ROBUST_FIELDS = ("dead_zone", "dead_zone_on", "dead_zone_weights", "sigma", "kappa_max",
+                 "theta_bounds", "kappa_bounds", "D_max", "sigma_switch")
+SIGMA_SWITCH_FIELDS = ("sigma0", "theta_radius", "kappa_radius", "D_radius")
+
+
+def _bounds(value, where: str, length: int) -> tuple[tuple[float, float], ...]:
+    """A list of ``length`` intervals [lo, hi] with lo < hi (box of a projection)."""
+    if not isinstance(value, (list, tuple)) or len(value) != length:
+        raise ConfigError(f"{where}: must list {length} intervals [lo, hi], got {value!r}")
+    out = []
+    for k, iv in enumerate(value):
+        lo, hi = _vector(iv, f"{where}[{k}]", 2)
+        if not lo < hi:
+            raise ConfigError(f"{where}[{k}]: lower bound {lo:g} must be below the upper "
+                              f"bound {hi:g}")
+        out.append((lo, hi))
+    return tuple(out)
+
+
+def _is_diagonal(mat) -> bool:
+    return all(v == 0.0 for r, row in enumerate(mat) for c, v in enumerate(row) if r != c)
+
+
 @dataclass
 class RobustConfig:
-    """Robust modifications of the update laws (28); all zero/None reproduces the paper.
+    """Robust modifications of the update laws (28); every option off reproduces the paper.
 
-    The default dead zone (2.5e-3, above the steady |z_n| inside the default tanh boundary layer at
-    dt = 1 ms) stops the slow kappa_hat drift that a sampled loop otherwise accumulates.
+    Dead zone (``dead_zone`` > 0): no adaptation while the error is inside the zone. What is tested
+    (``dead_zone_on``):
 
-    ``dead_zone``: no adaptation while |z_n| <= dead_zone. ``sigma``: leakage -sigma*Gamma_k*kappa_hat
-    on the kappa update. ``kappa_max``: projection of kappa_hat onto the ball ||kappa_hat|| <= kappa_max.
+    * ``norm`` (default): every law frozen while ||z||_w <= dead_zone: no law is frozen while any
+      z_i is outside the zone, however tightly the boundary layer holds z_n.
+    * ``per_law``: each law by the errors that drive it. theta_hat' = tau_n is driven by z_1..z_n
+      (eqs. 12, 15, 24), so it is frozen while ||z||_w <= dead_zone; kappa_hat, D_hat and b_hat
+      are driven by z_n alone and are frozen while |z_n| <= dead_zone. (Measured: for n >= 2 this
+      also stops kappa_hat learning what z_n, held small by the boundary layer, still tells it.)
+    * ``z_n``: every law frozen while |z_n| <= dead_zone (the earlier default; for n >= 2 it can
+      freeze theta_hat for good while z_1 is large, issue 11).
+
+    ``dead_zone_weights`` (n numbers >= 0, default all 1): ||z||_w = sqrt(sum_i w_i z_i^2).
+    ``sigma``: fixed leakage -sigma Gamma_k kappa_hat on the kappa law. ``kappa_max``: projection of
+    kappa_hat onto the ball ||kappa_hat|| <= kappa_max. ``theta_bounds`` (p intervals),
+    ``kappa_bounds`` (m + 1 intervals), ``D_max``: projection of theta_hat, kappa_hat and D_hat onto
+    known boxes ([0, D_max] for D_hat), like proj() of b_hat in (28). ``sigma_switch``: switching
+    sigma-modification {sigma0, theta_radius, kappa_radius, D_radius}: leakage on an estimate only
+    while it is outside its known ball (Ioannou): sigma = 0 inside radius M, sigma0 (|.|/M - 1)
+    between M and 2M, sigma0 beyond.
+
+    Default: ``norm`` with 0.004 (epsilon / 5 of the default boundary layer): the paper's laws keep
+    adapting on anything larger, and once every z_i is inside the zone D_hat and b_hat (which only
+    grow) and kappa_hat stop instead of creeping (docs/adaptation.md). Bounds are scenario
+    knowledge and default to none.
     """
 
-    dead_zone: float = 0.0025
+    dead_zone: float = 0.004
+    dead_zone_on: str = "norm"
+    dead_zone_weights: tuple | None = None
     sigma: float = 0.0
     kappa_max: float | None = None
+    theta_bounds: tuple | None = None
+    kappa_bounds: tuple | None = None
+    D_max: float | None = None
+    sigma_switch: dict | None = None
 
     def __post_init__(self):
-        self.dead_zone = _number(self.dead_zone, "controller.robust.dead_zone", nonneg=True)
-        self.sigma = _number(self.sigma, "controller.robust.sigma", nonneg=True)
+        w = "controller.robust"
+        self.dead_zone = _number(self.dead_zone, f"{w}.dead_zone", nonneg=True)
+        if self.dead_zone_on not in DEAD_ZONE_ON:
+            raise ConfigError(f"{w}.dead_zone_on: must be one of {', '.join(DEAD_ZONE_ON)}, "
+                              f"got {self.dead_zone_on!r}")
+        self.sigma = _number(self.sigma, f"{w}.sigma", nonneg=True)
         if self.kappa_max is not None:
-            self.kappa_max = _number(self.kappa_max, "controller.robust.kappa_max", positive=True)
+            self.kappa_max = _number(self.kappa_max, f"{w}.kappa_max", positive=True)
+        if self.D_max is not None:
+            self.D_max = _number(self.D_max, f"{w}.D_max", positive=True)
+        if self.sigma_switch is not None:
+            _check_keys(self.sigma_switch, set(SIGMA_SWITCH_FIELDS), f"{w}.sigma_switch",
+                        {"sigma0"})
+            sw = {"sigma0": _number(self.sigma_switch["sigma0"], f"{w}.sigma_switch.sigma0",
+                                    positive=True)}
+            for key in SIGMA_SWITCH_FIELDS[1:]:
+                v = self.sigma_switch.get(key)
+                sw[key] = None if v is None else _number(v, f"{w}.sigma_switch.{key}",
+                                                         positive=True)
+            if all(sw[key] is None for key in SIGMA_SWITCH_FIELDS[1:]):
+                raise ConfigError(f"{w}.sigma_switch: give at least one of theta_radius, "
+                                  f"kappa_radius, D_radius (the ball outside which sigma acts)")
+            self.sigma_switch = sw
+
+    def bind(self, n: int, p: int, m: int, Gamma, Gamma_kappa):
+        """Lengths against the plant, and what a projection needs of the gain matrices."""
+        w = "controller.robust"
+        if self.dead_zone_weights is not None:
+            self.dead_zone_weights = _vector(self.dead_zone_weights, f"{w}.dead_zone_weights", n,
+                                             nonneg=True)
+            if self.dead_zone_weights[-1] <= 0:
+                # |z_n| must count: the kappa, D and b laws are driven by it alone
+                raise ConfigError(f"{w}.dead_zone_weights[{n - 1}]: the weight of z_n must be > 0")
+        if self.theta_bounds is not None:
+            self.theta_bounds = _bounds(self.theta_bounds, f"{w}.theta_bounds", p)
+            if not _is_diagonal(Gamma):
+                # clipping each entry is the Gamma^-1-weighted projection (which keeps the
+                # Lyapunov function (29) non-increasing) only for a diagonal gain
+                raise ConfigError(f"{w}.theta_bounds: box projection needs a diagonal "
+                                  f"controller.Gamma")
+        if self.kappa_bounds is not None:
+            self.kappa_bounds = _bounds(self.kappa_bounds, f"{w}.kappa_bounds", m + 1)
+            if not _is_diagonal(Gamma_kappa):
+                raise ConfigError(f"{w}.kappa_bounds: box projection needs a diagonal "
+                                  f"controller.Gamma_kappa")
+        return self
+
+    @property
+    def active(self) -> bool:
+        """True when any option changes the paper's laws (28)."""
+        return bool(self.dead_zone or self.sigma or self.kappa_max is not None
+                    or self.theta_bounds is not None or self.kappa_bounds is not None
+                    or self.D_max is not None or self.sigma_switch is not None)
 
     def to_dict(self):
-        return {"dead_zone": self.dead_zone, "sigma": self.sigma, "kappa_max": self.kappa_max}
+        return {"dead_zone": self.dead_zone, "dead_zone_on": self.dead_zone_on,
+                "dead_zone_weights": (None if self.dead_zone_weights is None
+                                      else list(self.dead_zone_weights)),
+                "sigma": self.sigma, "kappa_max": self.kappa_max,
+                "theta_bounds": (None if self.theta_bounds is None
+                                 else [list(b) for b in self.theta_bounds]),
+                "kappa_bounds": (None if self.kappa_bounds is None
+                                 else [list(b) for b in self.kappa_bounds]),
+                "D_max": self.D_max,
+                "sigma_switch": None if self.sigma_switch is None else dict(self.sigma_switch)}
 
 
 @dataclass
@@ -346,6 +459,8 @@ class ControllerConfig:
     sign: SignConfig = field(default_factory=SignConfig)
     robust: RobustConfig = field(default_factory=RobustConfig)
     delay: DelayConfig = field(default_factory=DelayConfig)
+    #: expected range of each state [lo, hi] for the config checks (h_n bound); None: derived
+    state_range: tuple | None = None
 
     def bind(self, plant: PlantConfig):
         """Validate against the plant (vector lengths, bounds) and resolve defaults."""
@@ -405,7 +520,7 @@ class ControllerConfig:
         if self.robust is None:
             self.robust = RobustConfig()
         if not isinstance(self.robust, RobustConfig):
-            _check_keys(self.robust, {"dead_zone", "sigma", "kappa_max"}, f"{w}.robust")
+            _check_keys(self.robust, set(ROBUST_FIELDS), f"{w}.robust")
             self.robust = RobustConfig(**self.robust)
         if self.delay is None:
             self.delay = DelayConfig()
@@ -413,6 +528,21 @@ class ControllerConfig:
             _check_keys(self.delay, {"predictor", "widen_layer", "freeze_when_late"},
                         f"{w}.delay")
             self.delay = DelayConfig(**self.delay)
+        self.robust.bind(n, p, m, self.Gamma, self.Gamma_kappa)
+        if self.state_range is not None:
+            self.state_range = _bounds(self.state_range, f"{w}.state_range", n)
+        rb = self.robust
+        # a projection keeps an estimate in its box only if it starts there (as b_hat0 above)
+        for name, start, box in (("theta_hat0", self.theta_hat0, rb.theta_bounds),
+                                 ("kappa_hat0", self.kappa_hat0, rb.kappa_bounds)):
+            for k, (v, (lo, hi)) in enumerate(zip(start, box or ())):
+                if not lo <= v <= hi:
+                    raise ConfigError(f"{w}.{name}[{k}]: {v:g} is outside the projection "
+                                      f"interval [{lo:g}, {hi:g}] of {w}.robust."
+                                      f"{name[:-1].replace('_hat', '')}_bounds[{k}]")
+        if rb.D_max is not None and self.D_hat0 > rb.D_max:
+            raise ConfigError(f"{w}.D_hat0: {self.D_hat0:g} is above {w}.robust.D_max = "
+                              f"{rb.D_max:g} (D_hat is projected onto [0, D_max])")
         return self
 
     @property
@@ -427,13 +557,15 @@ class ControllerConfig:
                 "h_n": dict(self.h_n) if isinstance(self.h_n, dict) else _expr_text(self.h_n),
                 "theta_hat0": list(self.theta_hat0), "kappa_hat0": list(self.kappa_hat0),
                 "D_hat0": self.D_hat0, "b_hat0": self.b_hat0, "sign": self.sign.to_dict(),
-                "robust": self.robust.to_dict(), "delay": self.delay.to_dict()}
+                "robust": self.robust.to_dict(), "delay": self.delay.to_dict(),
+                "state_range": (None if self.state_range is None
+                                else [list(b) for b in self.state_range])}
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerConfig":
         _check_keys(d, {"K", "Gamma", "Gamma_kappa", "Gamma_b", "eta_d", "b_min", "b_max", "h_n",
                         "theta_hat0", "kappa_hat0", "D_hat0", "b_hat0", "sign", "robust",
-                        "delay"},
+                        "delay", "state_range"},
                     "controller", {"K", "b_min", "b_max"})
         return cls(**d)
 
@@ -470,6 +602,143 @@ class SimulationConfig:
     def to_dict(self):
         return {"dt": self.dt, "duration": self.duration, "integrator": self.integrator,
                 "substeps": self.substeps}
+
+
+# ----------------------------------------------------------------------------- paper checks
+#: samples of the state range in the h_n check (a grid of about this many points)
+H_N_CHECK_POINTS = 20000
+#: the derived state range: the hull of x0 and y_r^(i-1)(t) over the run, widened by this much
+STATE_RANGE_MARGIN = 1.0
+
+
+def derived_state_range(plant: "PlantConfig", reference_expr, duration: float):
+    """Where the states are expected when no ``controller.state_range`` is given.
+
+    Once the errors z_i are small, x_1 ~ y_r and x_i ~ alpha_{i-1} + y_r^(i-1); the virtual controls
+    are not known before the run, so for i >= 2 this is only a guess. The hull of x0_i and
+    y_r^(i-1)(t) over [0, duration] (1001 samples), widened by STATE_RANGE_MARGIN on each side.
+    """
+    t = np.linspace(0.0, duration, 1001)
+    out = []
+    d = reference_expr
+    for i in range(plant.n):
+        f = sp.lambdify([T], d, modules="numpy")
+        with np.errstate(all="ignore"):
+            y = np.broadcast_to(np.asarray(f(t), dtype=float), t.shape)
+        y = y[np.isfinite(y)]
+        lo = min([plant.x0[i], *([float(y.min())] if y.size else [])])
+        hi = max([plant.x0[i], *([float(y.max())] if y.size else [])])
+        out.append((lo - STATE_RANGE_MARGIN, hi + STATE_RANGE_MARGIN))
+        d = sp.diff(d, T)
+    return tuple(out)
+
+
+def _grid(box, points: int) -> list[np.ndarray]:
+    k = max(3, int(round(points ** (1.0 / len(box)))))
+    axes = [np.linspace(lo, hi, k) for lo, hi in box]
+    return [a.ravel() for a in np.meshgrid(*axes, indexing="ij")]
+
+
+def check_h_n(plant: "PlantConfig", ctrl: "ControllerConfig", reference_expr,
+              duration: float) -> list[str]:
+    """h_n(x) >= (b_max - b_min) beta(x) + delta(x) (eqs. 21-22), the bound the proof of
+    Theorem 1 uses. Refused (ConfigError) when it fails at x0, where the run starts; a warning when
+    it fails elsewhere in the expected state range (sampled on a grid), or when it cannot be checked
+    there. The automatic h_n of eq. (22) is sqrt(bound^2 + epsilon) >= bound: nothing to check."""
+    if isinstance(ctrl.h_n, dict):
+        return []
+    xs = state_symbols(plant.n)
+    lo_b, hi_b = ctrl.b_bounds
+    beta = sum(be ** 2 for be in plant.beta_expr) / 2          # beta(x), eq. (19)
+    need = (hi_b - lo_b) * beta + plant.delta_expr             # eq. (21)
+    at0 = dict(zip(xs, plant.x0))
+    h0 = complex(ctrl.h_n_expr.subs(at0).evalf())
+    n0 = complex(need.subs(at0).evalf())
+    if n0.imag == 0 and math.isfinite(n0.real) and h0.real < n0.real:
+        raise ConfigError(
+            f"controller.h_n: h_n(x0) = {h0.real:.6g} is below (b_max - b_min) beta(x0) + "
+            f"delta(x0) = {n0.real:.6g} (b_max - b_min = {hi_b - lo_b:g}, beta(x0) = "
+            f"{complex(beta.subs(at0).evalf()).real:.6g}); eqs. (21)-(22) need h_n >= that bound. "
+            f"Raise h_n or use {{auto: true, epsilon: 0.01}} (eq. 22)")
+    given = ctrl.state_range is not None
+    box = ctrl.state_range if given else derived_state_range(plant, reference_expr, duration)
+    where = ("controller.state_range" if given else
+             f"the derived state range (x0 and y_r^(i-1) over the run, +-{STATE_RANGE_MARGIN:g}; "
+             f"set controller.state_range to check the range you expect)")
+    shown = ", ".join(f"x{i + 1} in [{lo:.4g}, {hi:.4g}]" for i, (lo, hi) in enumerate(box))
+    pts = _grid(box, H_N_CHECK_POINTS)
+    try:
+        f = sp.lambdify(xs, [ctrl.h_n_expr, need], modules="numpy")
+        with np.errstate(all="ignore"):
+            hv, nv = (np.broadcast_to(np.asarray(v, dtype=float), pts[0].shape)
+                      for v in f(*pts))
+    except (TypeError, ValueError) as exc:      # e.g. complex values numpy cannot cast
+        return [f"controller.h_n: cannot check h_n >= (b_max - b_min) beta(x) + delta(x) over "
+                f"{where} ({shown}): evaluating the expressions there failed ({exc})"]
+    ok = np.isfinite(hv) & np.isfinite(nv)
+    out = []
+    if not ok.all():
+        out.append(f"controller.h_n: cannot check h_n >= (b_max - b_min) beta(x) + delta(x) at "
+                   f"{int((~ok).sum())} of {ok.size} sampled points of {where} ({shown}): h_n or "
+                   f"the bound is not a finite real number there")
+    gap = np.where(ok, hv - nv, np.inf)
+    if ok.any() and gap.min() < 0:
+        j = int(np.argmin(gap))
+        at = ", ".join(f"x{i + 1} = {p[j]:.4g}" for i, p in enumerate(pts))
+        out.append(f"controller.h_n: h_n is below (b_max - b_min) beta(x) + delta(x) at "
+                   f"{int((gap < 0).sum())} of {ok.size} sampled points of {where} ({shown}); "
+                   f"worst at {at}: h_n = {hv[j]:.6g} < {nv[j]:.6g} (eqs. 21-22: the proof of "
+                   f"Theorem 1 needs h_n >= that bound)")
+    return out
+
+
+def _ideal_kappas(scenario: "Scenario"):
+    """(t_from, kappa of eq. 32) for each interval between the scheduled failures."""
+    m = scenario.m
+    c = [a.c for a in scenario.actuators]
+    b = scenario.plant.b
+    rho, u_k = [1.0] * m, [0.0] * m
+    out = []
+    t_from = 0.0
+    faults = sorted(scenario.faults, key=lambda f: f.time)
+    for k in range(len(faults) + 1):
+        S = sum(rho[i] * c[i] * b[i] for i in range(m) if rho[i] > 0)
+        if S > 0:
+            kappa = [1.0 / S] + [(-b[i] * u_k[i] / S) if rho[i] == 0.0 else 0.0
+                                 for i in range(m)]
+            out.append((t_from, kappa))
+        if k < len(faults):
+            f = faults[k]
+            rho[f.actuator - 1], u_k[f.actuator - 1] = f.rho, f.u_stuck
+            t_from = f.time
+    return out
+
+
+def paper_checks(scenario: "Scenario") -> list[str]:
+    """Warnings about assumptions of the paper the scenario's true values break (the run is still
+    allowed: that is how robustness is studied), and the h_n check (see check_h_n)."""
+    plant, ctrl = scenario.plant, scenario.controller
+    out = check_h_n(plant, ctrl, scenario.reference_expr, scenario.simulation.duration)
+    for i, (bi, lo, hi) in enumerate(zip(plant.b, ctrl.b_min, ctrl.b_max)):
+        if not lo <= bi <= hi:
+            out.append(f"plant.b[{i}]: the true b_{i + 1} = {bi:g} is outside [b_{i + 1}min, "
+                       f"b_{i + 1}max] = [{lo:g}, {hi:g}] (controller.b_min/b_max): Assumption 2 "
+                       f"is violated, the projection of b_hat may exclude the true b")
+    rb = ctrl.robust
+    if rb.theta_bounds is not None:
+        for j, (th, (lo, hi)) in enumerate(zip(plant.theta, rb.theta_bounds)):
+            if not lo <= th <= hi:
+                out.append(f"plant.theta[{j}]: the true theta_{j + 1} = {th:g} is outside "
+                           f"controller.robust.theta_bounds[{j}] = [{lo:g}, {hi:g}]: the "
+                           f"projection keeps theta_hat away from it")
+    if rb.kappa_bounds is not None:
+        for t_from, kappa in _ideal_kappas(scenario):
+            for j, (kv, (lo, hi)) in enumerate(zip(kappa, rb.kappa_bounds)):
+                if not lo <= kv <= hi:
+                    out.append(f"controller.robust.kappa_bounds[{j}]: [{lo:g}, {hi:g}] excludes "
+                               f"the ideal kappa[{j}] = {kv:.6g} of eq. (32) from t = {t_from:g} s "
+                               f"(true b, c, rho and stuck values)")
+    return out
 
 
 # ----------------------------------------------------------------------------- scenario
@@ -525,6 +794,9 @@ class Scenario:
             self.comm = self.communication.bind(m, self.simulation.dt)
         except LinkError as exc:
             raise ConfigError(str(exc)) from None
+        #: what the scenario breaks of the paper's assumptions (the run is allowed; the CLI
+        #: prints these)
+        self.warnings: list[str] = paper_checks(self)
 
     @property
     def n(self):

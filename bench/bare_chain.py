@@ -1,12 +1,16 @@
 #!/usr/bin/env python
 """The floor of one lockstep step through rclpy: the stack's topology with nodes that do no work.
 
-plant -> controller -> actuator_1..m -> plant, /clock to every node, a recorder subscribed to
-every per-sample topic; each message is the serialized JointState the stack sends (fixed CDR
-bytes), published raw and taken raw, on EventsExecutors, reliable keep-last 100. The plant sends
-the next sample once every actuator output and the controller's estimates have come back, as the
-stack's lockstep plant does. bench/bench_stack.py runs this beside the stack in the same
-machine state, so its steps/s is the yardstick of the stack's own per-sample work.
+The same message graph as the lockstep stack: plant -> controller -> actuator_1..m -> plant;
+/clock to the fault injector and the recorder (the only nodes that read it); the command to the
+plant and every actuator; a recorder subscribed to every per-sample topic. Each message is the
+serialized JointState (or Clock) the stack sends (fixed CDR bytes), published raw and taken raw,
+on EventsExecutors, reliable keep-last 100. The plant sends the next sample once the command,
+the estimates and every actuator output have come back, as the stack's lockstep plant does.
+``--processes``: one process per node, as ``launch`` runs the stack (controller, each actuator,
+fault injector, recorder; this process is the plant). bench/cpu_per_sample.py and
+bench/bench_stack.py run this beside the stack in the same machine state, so its steps/s is the
+yardstick of the stack's own per-sample work.
 
     .venv/bin/python bench/bare_chain.py --steps 5000 [--processes] [--m 2]
 """
@@ -22,7 +26,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-ROLES = ("controller", "actuators", "recorder", "plant")
+def roles(m: int) -> tuple:
+    """The nodes of the chain, the plant last (one process each with ``--processes``)."""
+    return (("controller",) + tuple(f"actuator_{i}" for i in range(1, m + 1))
+            + ("fault_injector", "recorder", "plant"))
 
 
 def _qos():
@@ -51,25 +58,27 @@ def make_nodes(role: str, m: int, context, steps: int):
     q = _qos()
     enc, clock = _messages(m)
     nodes = []
-    roles = ROLES if role == "all" else (role,)
-    if "controller" in roles:
+    wanted = roles(m) if role == "all" else (role,)
+    if "controller" in wanted:
         n = Node("bare_controller", context=context)
         pubs = [(n.create_publisher(JointState, t, q), enc[t]) for t in
                 (TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_REFERENCE, TOPIC_TRACKING_ERROR)]
         n.create_subscription(JointState, TOPIC_STATE,
                               lambda d: [p.publish(b) for p, b in pubs], q, raw=True)
-        n.create_subscription(Clock, TOPIC_CLOCK, lambda d: None, q, raw=True)
         nodes.append(n)
-    if "actuators" in roles:
-        for i in range(1, m + 1):
+    for i in range(1, m + 1):
+        if f"actuator_{i}" in wanted:
             n = Node(f"bare_actuator_{i}", context=context)
             p = n.create_publisher(JointState, actuator_topic(i), q)
             n.create_subscription(JointState, TOPIC_COMMAND,
                                   lambda d, p=p, i=i: p.publish(enc[actuator_topic(i)]), q,
                                   raw=True)
-            n.create_subscription(Clock, TOPIC_CLOCK, lambda d: None, q, raw=True)
             nodes.append(n)
-    if "recorder" in roles:
+    if "fault_injector" in wanted:
+        n = Node("bare_fault_injector", context=context)
+        n.create_subscription(Clock, TOPIC_CLOCK, lambda d: None, q, raw=True)
+        nodes.append(n)
+    if "recorder" in wanted:
         n = Node("bare_recorder", context=context)
         seen = [0]
         for t in [TOPIC_CLOCK, TOPIC_STATE, TOPIC_COMMAND, TOPIC_ESTIMATES, TOPIC_REFERENCE,
@@ -77,7 +86,7 @@ def make_nodes(role: str, m: int, context, steps: int):
             n.create_subscription(Clock if t == TOPIC_CLOCK else JointState, t,
                                   lambda d: seen.__setitem__(0, seen[0] + 1), q, raw=True)
         nodes.append(n)
-    if "plant" in roles:
+    if "plant" in wanted:
         n = Node("bare_plant", context=context)
         clk = n.create_publisher(Clock, TOPIC_CLOCK, q)
         st = n.create_publisher(JointState, TOPIC_STATE, q)
@@ -89,7 +98,7 @@ def make_nodes(role: str, m: int, context, steps: int):
 
         def back(_data):
             state["got"] += 1
-            if state["got"] < m + 1:
+            if state["got"] < m + 2:
                 return
             state["got"] = 0
             state["k"] += 1
@@ -97,11 +106,12 @@ def make_nodes(role: str, m: int, context, steps: int):
                 state["t1"] = time.perf_counter()
                 return
             step()
-        for t in [TOPIC_ESTIMATES] + [actuator_topic(i) for i in range(1, m + 1)]:
+        for t in [TOPIC_COMMAND, TOPIC_ESTIMATES] + [actuator_topic(i) for i in range(1, m + 1)]:
             n.create_subscription(JointState, t, back, q, raw=True)
         n.bare_state = state
         n.bare_start = step
         n.bare_ready = lambda: (st.get_subscription_count() >= 2
+                                and clk.get_subscription_count() >= 2
                                 and all(s.get_publisher_count() >= 1 for s in n.subscriptions))
         nodes.append(n)
     return nodes
@@ -122,8 +132,9 @@ def run_measured(steps: int, m: int, processes: bool, timeout: float = 120.0) ->
     from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
     children = []
+    served = roles(m)[:-1]
     if processes:
-        for role in ("controller", "actuators", "recorder"):
+        for role in served:
             children.append(subprocess.Popen([sys.executable, __file__, "--serve", role,
                                               "--m", str(m)], stdin=subprocess.DEVNULL))
     ctx = Context()
@@ -140,9 +151,8 @@ def run_measured(steps: int, m: int, processes: bool, timeout: float = 120.0) ->
         for _ in range(20):                      # let late matches settle
             ex.spin_once(timeout_sec=0.01)
         state = plant.bare_state
-        pids = ({"plant": os.getpid()} | {r: p.pid for r, p in zip(
-            ("controller", "actuators", "recorder"), children)}) if processes else {
-            "composed": os.getpid()}
+        pids = ({"plant": os.getpid()} | {r: p.pid for r, p in zip(served, children)}
+                if processes else {"composed": os.getpid()})
         cpu0 = {r: cpu_seconds(p) for r, p in pids.items()}
         state["t0"] = time.perf_counter()
         plant.bare_start()
@@ -188,7 +198,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--m", type=int, default=2)
     ap.add_argument("--processes", action="store_true")
-    ap.add_argument("--serve", choices=ROLES)
+    ap.add_argument("--serve", help="run this one node (controller, actuator_<i>, "
+                    "fault_injector, recorder) until SIGTERM")
     args = ap.parse_args(argv)
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

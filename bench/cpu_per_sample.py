@@ -8,9 +8,13 @@ Lockstep: in each round, for each layout (composed: every node in one process; p
 process per node), the bare chain (bench/bare_chain.py: the same topology with nodes that do no
 work) and the stack (``launch_stack``, config/paper_stuck.yaml) run one after the other, the
 order swapped every round, so each round's ratio stack / bare comes from one machine state.
-Prints per round the steps/s of both, their ratio, and the CPU each process used per 1,000
-samples (from /proc: user + system, every thread), then the medians against the targets
-(stack >= 0.7 x the bare chain in processes, >= 0.5 x composed).
+Every run has a ROS_DOMAIN_ID of its own (a participant that has just left still matches for a
+while, and a stale match once made the stack's recorder ready too early). Prints per round the
+steps/s of both, their ratio, and the CPU each process used per 1,000 samples (from /proc:
+user + system, every thread; the same as microseconds per sample), then the medians against the
+targets (stack >= 0.7 x the bare chain in processes, >= 0.5 x composed) and the CPU ratio (the
+bare chain's CPU per sample / the stack nodes' CPU per sample, the launcher left out): the
+steps/s ratio moves with the machine's load, the CPU ratio much less.
 
 Realtime (``--realtime-duration S`` > 0): ``launch --mode realtime`` of config/paper_stuck.yaml
 at its dt (1 kHz), six processes: missed plant ticks and outputs late for the next tick (the
@@ -42,22 +46,32 @@ CONFIG = ROOT / "config" / "paper_stuck.yaml"
 TARGETS = {"processes": 0.7, "composed": 0.5}
 
 
-def take_domain() -> int:
+class own_domain:
     """A ROS_DOMAIN_ID no test or bench on this machine holds (the lock files of
-    test/stack_support.py ``fresh_domain``), held until this process exits."""
-    locks = Path(tempfile.gettempdir()) / "hyst_adaptive_test_domains"
-    locks.mkdir(exist_ok=True)
-    for i in range(100):
-        dom = 1 + (os.getpid() * 7 + 31 + i) % 100
-        fd = os.open(locks / f"{dom}.lock", os.O_CREAT | os.O_RDWR, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            continue
-        take_domain.fd = fd                    # kept open: the lock lasts as long as we do
-        return dom
-    raise RuntimeError("no free ROS_DOMAIN_ID in 1..100")
+    test/stack_support.py ``fresh_domain``), set in the environment (children inherit it) and
+    held while in the ``with`` block."""
+
+    _next = 0
+
+    def __enter__(self) -> int:
+        locks = Path(tempfile.gettempdir()) / "hyst_adaptive_test_domains"
+        locks.mkdir(exist_ok=True)
+        for i in range(100):
+            own_domain._next += 1
+            dom = 1 + (os.getpid() * 7 + 31 + own_domain._next + i) % 100
+            fd = os.open(locks / f"{dom}.lock", os.O_CREAT | os.O_RDWR, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                continue
+            self.fd = fd
+            os.environ["ROS_DOMAIN_ID"] = str(dom)
+            return dom
+        raise RuntimeError("no free ROS_DOMAIN_ID in 1..100")
+
+    def __exit__(self, *exc) -> None:
+        os.close(self.fd)
 
 
 def per_1000(cpu: dict, steps: int) -> dict:
@@ -66,18 +80,28 @@ def per_1000(cpu: dict, steps: int) -> dict:
 
 
 def bare(steps: int, m: int, layout: str) -> dict:
-    r = bare_chain.run_measured(steps, m, processes=layout == "processes")
+    with own_domain():
+        try:
+            r = bare_chain.run_measured(steps, m, processes=layout == "processes")
+        except RuntimeError as exc:            # stalled (a lost first message)
+            return {"error": str(exc)}
     return {"steps_per_s": r["steps_per_s"], "cpu_ms_per_1000": per_1000(r["cpu_s"], r["steps"])}
 
 
 def stack(config: Path, duration: float, layout: str, tmp: Path) -> dict:
     out = tmp / f"stack_{layout}.mcap"
-    r = launch_stack(config, out=out, duration=duration, composed=layout == "composed",
-                     stream=None, summary=False)
+    with own_domain():
+        r = launch_stack(config, out=out, duration=duration, composed=layout == "composed",
+                         stream=None, summary=False, timeout=120 + 30 * duration)
     if r.status or not r.run_time:
         return {"error": r.message or f"status {r.status}"}
     return {"steps_per_s": r.steps / r.run_time,
             "cpu_ms_per_1000": per_1000(r.cpu_s, r.steps)}
+
+
+def nodes_cpu(cpu: dict) -> float:
+    """CPU per 1,000 samples of the chain's own processes (the launcher left out)."""
+    return sum(v for role, v in cpu.items() if role != "launcher")
 
 
 def fmt_cpu(cpu: dict) -> str:
@@ -100,14 +124,20 @@ def lockstep(args, results: dict) -> None:
                     got[what] = (bare(steps, sc.m, layout) if what == "bare"
                                  else stack(config, args.duration, layout, Path(tmp)))
                 b, s = got["bare"], got["stack"]
+                if "error" in b:
+                    s["error"] = s.get("error") or f"bare chain: {b['error']}"
                 if "error" not in s:
                     s["ratio"] = s["steps_per_s"] / b["steps_per_s"]
+                    s["cpu_ratio"] = (nodes_cpu(b["cpu_ms_per_1000"])
+                                      / nodes_cpu(s["cpu_ms_per_1000"]))
                 row[layout] = got
                 print(f"round {k + 1} {layout:9s} (load {row['load_avg'][0]:.1f}): bare "
-                      f"{b['steps_per_s']:7,.0f} steps/s, stack "
+                      + (f"ERROR {b['error']}" if "error" in b else
+                         f"{b['steps_per_s']:7,.0f} steps/s") + ", stack "
                       + (f"ERROR {s['error']}" if "error" in s else
-                         f"{s['steps_per_s']:7,.0f} steps/s = {s['ratio']:.2f} x"), flush=True)
-                print(f"    CPU ms / 1000 samples: bare [{fmt_cpu(b['cpu_ms_per_1000'])}]"
+                         f"{s['steps_per_s']:7,.0f} steps/s = {s['ratio']:.2f} x; CPU ratio "
+                         f"{s['cpu_ratio']:.2f}"), flush=True)
+                print(f"    CPU ms / 1000 samples: bare [{fmt_cpu(b.get('cpu_ms_per_1000', {}))}]"
                       + ("" if "error" in s else f"; stack [{fmt_cpu(s['cpu_ms_per_1000'])}]"),
                       flush=True)
             rounds.append(row)
@@ -130,9 +160,11 @@ def lockstep(args, results: dict) -> None:
             "rounds": len(ok), "bare_steps_per_s": med("bare", "steps_per_s"),
             "stack_steps_per_s": med("stack", "steps_per_s"), "ratio": ratio,
             "ratios": [r["stack"]["ratio"] for r in ok], "target": TARGETS.get(layout),
+            "cpu_ratio": med("stack", "cpu_ratio"),
+            "cpu_ratios": [r["stack"]["cpu_ratio"] for r in ok],
             "bare_cpu_ms_per_1000": med_cpu("bare"), "stack_cpu_ms_per_1000": med_cpu("stack")}
-        s["bare_cpu_total"] = sum(s["bare_cpu_ms_per_1000"].values())
-        s["stack_cpu_total"] = sum(s["stack_cpu_ms_per_1000"].values())
+        s["bare_cpu_total"] = nodes_cpu(s["bare_cpu_ms_per_1000"])
+        s["stack_cpu_total"] = nodes_cpu(s["stack_cpu_ms_per_1000"])
         target = TARGETS.get(layout)
         verdict = "" if target is None else (" (target >= %.1f x: %s)" % (
             target, "met" if ratio >= target else "missed"))
@@ -141,7 +173,8 @@ def lockstep(args, results: dict) -> None:
               f"{verdict}; ratios {', '.join(f'{x:.2f}' for x in s['ratios'])}")
         print(f"    CPU ms per 1000 samples (median): bare [{fmt_cpu(s['bare_cpu_ms_per_1000'])}]"
               f" = {s['bare_cpu_total']:.0f}; stack [{fmt_cpu(s['stack_cpu_ms_per_1000'])}]"
-              f" = {s['stack_cpu_total']:.0f}")
+              f" = {s['stack_cpu_total']:.0f} without the launcher; CPU ratio (median) "
+              f"{s['cpu_ratio']:.2f}; CPU ratios {', '.join(f'{x:.2f}' for x in s['cpu_ratios'])}")
 
 
 def realtime(args, results: dict) -> None:
@@ -152,8 +185,9 @@ def realtime(args, results: dict) -> None:
         for k in range(args.realtime_runs):
             load = os.getloadavg()
             out = Path(tmp) / f"realtime_{k}.mcap"
-            r = launch_stack(config, mode="realtime", out=out, duration=args.realtime_duration,
-                             stream=None, summary=False)
+            with own_domain():
+                r = launch_stack(config, mode="realtime", out=out,
+                                 duration=args.realtime_duration, stream=None, summary=False)
             if not out.exists():
                 runs.append({"error": r.message or f"status {r.status}"})
                 print(f"realtime run {k + 1}: ERROR {runs[-1]['error']}")
@@ -192,12 +226,11 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime-runs", type=int, default=1)
     ap.add_argument("--json", help="write all numbers here")
     args = ap.parse_args(argv)
-    os.environ["ROS_DOMAIN_ID"] = str(take_domain())
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
     results: dict = {"date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                      "cpus": os.cpu_count(), "load_avg": os.getloadavg(),
-                     "domain": os.environ["ROS_DOMAIN_ID"], "duration": args.duration}
+                     "duration": args.duration}
     print(f"{results['date']}, {results['cpus']} cores, load average "
           f"{' '.join(f'{x:.2f}' for x in results['load_avg'])}; {args.config}, "
           f"{args.duration:g} s runs", flush=True)

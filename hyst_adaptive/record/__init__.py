@@ -5,7 +5,7 @@ The public names of the submodules are importable from here.
 """
 from hyst_adaptive.record.cdr import (REJECT_REASONS, InputCheck, JointStateEncoder,
                                       RejectedInput, cdr_stamp_ns, clock_message,
-                                      decode_checked, joint_state, msgdef,
+                                      decode_checked, encode_clock, joint_state, msgdef,
                                       parse_diagnostic_array, parse_joint_state, typestore)
 from hyst_adaptive.record.events import (Status, diagnostic_array, fault_event_from_values,
                                          fault_event_status, fault_event_values,
@@ -75,6 +75,7 @@ __all__ = [
     "check_output_dir",
     "clock_message",
     "decode_checked",
+    "encode_clock",
     "diagnostic_array",
     "estimate_recording_bytes",
     "fault_event_from_values",

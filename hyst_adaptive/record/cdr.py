@@ -3,8 +3,8 @@
 * rosbags' ROS 2 Jazzy type store: message classes, serialization and the exact message
   definition text (the MCAP schema) — ``typestore``, ``msgdef``, ``joint_state``,
   ``clock_message``;
-* ``JointStateEncoder``: CDR bytes of JointStates with fixed names from a template (two
-  ``struct.pack_into`` per message);
+* ``JointStateEncoder``: CDR bytes of JointStates with fixed names from a template (one
+  ``struct.pack`` per message); ``encode_clock``: the CDR bytes of a rosgraph_msgs/Clock;
 * ``joint_state_layout`` / ``parse_joint_state``: the strict parser of any CDR JointState (either
   byte order, any frame_id), used by the reader (first and odd messages of a topic) and by the
   input checks;
@@ -25,7 +25,8 @@ import numpy as np
 from hyst_adaptive.record.topics import CLOCK, JOINT_STATE
 
 __all__ = [
-    "typestore", "msgdef", "joint_state", "clock_message", "header", "JointStateEncoder",
+    "typestore", "msgdef", "joint_state", "clock_message", "encode_clock", "header",
+    "JointStateEncoder",
     "JointStateLayout", "joint_state_layout", "parse_joint_state", "cdr_stamp_ns",
     "parse_diagnostic_array", "RejectedInput", "REJECT_REASONS", "InputCheck", "decode_checked",
 ]
@@ -75,11 +76,14 @@ class JointStateEncoder:
 
     The layout of a JointState with a given name list is fixed; only the stamp and the position
     values change. The template is serialized once by rosbags and the offsets of the stamp and of
-    the values are located in it, so each message is two struct.pack_into calls (about 10x faster
-    than serializing an object). Tests check the bytes against rosbags' own serialization.
+    the values are located in it, so each message is one struct.pack of the template's fixed
+    parts, the stamp and the values (about 20x faster than serializing an object, and half the
+    cost of copying the template and packing into it). Tests check the bytes against rosbags'
+    own serialization.
     """
 
-    __slots__ = ("names", "template", "values_offset", "_fmt")
+    __slots__ = ("names", "template", "values_offset", "_fmt", "_whole", "_head", "_mid",
+                 "_tail")
 
     def __init__(self, names):
         self.names = list(names)
@@ -96,16 +100,26 @@ class JointStateEncoder:
         self.values_offset = off
         self._fmt = struct.Struct(f"<{k}d")
         self.template = tmpl
+        # encapsulation header, header.stamp, frame_id + names + position count, positions,
+        # velocity and effort (empty): the whole message as one format ("<": no padding)
+        tail = len(tmpl) - off - 8 * k
+        self._whole = struct.Struct(f"<4siI{off - 12}s{k}d{tail}s")
+        self._head, self._mid, self._tail = tmpl[:4], tmpl[12:off], tmpl[off + 8 * k:]
 
     def encode(self, ns: int, values) -> bytes:
-        buf = bytearray(self.template)
-        struct.pack_into("<iI", buf, 4, ns // _NS, ns % _NS)          # header.stamp
-        self._fmt.pack_into(buf, self.values_offset, *values)
-        return bytes(buf)
+        return self._whole.pack(self._head, ns // _NS, ns % _NS, self._mid, *values, self._tail)
 
 
 _STAMP = struct.Struct("<iI")
 _STAMP_BE = struct.Struct(">iI")
+_CLOCK = struct.Struct("<4siI")
+_CDR_LE = b"\x00\x01\x00\x00"
+
+
+def encode_clock(ns: int) -> bytes:
+    """The CDR bytes of a rosgraph_msgs/Clock at ``ns`` (what rclpy and rosbags serialize: the
+    little-endian encapsulation header and the stamp), without a message object."""
+    return _CLOCK.pack(_CDR_LE, ns // _NS, ns % _NS)
 
 
 def cdr_stamp_ns(data: bytes) -> int:

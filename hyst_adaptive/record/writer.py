@@ -16,8 +16,10 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from mcap._chunk_builder import ChunkBuilder
 from mcap.data_stream import RecordBuilder
-from mcap.records import DataEnd, Footer, Metadata
+from mcap.opcode import Opcode
+from mcap.records import DataEnd, Footer, MessageIndex, Metadata
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer as McapWriter
 
@@ -48,6 +50,10 @@ WRITE_FAILED = 4
 # allows 48 B per message per step and a fixed overhead.
 BYTES_PER_MESSAGE = 48
 RECORDING_OVERHEAD = 1 << 20
+
+#: an MCAP Message record's opcode, length, channel id, sequence, log and publish time
+_MESSAGE = struct.Struct("<BQHIQQ")
+_MESSAGE_OP = int(Opcode.MESSAGE)
 
 
 class RecordingWriter:
@@ -80,6 +86,18 @@ class RecordingWriter:
         self.synced_count = 0
         self.finished = False           # close() completed: the file has its footer
         self._salvaged = False
+        # The message path of mcap's Writer.add_message (mcap 1.6.0, pinned) without a Message
+        # object and a dozen stream calls per message: the same record bytes, chunk index and
+        # statistics, from its chunk builder and statistics (a third of the cost per message;
+        # test_recording_codec checks the file is byte for byte the one add_message writes).
+        # Any other mcap layout falls back to add_message.
+        self._chunk_size = chunk_size
+        self._chunk = getattr(self._w, "_Writer__chunk_builder", None)
+        self._stats = getattr(self._w, "_Writer__statistics", None)
+        self._finalize = getattr(self._w, "_Writer__finalize_chunk", None)
+        self.fast = (type(self._chunk) is ChunkBuilder and self._finalize is not None
+                     and hasattr(self._stats, "channel_message_counts")
+                     and hasattr(self._chunk.record_writer, "_buffer"))
 
     def channel(self, topic: str, datatype: str) -> int:
         ch = self._channels.get(topic)
@@ -96,10 +114,39 @@ class RecordingWriter:
 
     def write_raw(self, topic: str, datatype: str, data: bytes, log_ns: int,
                   publish_ns: int | None = None) -> None:
-        self._w.add_message(self.channel(topic, datatype), log_time=log_ns, data=data,
-                            publish_time=log_ns if publish_ns is None else publish_ns,
-                            sequence=self.count)
+        ch = self._channels.get(topic)
+        if ch is None:
+            ch = self.channel(topic, datatype)
+        pub = log_ns if publish_ns is None else publish_ns
+        if not self.fast:
+            self._w.add_message(ch, log_time=log_ns, data=data, publish_time=pub,
+                                sequence=self.count)
+            self.count += 1
+            return
+        st = self._stats                   # Writer.add_message
+        if st.message_count == 0 or log_ns < st.message_start_time:
+            st.message_start_time = log_ns
+        if log_ns > st.message_end_time:
+            st.message_end_time = log_ns
+        st.channel_message_counts[ch] += 1
+        st.message_count += 1
+        cb = self._chunk                   # ChunkBuilder.add_message
+        if cb.num_messages == 0 or log_ns < cb.message_start_time:
+            cb.message_start_time = log_ns
+        if log_ns > cb.message_end_time:
+            cb.message_end_time = log_ns
+        index = cb.message_indices.get(ch)
+        if index is None:
+            index = cb.message_indices[ch] = MessageIndex(channel_id=ch, records=[])
+        buf = cb.record_writer._buffer     # replaced at each chunk's end
+        at = buf.tell()
+        index.records.append((log_ns, at))
+        cb.num_messages += 1
+        buf.write(_MESSAGE.pack(_MESSAGE_OP, 22 + len(data), ch, self.count, log_ns, pub))
+        buf.write(data)                    # Message.write
         self.count += 1
+        if at + 31 + len(data) > self._chunk_size:      # Writer.__maybe_finalize_chunk
+            self._finalize()
 
     def write(self, topic: str, datatype: str, msg, log_ns: int) -> None:
         """Write a rosbags message object (see ``joint_state``, ``clock_message``)."""

@@ -49,6 +49,7 @@ class DrivenInput:
         self.on_sample = on_sample
         self.select = select or tuple
         self.check = R.InputCheck(topic, names)
+        self._decode = self.check.decode
         sc = node.scenario
         comm = sc.comm
         stale = declare(node, "stale_after", -1.0, "Age [s] beyond which an input on this node's "
@@ -97,27 +98,37 @@ class DrivenInput:
         self.horizon = plan.horizon
         self.plan_seen = True
         self.node.on_plan(plan)
-        if self._pending is not None and self.node.step_of(self._pending[0]) <= self.horizon:
+        if self._pending is not None and self._pending[2] <= self.horizon:
             pending, self._pending = self._pending, None
             self._sample(*pending)
 
     # ------------------------------------------------------------------ lockstep
     def _on_lockstep(self, data: bytes) -> None:
-        # the chain is strict: sample k+1 comes only after the answer to sample k
-        got = self.node.accept(self.check, self.topic, data, expected_step=self.next_step)
-        if got is None:
+        # the chain is strict: sample k+1 comes only after the answer to sample k. The one input
+        # check, inlined (node.accept is the same check through three calls): decoded and
+        # validated, and the stamp must be t_k's; anything refused goes through node.accept,
+        # which counts it with its reason
+        k = self.next_step
+        node = self.node
+        try:
+            ns, values = self._decode(data)
+        except R.RejectedInput:
+            ns = None
+        if ns is None or int(round(ns / node.dt_ns)) != k:
+            got = node.accept(self.check, self.topic, data, expected_step=k)
+            if got is None:
+                return
+            ns, values = got
+        self.next_step = k + 1
+        if k > self.horizon:
+            self._pending = (ns, values, k)   # a fault may still land here: wait for the plan
             return
-        self.next_step += 1
-        ns, values = got
-        if self.node.step_of(ns) > self.horizon:
-            self._pending = (ns, values)     # a fault may still land here: wait for the plan
-            return
-        self._sample(ns, values)
+        self._sample(ns, values, k)
 
-    def _sample(self, ns: int, values) -> None:
+    def _sample(self, ns: int, values, k: int) -> None:
         node = self.node
         node.sample_ns = ns
-        t = node.step_of(ns) * node.dt        # t_k exactly as simulate computes it
+        t = k * node.dt                       # t_k exactly as simulate computes it
         self.rx.offer(ns, self.select(values), ns)   # sample t_k arrives at t_k
         value, state, _age = self.poll(ns)
         self.samples += 1

@@ -34,8 +34,12 @@ __all__ = ["PlantNode", "main", "EXIT_STARTUP_TIMEOUT"]
 EXIT_STARTUP_TIMEOUT = 3
 
 
+_UNDER_LIMIT = DIVERGENCE_LIMIT.__gt__
+
+
 def _bounded(values) -> bool:
-    return all(abs(v) < DIVERGENCE_LIMIT for v in values)   # abs(nan) < L is False
+    # every |v| < L, looped in C (no generator frame per value); L > nan is False
+    return all(map(_UNDER_LIMIT, map(abs, values)))
 
 
 class PlantNode(StackNode):
@@ -66,7 +70,6 @@ class PlantNode(StackNode):
         self.k = 0
         self.diverged_at = None
         self._state_msg = R.JointStateEncoder(signal_names(sc.n, sc.m, sc.p)[TOPIC_STATE])
-        self._clock_msg = ClockMsg()
         self.clock_pub = self.create_publisher(ClockMsg, R.TOPIC_CLOCK, M.step_qos(self.lockstep))
         self.state_pub = self.create_publisher(JointState, TOPIC_STATE, M.step_qos(self.lockstep))
         self.start_pub = self.create_publisher(ClockMsg, R.TOPIC_START, M.LATCHED_QOS)
@@ -207,25 +210,33 @@ class PlantNode(StackNode):
     # ------------------------------------------------------------------ lockstep
     def _publish_step(self) -> None:
         ns = self.sample_ns = self.step_ns(self.k)
-        M.set_time(self._clock_msg.clock, ns)
-        self.clock_pub.publish(self._clock_msg)
+        self.clock_pub.publish(R.encode_clock(ns))    # bytes: no message object to serialize
         self.state_pub.publish(self._state_msg.encode(ns, self.x))
         self._n_missing = self.m + 2
-        self._have = [False] * (self.m + 2)
+        have = self._have
+        for i in range(len(have)):
+            have[i] = False
 
     def _output_cb(self, i: int):
         check = self._out_checks[i]
         topic = check.topic
         reject = self.rejects.reject
+        decode = check.decode
 
         def cb(data: bytes) -> None:
             if self.lockstep:
                 if self.finished:
                     return
-                got = self.accept(check, topic, data, expected_step=self.k)
-                if got is None:
-                    return
-                ns, vals = got
+                # the input check inlined (StackNode.accept's, which counts a refusal)
+                try:
+                    ns, vals = decode(data)
+                except R.RejectedInput:
+                    ns = None
+                if ns is None or int(round(ns / self.dt_ns)) != self.k:
+                    got = self.accept(check, topic, data, expected_step=self.k)
+                    if got is None:
+                        return
+                    ns, vals = got
                 if self._have[i]:
                     return reject(topic, R.RejectedInput(
                         "duplicate", f"second sample for step {self.k}"))
@@ -362,8 +373,7 @@ class PlantNode(StackNode):
             self._in_force[2 * i:2 * i + 2] = (ts, ta)
         self._t_prev_ns = now
         stamp = now + self.stamp_offset
-        M.set_time(self._clock_msg.clock, stamp)
-        self.clock_pub.publish(self._clock_msg)
+        self.clock_pub.publish(R.encode_clock(stamp))
         self.state_pub.publish(self._state_msg.encode(stamp, self.x))
         # which sample each output in force answers and when it came: the loop delays
         self.inputs_pub.publish(self._inputs_msg.encode(stamp, self._in_force))

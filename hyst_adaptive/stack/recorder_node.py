@@ -29,10 +29,11 @@ which the launcher stops the run. A run that cannot be recorded is not worth con
 """
 from __future__ import annotations
 
+import collections
 import errno
 import json
 import os
-import queue
+import struct
 import sys
 import threading
 import time
@@ -53,6 +54,11 @@ from hyst_adaptive.record.writer import WRITE_FAILED
 
 __all__ = ["RecorderNode", "main", "WRITE_FAILED"]
 
+#: the writer thread takes what the callbacks queued this often [s]: a callback only appends to
+#: a deque, never wakes the thread (a queue.put per message woke it 8 times a sample, two
+#: context switches and a GIL hand-over each: ~45 us of CPU per sample, measured)
+BATCH_PERIOD = 0.005
+_STAMP_LE, _STAMP_BE = struct.Struct("<iI"), struct.Struct(">iI")
 
 
 class RecorderNode(StackNode):
@@ -127,8 +133,8 @@ class RecorderNode(StackNode):
         self._q = None
         self._thread = None
         if self.writer_thread:
-            self._q = queue.SimpleQueue()
-            self._qsize = self._q.qsize
+            self._q = collections.deque()
+            self._wake = threading.Event()     # stop or drain now (never set per message)
             self._thread = threading.Thread(target=self._write_loop, name="mcap_writer",
                                             daemon=True)
             self._thread.start()
@@ -175,21 +181,24 @@ class RecorderNode(StackNode):
         self._synced_ns = self._last_ns
 
     def _write_loop(self) -> None:
-        get, write = self._q.get, self.writer.write_raw
+        q, write, wake = self._q, self.writer.write_raw, self._wake
+        popleft = q.popleft
         period, delay = self.flush_period, self.write_delay
         last_flush = time.monotonic()
         pending = 0
+        item = False
         while not self._abort:
+            if not q:
+                wake.wait(BATCH_PERIOD)
+                wake.clear()
             try:
-                item = get(timeout=period) if period > 0 else get()
-            except queue.Empty:
-                item = False
-            if item is None:
-                return
-            try:
-                if item is not False and item[0] is None:          # a metadata record
-                    self.writer.add_metadata(item[1], item[2])
-                elif item is not False:
+                while q and not self._abort:       # everything queued since the last batch
+                    item = popleft()
+                    if item is None:
+                        return
+                    if item[0] is None:            # a metadata record
+                        self.writer.add_metadata(item[1], item[2])
+                        continue
                     if delay:
                         time.sleep(delay)
                     write(*item)
@@ -229,15 +238,17 @@ class RecorderNode(StackNode):
                         self._write_error = (exc, item[3])
                         self._check_done()
         else:
-            put, qsize, limit = self._q.put, self._qsize, self.queue_limit
+            q, put, limit = self._q, self._q.append, self.queue_limit
 
             def write(*item):
-                if qsize() < limit:
+                if len(q) < limit:
                     put(item)
                 else:
                     self._drop(item[0])
         counts = self.counts
         lockstep = self.lockstep
+        if lockstep and count and self._q is not None:
+            return self._step_cb(topic, datatype)
 
         def cb(data: bytes) -> None:
             if self.complete:
@@ -254,6 +265,27 @@ class RecorderNode(StackNode):
                     self._check_done()
             elif event:
                 self.events += 1
+        return cb
+
+    def _step_cb(self, topic: str, datatype: str):
+        """The lockstep per-sample topics (8 messages a sample with m = 2): ``cb`` above in one
+        call, the stamp (``record.cdr_stamp_ns``) unpacked here."""
+        q, put, limit, counts = self._q, self._q.append, self.queue_limit, self.counts
+        check_done = topic == R.TOPIC_ESTIMATES
+
+        def cb(data: bytes) -> None:
+            if self.complete:
+                return
+            sec, nsec = (_STAMP_LE if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
+            stamp = sec * 1_000_000_000 + nsec
+            self.received += 1
+            if len(q) < limit:
+                put((topic, datatype, data, stamp, stamp))
+            else:
+                self._drop(topic)
+            counts[topic] += 1
+            if check_done:
+                self._check_done()
         return cb
 
     def _on_diagnostics(self, data: bytes) -> None:
@@ -282,7 +314,7 @@ class RecorderNode(StackNode):
         if not self.lockstep:
             run = {"epoch_ns": self.epoch_ns, "stamps": self.stamps}
             if self._q is not None:
-                self._q.put((None, R.RUN_METADATA_NAME, run, 0, 0))
+                self._q.append((None, R.RUN_METADATA_NAME, run, 0, 0))
             else:
                 self.writer.add_metadata(R.RUN_METADATA_NAME, run)
 
@@ -371,17 +403,15 @@ class RecorderNode(StackNode):
         it; what it could not write by then is dropped and counted (lost, after a failed
         write: see _write_failed)."""
         if self._thread is not None:
-            self._q.put(None)
+            self._q.append(None)
+            self._wake.set()
             self._thread.join(timeout=self.close_timeout)
             if self._thread.is_alive():
                 self._abort = True
                 self._thread.join()
             self._thread = None
-            while True:
-                try:
-                    item = self._q.get_nowait()
-                except queue.Empty:
-                    break
+            while self._q:
+                item = self._q.popleft()
                 if item and self._write_error is None:
                     self._drop(item[0])
 
@@ -468,7 +498,7 @@ class RecorderNode(StackNode):
         if self.failure is not None:
             v.update(messages=self.writer.synced_count, lost=self.lost)
         if self._q is not None:
-            v["queued"] = self._qsize()
+            v["queued"] = len(self._q)
         return v
 
 

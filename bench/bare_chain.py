@@ -90,7 +90,8 @@ def make_nodes(role: str, m: int, context, steps: int):
         n = Node("bare_plant", context=context)
         clk = n.create_publisher(Clock, TOPIC_CLOCK, q)
         st = n.create_publisher(JointState, TOPIC_STATE, q)
-        state = {"k": 0, "got": 0, "t0": None, "t1": None}
+        state = {"k": 0, "got": 0, "t0": None, "t1": None, "warm": False}
+        answered = set()               # warm-up: the topics that answered a sample
 
         def step():
             clk.publish(clock)
@@ -106,10 +107,19 @@ def make_nodes(role: str, m: int, context, steps: int):
                 state["t1"] = time.perf_counter()
                 return
             step()
-        for t in [TOPIC_COMMAND, TOPIC_ESTIMATES] + [actuator_topic(i) for i in range(1, m + 1)]:
-            n.create_subscription(JointState, t, back, q, raw=True)
+        def answer(topic):
+            def cb(data):
+                if state["warm"]:
+                    answered.add(topic)
+                else:
+                    back(data)
+            return cb
+        answers = [TOPIC_COMMAND, TOPIC_ESTIMATES] + [actuator_topic(i) for i in range(1, m + 1)]
+        for t in answers:
+            n.create_subscription(JointState, t, answer(t), q, raw=True)
         n.bare_state = state
         n.bare_start = step
+        n.bare_answered = lambda: len(answered) == len(answers)
         n.bare_ready = lambda: (st.get_subscription_count() >= 2
                                 and clk.get_subscription_count() >= 2
                                 and all(s.get_publisher_count() >= 1 for s in n.subscriptions))
@@ -148,9 +158,19 @@ def run_measured(steps: int, m: int, processes: bool, timeout: float = 120.0) ->
         end = time.monotonic() + timeout
         while not plant.bare_ready() and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
-        for _ in range(20):                      # let late matches settle
-            ex.spin_once(timeout_sec=0.01)
+        # the graph shows this process's matches only: until a sample has come back on every
+        # topic the chain waits for, one of its hops may not be matched yet (its first message
+        # lost, the chain stalled); so send samples, not timed, until one has
         state = plant.bare_state
+        state["warm"] = True
+        while not plant.bare_answered() and time.monotonic() < end:
+            plant.bare_start()
+            for _ in range(10):
+                ex.spin_once(timeout_sec=0.02)
+        quiet = time.monotonic() + 0.3            # late answers to the warm-up samples
+        while time.monotonic() < quiet:
+            ex.spin_once(timeout_sec=0.02)
+        state["warm"] = False
         pids = ({"plant": os.getpid()} | {r: p.pid for r, p in zip(served, children)}
                 if processes else {"composed": os.getpid()})
         cpu0 = {r: cpu_seconds(p) for r, p in pids.items()}

@@ -89,10 +89,7 @@ class ActuatorNode(StackNode):
         return self.cmd_in.horizon
 
     def missing(self) -> list[str]:
-        miss = self.cmd_in.missing()
-        if self.out_pub.get_subscription_count() < 1:
-            miss.append(f"subscriber of {R.actuator_topic(self.index)}")
-        return miss
+        return self.cmd_in.missing() + self.readers_missing(self.out_pub, 1)   # the plant
 
     def on_plan(self, plan: FaultPlan) -> None:
         self.plan = plan

@@ -98,6 +98,11 @@ class StackNode(Node):
         self.startup_timeout = declare(
             self, "startup_timeout", 30.0, "Seconds to wait for the other nodes of the stack "
             "before reporting an error (the plant then exits with status 3).", lo=0.5, hi=3600.0)
+        self.require_recorder = declare(
+            self, "require_recorder", True, "A recorder_node is part of the stack: the plant "
+            "starts the run only once it is ready, and every node's per-sample publishers "
+            "first wait until they have matched its subscription (none of the first samples "
+            "lost). false for a stack run by hand without a recorder.", read_only=True)
         self.diagnostics_period = declare(
             self, "diagnostics_period", 1.0, "Seconds between /diagnostics reports while running "
             "(changes of state are reported at once).", lo=0.05, hi=60.0)
@@ -247,6 +252,22 @@ class StackNode(Node):
     # added to the table follows the namespace without code of its own
     def create_publisher(self, msg_type, topic, *args, **kw):
         return super().create_publisher(msg_type, self.stack_topic(topic), *args, **kw)
+
+    def readers_missing(self, pub, need: int) -> list[str]:
+        """What a per-sample publisher still waits for: ``need`` matched subscriptions, the
+        recorder's among the subscriptions the graph shows (``require_recorder``), and every
+        subscription the graph shows matched by this writer (``get_subscription_count`` is the
+        writer's own match count). A count alone can be met by other readers (the plant reads
+        the estimates too): a recorder then missed a run's first samples."""
+        topic = pub.topic_name
+        matched = pub.get_subscription_count()
+        graph = self.get_subscriptions_info_by_topic(topic)
+        miss = [f"{need} subscriber(s) of {topic}"] if matched < need else []
+        if self.require_recorder and not any(i.node_name == "recorder" for i in graph):
+            miss.append(f"the recorder's subscription to {topic}")
+        elif matched < len(graph):
+            miss.append(f"{len(graph) - matched} subscriber(s) of {topic} to match")
+        return miss
 
     def create_subscription(self, msg_type, topic, *args, **kw):
         return super().create_subscription(msg_type, self.stack_topic(topic), *args, **kw)

@@ -73,11 +73,11 @@ class ControllerNode(StackNode):
 
     def missing(self) -> list[str]:
         miss = []
-        need = self.m + (1 if self.lockstep else 0)        # the actuators (+ the plant)
-        if self.cmd_pub.get_subscription_count() < need:
-            miss.append(f"{need} subscribers of {R.TOPIC_COMMAND}")
-        if self.lockstep and self.est_pub.get_subscription_count() < 1:
-            miss.append(f"subscriber of {R.TOPIC_ESTIMATES}")
+        # the actuators (+ the plant in lockstep: it waits for the command and the estimates)
+        miss += self.readers_missing(self.cmd_pub, self.m + (1 if self.lockstep else 0))
+        miss += self.readers_missing(self.est_pub, 1 if self.lockstep else 0)
+        for pub in (self.ref_pub, self.z_pub, self.act_pub):
+            miss += self.readers_missing(pub, 0)
         return self.state_in.missing() + miss
 
     def _on_sample(self, ns: int, t: float, h: float, x, state: str) -> None:

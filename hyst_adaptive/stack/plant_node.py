@@ -51,9 +51,6 @@ class PlantNode(StackNode):
         self.real_time_factor = declare(
             self, "real_time_factor", 0.0, "Lockstep pacing: sim seconds per wall second "
             "(1.0 = real time); 0 runs as fast as possible.", lo=0.0, hi=1000.0)
-        self.require_recorder = declare(
-            self, "require_recorder", True, "Start the run only once recorder_node is ready.",
-            read_only=True)
         self.start_lead = declare(
             self, "start_lead", 0.2, "Realtime: seconds between the start barrier and t = 0 "
             "(lets every node arm its timer).", read_only=True, lo=0.0, hi=10.0)
@@ -132,6 +129,8 @@ class PlantNode(StackNode):
             v = M.values_of(st)
             if v.get("state") in ("ready", "running"):
                 self._ready_roles.add(st.hardware_id)
+            elif v.get("state") == "waiting":          # it lost a match again: not ready
+                self._ready_roles.discard(st.hardware_id)
 
     def _watch_controller(self, msg: DiagnosticArray) -> None:
         """During the run: the controller's blow-up verdict (its NaN/inf command is refused
@@ -156,9 +155,10 @@ class PlantNode(StackNode):
             return
 
     def missing(self) -> list[str]:
-        miss = []
-        if self.state_pub.get_subscription_count() < 1:
-            miss.append(f"subscriber of {TOPIC_STATE}")
+        miss = self.readers_missing(self.state_pub, 1)
+        miss += self.readers_missing(self.clock_pub, 0)
+        if not self.lockstep:
+            miss += self.readers_missing(self.inputs_pub, 0)
         for i, s in enumerate(self.out_subs):
             if s.get_publisher_count() < 1:
                 miss.append(f"publisher of {actuator_topic(i + 1)}")

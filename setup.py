@@ -19,7 +19,7 @@ setup(
     ],
     # Versions are pinned in requirements.txt only.
     install_requires=["numpy", "sympy", "PyYAML", "matplotlib", "mcap", "mcap-ros2-support",
-                      "rosbags", "foxglove-sdk"],
+                      "rosbags", "foxglove-sdk", "dask[distributed]", "distributed", "pyarrow"],
     zip_safe=True,
     maintainer="hyst_adaptive developers",
     maintainer_email="hyst-adaptive@example.invalid",

@@ -1,6 +1,7 @@
 """The package's layers, checked from the source (no import is executed).
 
-core/ (the math) <- record/ (the format) <- analysis/ <- stack/ (everything rclpy) <- cli/:
+core/ (the math) <- record/ (the format) <- analysis/ <- campaign/ (batch runs, no rclpy) <-
+stack/ (everything rclpy) <- cli/:
 a module imports only from its own layer and the layers below it, nothing outside stack/
 imports rclpy or a ROS message package, no module takes another module's private names, and
 no two modules import each other, directly or around a circle. docs/development.md explains the
@@ -14,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "hyst_adaptive"
-ORDER = ["core", "record", "analysis", "stack", "cli"]
+ORDER = ["core", "record", "analysis", "campaign", "stack", "cli"]
 ROS = {"rclpy", "rcl_interfaces", "std_msgs", "sensor_msgs", "diagnostic_msgs",
        "builtin_interfaces", "rosgraph_msgs", "std_srvs", "rosidl_runtime_py"}
 
@@ -63,7 +64,7 @@ def _target(module: str, names: list[str]) -> list[str]:
 
 def test_every_module_is_in_a_layer():
     stray = [m for m, p in MODULES.items() if m != "hyst_adaptive" and _layer(m) is None]
-    assert stray == [], f"modules outside core/record/analysis/stack/cli: {stray}"
+    assert stray == [], f"modules outside core/record/analysis/campaign/stack/cli: {stray}"
 
 
 @pytest.mark.parametrize("module", sorted(m for m in MODULES if _layer(m)))

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from hyst_adaptive.cli import analysis as cli_analysis
+from hyst_adaptive.cli import campaign as cli_campaign
 from hyst_adaptive.cli import stack as cli_stack
 
 __all__ = ["main"]
@@ -292,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     # imports its layer only inside the commands, so `simulate` starts without rclpy
     cli_stack.register(sub, add_command)
     cli_analysis.register(sub, add_command)
+    cli_campaign.register(sub, add_command)
     return p
 
 
@@ -346,6 +348,7 @@ def _guard_pipes() -> None:
 
 def main(argv=None) -> int:
     _guard_pipes()
+    argv = cli_campaign.normalize_argv(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     from hyst_adaptive.core.config import ConfigError
     from hyst_adaptive.record import RecordingError

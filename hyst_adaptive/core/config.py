@@ -714,6 +714,32 @@ def check_h_n(plant: "PlantConfig", ctrl: "ControllerConfig", reference_expr,
     return out
 
 
+#: results of check_h_n by its inputs: a campaign validates thousands of scenarios that differ
+#: only in fields the check does not read (it samples a 20000-point grid, ~15 ms each)
+_H_N_CHECKS: dict = {}
+_H_N_CACHE_SIZE = 256
+
+
+def _check_h_n_cached(plant: "PlantConfig", ctrl: "ControllerConfig", reference_expr,
+                      duration: float) -> list[str]:
+    """check_h_n, memoised on everything it reads (a refusal is raised again each time)."""
+    key = (plant.n, tuple(plant.beta_expr), plant.delta_expr, tuple(plant.x0),
+           str(ctrl.h_n) if not isinstance(ctrl.h_n, dict) else "auto", ctrl.h_n_expr,
+           ctrl.b_bounds, ctrl.state_range, reference_expr, float(duration))
+    hit = _H_N_CHECKS.get(key)
+    if hit is None:
+        try:
+            hit = ("ok", check_h_n(plant, ctrl, reference_expr, duration))
+        except ConfigError as exc:
+            hit = ("error", str(exc))
+        if len(_H_N_CHECKS) >= _H_N_CACHE_SIZE:
+            _H_N_CHECKS.pop(next(iter(_H_N_CHECKS)))
+        _H_N_CHECKS[key] = hit
+    if hit[0] == "error":
+        raise ConfigError(hit[1])
+    return list(hit[1])
+
+
 def _ideal_kappas(scenario: "Scenario"):
     """(t_from, kappa of eq. 32) for each interval between the scheduled failures."""
     m = scenario.m
@@ -740,7 +766,7 @@ def paper_checks(scenario: "Scenario") -> list[str]:
     """Warnings about assumptions of the paper the scenario's true values break (the run is still
     allowed: that is how robustness is studied), and the h_n check (see check_h_n)."""
     plant, ctrl = scenario.plant, scenario.controller
-    out = check_h_n(plant, ctrl, scenario.reference_expr, scenario.simulation.duration)
+    out = _check_h_n_cached(plant, ctrl, scenario.reference_expr, scenario.simulation.duration)
     for i, (bi, lo, hi) in enumerate(zip(plant.b, ctrl.b_min, ctrl.b_max)):
         if not lo <= bi <= hi:
             out.append(f"plant.b[{i}]: the true b_{i + 1} = {bi:g} is outside [b_{i + 1}min, "

@@ -29,7 +29,7 @@ __all__ = ["Axis", "CampaignSpec", "load_campaign", "parse_path", "get_path", "s
 #: a campaign larger than this is refused (the spec, its rows and the summary live in memory)
 MAX_ROWS = 1_000_000
 #: runs per batch (the unit of work and of resume); measured in docs/results.md
-DEFAULT_BATCH_SIZE = 64
+DEFAULT_BATCH_SIZE = 256
 COMBINE_MODES = ("product", "zip")
 SPEC_FIELDS = {"name", "description", "scenario", "axes", "combine", "samples", "seed",
                "batch_size", "set", "band"}
@@ -109,11 +109,13 @@ def get_path(d: dict, tokens, path: str = "", where: str = "path"):
     return _walk(d, tokens, path or _describe(tokens), where)[tokens[-1]]
 
 
-def set_path(d: dict, tokens, value, path: str = "", where: str = "path") -> None:
-    """Set the field at ``tokens`` in ``d`` (which must exist in the resolved scenario)."""
+def set_path(d: dict, tokens, value, path: str = "", where: str = "path",
+             whole: bool = False) -> None:
+    """Set the field at ``tokens`` in ``d`` (which must exist in the resolved scenario); an
+    axis sets one value, ``set`` (``whole``) may also replace a list or a section."""
     holder = _walk(d, tokens, path or _describe(tokens), where)
     old = holder[tokens[-1]]
-    if isinstance(old, (dict, list)):
+    if isinstance(old, (dict, list)) and not whole:
         raise ConfigError(f"{where}: path {path!r} is a whole {type(old).__name__}; an axis sets "
                           f"one number (e.g. {path}[0] or {path}.<field>)")
     holder[tokens[-1]] = value
@@ -264,7 +266,13 @@ class CampaignSpec:
         # every path must exist in the resolved base scenario
         base = copy.deepcopy(self.scenario)
         for path, value in self.set.items():
-            set_path(base, parse_path(path, f"set.{path}"), value, path, f"set.{path}")
+            set_path(base, parse_path(path, f"set.{path}"), copy.deepcopy(value), path,
+                     f"set.{path}", whole=True)
+        try:
+            Scenario.from_dict(base)
+        except ConfigError as exc:
+            raise ConfigError(f"set: the base scenario with these changes is refused: {exc}"
+                              ) from None
         for a in self.axes:
             get_path(base, a.tokens, a.path, f"axes[{a.index}] ({a.name})")
             set_path(copy.deepcopy(base), a.tokens, 0.0, a.path, f"axes[{a.index}] ({a.name})")

@@ -170,7 +170,7 @@ def register(sub, add_command) -> None:
                    help="local execution (default: serial for 1 worker, dask LocalCluster for "
                         "more; pool = concurrent.futures.ProcessPoolExecutor)")
     r.add_argument("--batch-size", type=int, metavar="B",
-                   help="runs per batch (default: the spec's batch_size, 64 unless set)")
+                   help="runs per batch (default: the spec's batch_size, 256 unless set)")
     r.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="give up connecting to --scheduler after S seconds (default 10)")
     r.add_argument("--report", metavar="FILE", help="HTML report (default DIR/report.html)")

@@ -1,0 +1,399 @@
+"""Fault campaigns (docs/campaigns.md): the spec and its refusals, the batch engine against
+``simulate`` row by row, the results directory (parquet parts, resume, a full disk), the summary,
+the boundary, maps and the CLI.
+
+The engine's rows are compared with ``row_from_simulation(simulate(scenario))``, which computes
+every number through the analysis layer (summarize, fault_report): metrics to 1e-6 relative on
+bounded runs, verdicts and fault times identical. Runs are shortened (the campaigns' own
+durations are in bench/campaign.py and docs/results.md)."""
+from __future__ import annotations
+
+import copy
+import errno
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hyst_adaptive.campaign import results as results_mod
+from hyst_adaptive.campaign.engine import row_from_simulation, run_batch, structure_key
+from hyst_adaptive.campaign.results import (boundary, campaign_summary, column,
+                                            format_campaign_summary, plot_map, read_results)
+from hyst_adaptive.campaign.runner import plan_batches, run_campaign
+from hyst_adaptive.campaign.spec import CampaignSpec, load_campaign, parse_path
+from hyst_adaptive.cli.app import main
+from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario
+from hyst_adaptive.core.simulator import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config"
+RTOL = 1e-6
+#: columns that hold the verdicts and event times: identical, not within a tolerance
+EXACT = ("bounded", "tracks", "exit_status", "complete", "growing")
+
+
+def _spec(scenario="paper_stuck.yaml", axes=None, **kw) -> CampaignSpec:
+    d = {"scenario": str(CONFIG / scenario),
+         "axes": axes if axes is not None else [{"path": "faults[0].stuck", "name": "u_stuck", "values": [-6.0, 4.5]},
+                          {"path": "faults[0].time", "name": "t_f", "values": [1.0, 2.5]}],
+         "set": {"simulation.duration": 5.0}}
+    d.update(kw)
+    return CampaignSpec.from_dict(d)
+
+
+def same_tables(a, b, drop=()) -> bool:
+    """Equal column by column, NaN equal to NaN (pyarrow's equals does not say so)."""
+    names = [n for n in a.schema.names if n not in drop]
+    if names != [n for n in b.schema.names if n not in drop] or a.num_rows != b.num_rows:
+        return False
+    for n in names:
+        for x, y in zip(a.column(n).to_pylist(), b.column(n).to_pylist()):
+            if not (x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x)
+                               and math.isnan(y))):
+                return False
+    return True
+
+
+def assert_rows_equal(got: dict, want: dict, where: str = ""):
+    """Engine row vs the simulate row: verdicts exact, numbers to RTOL on bounded runs."""
+    for k in EXACT:
+        assert got[k] == want[k], f"{where}{k}: engine {got[k]!r}, simulate {want[k]!r}"
+    for k, v in want.items():
+        if k in EXACT or k in ("engine", "batch_wall_s"):
+            continue
+        g = got[k]
+        if not want["bounded"] and k not in ("diverged_at",) and not k.startswith("fault"):
+            continue                       # a diverged run's numbers are not compared
+        if isinstance(v, float) and math.isnan(v):
+            assert isinstance(g, float) and math.isnan(g), f"{where}{k}: {g!r}, simulate NaN"
+            continue
+        np.testing.assert_allclose(g, v, rtol=RTOL, atol=1e-12, err_msg=f"{where}{k}")
+
+
+# ----------------------------------------------------------------------------- spec
+@pytest.mark.parametrize("path, tokens", [
+    ("faults[1].stuck", ["faults", 1, "stuck"]),
+    ("plant.theta[0]", ["plant", "theta", 0]),
+    ("controller.robust.dead_zone", ["controller", "robust", "dead_zone"]),
+    ("communication.faults[0].delay", ["communication", "faults", 0, "delay"]),
+])
+def test_paths_parse(path, tokens):
+    assert parse_path(path, "axes[0].path") == tokens
+
+
+@pytest.mark.parametrize("path, match", [
+    ("plant.thta[0]", r"axes\[0\] \(plant.thta\[0\]\): path 'plant.thta\[0\]': plant has no field 'thta'"),
+    ("faults[3].stuck", r"axes\[0\].*index \[3\] is out of range \(faults has 1 entries\)"),
+    ("plant..theta", r"axes\[0\].path: cannot parse path"),
+    ("plant.theta", r"axes\[0\].*is a whole list"),
+    ("faults[0].rho", r"axes\[0\].*faults\[0\] has no field 'rho'"),
+])
+def test_unknown_or_bad_axis_path_is_refused(path, match):
+    with pytest.raises(ConfigError, match=match):
+        _spec(axes=[{"path": path, "values": [0.5]}])
+
+
+def test_grid_random_product_zip_rows():
+    sp = _spec(axes=[{"path": "faults[0].stuck", "name": "u", "grid": {"start": -1, "stop": 1,
+                                                                        "num": 3}},
+                     {"path": "plant.theta[0]", "name": "th", "random": {"low": 1, "high": 3}}],
+               samples=4, seed=7)
+    rows = sp.rows()
+    assert len(rows) == sp.row_count() == 12
+    assert [r["u"] for r in rows[:5]] == [-1.0, -1.0, -1.0, -1.0, 0.0]
+    th = [r["th"] for r in rows]
+    assert th[:4] == th[4:8] == th[8:]                 # the same draws for every grid cell
+    assert all(1 <= v <= 3 for v in th)
+    assert sp.rows() == rows                           # seeded
+    z = _spec(axes=[{"path": "faults[0].stuck", "values": [1.0, 2.0]},
+                    {"path": "faults[0].time", "values": [3.0, 4.0]}], combine="zip")
+    assert z.rows() == [{"faults[0].stuck": 1.0, "faults[0].time": 3.0},
+                        {"faults[0].stuck": 2.0, "faults[0].time": 4.0}]
+    with pytest.raises(ConfigError, match="combine: zip needs axes of one length"):
+        _spec(axes=[{"path": "faults[0].stuck", "values": [1.0, 2.0]},
+                    {"path": "faults[0].time", "values": [3.0]}], combine="zip")
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"axes": []}, "axes: a campaign needs at least one axis"),
+    ({"combine": "cross"}, "combine: must be one of product, zip"),
+    ({"batch_size": 0}, "batch_size: must be an integer >= 1"),
+    ({"samples": 3}, "samples: only random axes are drawn"),
+    ({"frobnicate": 1}, "campaign: unknown field"),
+    ({"axes": [{"path": "plant.theta[0]", "random": {"low": 2, "high": 1}}], "samples": 2},
+     r"axes\[0\].random: low = 2 must be below high = 1"),
+    ({"axes": [{"path": "plant.theta[0]", "values": ["a"]}]},
+     r"axes\[0\].values\[0\]: must be a number"),
+    ({"set": {"simulation.durtion": 3}}, "set.simulation.durtion.*no field 'durtion'"),
+])
+def test_bad_spec_fields_are_named(changes, match):
+    with pytest.raises(ConfigError, match=match):
+        _spec(**changes)
+
+
+def test_a_row_the_scenario_rules_refuse_names_row_axis_and_field():
+    # rho = 1.5 is outside [0, 1] (eq. 4)
+    sp = _spec("third_order.yaml", axes=[{"path": "faults[1].rho", "name": "rho_1",
+                                          "values": [0.5, 1.5]}])
+    with pytest.raises(ConfigError, match=r"row 1 \(rho_1 = 1.5\): faults\[1\]: .*rho = 1.5 "
+                                          r"is outside \[0, 1\]"):
+        plan_batches(sp)
+    # every actuator stuck (Assumption 1: at most m - 1)
+    sp = _spec(axes=[{"path": "faults[1].rho", "name": "rho_a1", "values": [0.5, 0.0]}],
+               set={"faults": [{"actuator": 2, "time": 2.0, "stuck": 4.5},
+                               {"actuator": 1, "time": 3.0, "rho": 0.5}]})
+    with pytest.raises(ConfigError, match=r"row 1 \(rho_a1 = 0\): faults: 2 of 2 actuators fail "
+                                          r"totally"):
+        plan_batches(sp)
+
+
+def test_cli_refuses_a_bad_spec_before_anything_runs(tmp_path, capsys):
+    spec = tmp_path / "bad.yaml"
+    spec.write_text(f"scenario: {CONFIG / 'third_order.yaml'}\naxes:\n"
+                    "  - {path: 'faults[1].rho', values: [0.5, 1.5]}\n")
+    out = tmp_path / "out"
+    assert main(["campaign", str(spec), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "row 1 (faults[1].rho = 1.5)" in err and "rho = 1.5 is outside [0, 1]" in err
+    assert not (out / "parts").exists() or not any((out / "parts").iterdir())
+    spec.write_text(f"scenario: {CONFIG / 'third_order.yaml'}\naxes:\n"
+                    "  - {path: 'plant.thta[0]', values: [0.5]}\n")
+    assert main(["campaign", str(spec), "--out", str(out), "--quiet"]) == 2
+    assert "plant has no field 'thta'" in capsys.readouterr().err
+
+
+def test_shipped_specs_load():
+    paper = load_campaign(CONFIG / "campaign_paper.yaml")
+    assert paper.row_count() == 441
+    assert {r["u_stuck"] for r in paper.rows()} == set(np.linspace(-8, 8, 21).tolist())
+    third = load_campaign(CONFIG / "campaign_third_order.yaml")
+    assert third.row_count() == 9 * 10 * 4
+    _rows, batches = plan_batches(third)
+    assert sum(len(b.rows) for b in batches) == 360 and len({b.key for b in batches}) == 1
+
+
+# ----------------------------------------------------------------------------- engine == simulate
+def _variant_scenarios():
+    """Rows of every shipped structure and the robust options, drawn at random."""
+    rng = np.random.default_rng(14)
+    out = []
+    base = load_scenario(CONFIG / "paper_stuck.yaml").to_dict()
+    for _ in range(4):
+        d = copy.deepcopy(base)
+        d["simulation"]["duration"] = 6.0
+        d["faults"][0].update(stuck=float(rng.uniform(-8, 8)), time=float(rng.uniform(0.5, 4)))
+        d["plant"]["theta"][0] = float(rng.uniform(1.0, 3.0))
+        out.append(("paper_stuck", d))
+    third = load_scenario(CONFIG / "third_order.yaml").to_dict()
+    for _ in range(3):
+        d = copy.deepcopy(third)
+        d["simulation"]["duration"] = 12.0
+        d["faults"][1]["rho"] = float(rng.uniform(0.05, 0.95))
+        d["plant"]["b"] = [float(v) for v in rng.uniform(0.5, 1.5, 3)]
+        d["plant"]["theta"][0] = float(rng.uniform(-1, 3))
+        out.append(("third_order", d))
+    d = load_scenario(CONFIG / "paper_stuck_sign.yaml").to_dict()
+    d["simulation"]["duration"] = 4.0
+    out.append(("paper_stuck_sign", d))
+    d = load_scenario(CONFIG / "second_order.yaml").to_dict()
+    d["simulation"]["duration"] = 5.0
+    d["controller"]["robust"].update(dead_zone_on="per_law", sigma=0.01, kappa_max=3.0,
+                                     sigma_switch={"sigma0": 0.5, "theta_radius": 0.5,
+                                                   "kappa_radius": 0.8, "D_radius": 0.2})
+    d["controller"]["sign"] = {"mode": "sat", "epsilon": 0.03}
+    out.append(("second_order_robust", d))
+    d = copy.deepcopy(d)
+    d["controller"]["robust"]["dead_zone_on"] = "z_n"
+    d["controller"]["Gamma_kappa"] = [[1.0, 0.2, 0.0], [0.2, 1.0, 0.0], [0.0, 0.0, 0.5]]
+    d["controller"]["robust"]["kappa_bounds"] = None      # a box needs a diagonal gain
+    out.append(("second_order_z_n", d))
+    # diverges: a destabilising gain in the boundary layer (dt = 5 ms, narrow layer)
+    d = copy.deepcopy(base)
+    d["simulation"].update(dt=0.005, duration=10.0)
+    d["controller"]["sign"]["epsilon"] = 0.0005
+    d["controller"]["K"] = [150.0]
+    out.append(("paper_stuck_unstable", d))
+    # links: the per-run fallback through simulate
+    d = load_scenario(CONFIG / "paper_stuck_links.yaml").to_dict()
+    d["simulation"]["duration"] = 4.0
+    out.append(("paper_stuck_links", d))
+    return out
+
+
+VARIANTS = _variant_scenarios()
+
+
+@pytest.fixture(scope="module")
+def engine_rows():
+    scs = []
+    for name, d in VARIANTS:
+        try:
+            scs.append(Scenario.from_dict(d))
+        except ConfigError as exc:           # the variant itself must be valid
+            raise AssertionError(f"{name}: {exc}")
+    return scs, run_batch(scs)
+
+
+@pytest.mark.parametrize("k", range(len(VARIANTS)), ids=[f"{i}-{v[0]}" for i, v in
+                                                         enumerate(VARIANTS)])
+def test_engine_equals_simulate(engine_rows, k):
+    scs, rows = engine_rows
+    want = row_from_simulation(simulate(scs[k]))
+    assert_rows_equal(rows[k], want, f"{VARIANTS[k][0]}: ")
+    assert rows[k]["engine"] == ("simulate" if scs[k].comm.faults else "batch")
+
+
+def test_variants_cover_verdicts_and_options(engine_rows):
+    scs, rows = engine_rows
+    assert any(not r["bounded"] for r in rows), "no diverging variant"
+    assert any(r["tracks"] for r in rows)
+    assert any(r["frozen_share_theta"] > 0 for r in rows)
+    keys = {structure_key(sc) for sc in scs}
+    assert len(keys) >= 6
+
+
+def test_fault_after_the_end_and_no_fault():
+    d = load_scenario(CONFIG / "third_order.yaml").to_dict()
+    d["simulation"]["duration"] = 3.0
+    a = copy.deepcopy(d)
+    a["faults"] = []
+    b = copy.deepcopy(d)
+    b["faults"][1]["time"] = 50.0                      # never takes effect
+    b["faults"][0]["time"] = 0.0001                    # activates at the first t_k >= t_f
+    scs = [Scenario.from_dict(a), Scenario.from_dict(b)]
+    rows = run_batch(scs)
+    for sc, r in zip(scs, rows):
+        assert_rows_equal(r, row_from_simulation(simulate(sc)))
+    assert math.isnan(rows[1]["fault1_t"]) and rows[1]["fault0_t"] == pytest.approx(0.001)
+
+
+# ----------------------------------------------------------------------------- results directory
+def test_campaign_directory_parquet_summary_and_resume(tmp_path):
+    sp = _spec(batch_size=3)
+    out = tmp_path / "c"
+    doc = run_campaign(sp, out, progress=False)
+    t = doc.pop("table")
+    assert t.num_rows == 4 and column(t, "row").tolist() == [0, 1, 2, 3]
+    assert sorted(p.name for p in (out / "parts").iterdir()) == ["batch-000000.parquet",
+                                                                  "batch-000001.parquet"]
+    stored = json.loads((out / "campaign.json").read_text())
+    assert stored["status"] == "complete" and stored["rows"] == 4
+    assert stored["versions"]["pyarrow"] and stored["timing"]["run_s"] > 0
+    back = read_results(out)
+    assert same_tables(back, t)
+    # every row equals its simulate run
+    rows = sp.rows()
+    for i in (0, 3):
+        want = row_from_simulation(simulate(sp.row_scenario(rows[i], i)))
+        got = {k: (v if not isinstance(v, float) or not math.isnan(v) else float("nan"))
+               for k, v in zip(t.schema.names, [c[i].as_py() for c in t.columns])}
+        got = {k: (float("nan") if v is None and isinstance(want.get(k), float) else v)
+               for k, v in got.items()}
+        assert_rows_equal(got, want, f"row {i}: ")
+    s = campaign_summary(t, stored)
+    text = format_campaign_summary(s, stored)
+    assert f"bounded        : {s['bounded']}/4" in text and "boundary" in text
+    # another campaign into the same directory is refused; --resume with a changed spec too
+    with pytest.raises(ConfigError, match="already holds a campaign"):
+        run_campaign(sp, out, progress=False)
+    with pytest.raises(ConfigError, match="--resume: the spec differs"):
+        run_campaign(_spec(batch_size=2), out, resume=True, progress=False)
+    # resume after losing a part: only that batch runs again, the table is the same
+    (out / "parts" / "batch-000001.parquet").unlink()
+    ran = []
+    doc2 = run_campaign(sp, out, resume=True, progress=False, on_batch=ran.append)
+    assert ran == [1]
+    assert same_tables(doc2.pop("table"), t, drop=("batch_wall_s",))
+
+
+def test_full_disk_keeps_finished_batches_then_resume(tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+    sp = _spec(batch_size=1)
+    out = tmp_path / "c"
+    real = pq.write_table
+    calls = []
+
+    def filling(table, where, *a, **kw):
+        calls.append(where)
+        if len(calls) == 2:                             # the disk fills during the 2nd batch
+            Path(where).write_bytes(b"PAR1 half")
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(table, where, *a, **kw)
+    monkeypatch.setattr(pq, "write_table", filling)
+    with pytest.raises(results_mod.CampaignWriteError, match=r"cannot write batch 1 .*no space "
+                                                              r"left on device.*--resume"):
+        run_campaign(sp, out, progress=False)
+    parts = sorted(p.name for p in (out / "parts").iterdir())
+    assert parts == ["batch-000000.parquet"]           # finished kept, no temporary left
+    assert json.loads((out / "campaign.json").read_text())["status"] == "failed"
+    monkeypatch.setattr(pq, "write_table", real)
+    ran = []
+    t = run_campaign(sp, out, resume=True, progress=False, on_batch=ran.append)["table"]
+    assert ran == [1, 2, 3] and column(t, "row").tolist() == [0, 1, 2, 3]
+
+
+def test_cli_full_disk_exit_status(tmp_path, monkeypatch, capsys):
+    import pyarrow.parquet as pq
+
+    def full(table, where, *a, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(pq, "write_table", full)
+    spec = tmp_path / "s.yaml"
+    spec.write_text(f"scenario: {CONFIG / 'paper_stuck.yaml'}\n"
+                    "axes: [{path: 'faults[0].stuck', values: [1.0]}]\n"
+                    "set: {simulation.duration: 1.0}\n")
+    assert main(["campaign", str(spec), "--out", str(tmp_path / "o"), "--quiet"]) == 6
+    assert "no space left on device" in capsys.readouterr().err
+
+
+def test_boundary_and_map(tmp_path):
+    import pyarrow as pa
+    # a synthetic table: tracks where |u| * t <= 4
+    us, ts = np.linspace(-4, 4, 5), np.array([1.0, 2.0, 3.0])
+    rows = [(u, t) for u in us for t in ts]
+    tracks = [abs(u) * t <= 4 for u, t in rows]
+    table = pa.table({"row": list(range(len(rows))), "u": [r[0] for r in rows],
+                      "t": [r[1] for r in rows], "tracks": tracks,
+                      "bounded": [not (abs(u) == 4 and t == 3) for u, t in rows],
+                      "diverged_at": [math.nan] * len(rows),
+                      "max_abs_z1_last25": [abs(u) * t for u, t in rows],
+                      "engine": ["batch"] * len(rows)})
+    b = {r["value"]: r for r in boundary(table, "u", "t")}
+    assert (b[-4.0]["tracks_from"], b[-4.0]["tracks_to"], b[-4.0]["tracks_count"]) == (1, 1, 1)
+    assert b[0.0]["tracks_count"] == 3 and b[0.0]["contiguous"]
+    png = plot_map(table, "t", "u", "max_abs_z1_last25", tmp_path / "m.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ConfigError, match="--metric: no column 'nope'"):
+        plot_map(table, "t", "u", "nope", tmp_path / "m2.png")
+
+
+def test_cli_run_map_report_summary_rerun(tmp_path, capsys):
+    spec = tmp_path / "s.yaml"
+    spec.write_text(f"name: tiny\nscenario: {CONFIG / 'paper_stuck.yaml'}\n"
+                    "axes:\n  - {path: 'faults[0].stuck', name: u, values: [-3.0, 3.0]}\n"
+                    "  - {path: 'faults[0].time', name: tf, values: [0.5, 1.0]}\n"
+                    "set: {simulation.duration: 3.0}\n")
+    out = tmp_path / "o"
+    assert main(["campaign", str(spec), "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "campaign tiny: 4 runs" in cap.out and "boundary" in cap.out
+    assert "runs/s" in cap.err and "eta" in cap.err                    # the progress bar
+    assert (out / "report.html").read_text().startswith("<!DOCTYPE html>")
+    assert main(["campaign", "map", str(out), "--x", "tf", "--y", "u", "--metric", "rms_z1",
+                 "--out", str(tmp_path / "m.png")]) == 0
+    assert (tmp_path / "m.png").stat().st_size > 1000
+    assert main(["campaign", "map", str(out), "--x", "nope"]) == 2
+    assert main(["campaign", "summary", str(out)]) == 0
+    capsys.readouterr()
+    rec = tmp_path / "run.mcap"
+    status = main(["campaign", "rerun", str(out), "3", "--out", str(rec)])
+    cap = capsys.readouterr()
+    table = read_results(out)
+    assert status == int(column(table, "exit_status")[3])
+    assert rec.exists() and (tmp_path / "run.yaml").exists()
+    assert "u = 3, tf = 1" in cap.err
+    assert main(["campaign", "rerun", str(out), "9", "--out", str(rec)]) == 2
+    assert "the campaign has 4 rows" in capsys.readouterr().err
+    assert main(["campaign", "summary", str(tmp_path)]) == 2

@@ -219,6 +219,14 @@ class _State:
             if isinstance(v, np.ndarray) and v.ndim and v.shape[-1] == self.R:
                 setattr(self, k, v[..., idx])
         self.R = int(idx.size)
+        self.minima()
+
+    def minima(self):
+        """Earliest window starts over the runs: before them a sample needs no window test."""
+        if self.R:
+            self.t_start_min = float(self.t_start.min()) - _WINDOW_EPS
+            self.w0_min = float(self.w0.min())
+            self.tlf_min = float(self.tlf.min())
 
 
 def _col(values, R):
@@ -346,6 +354,7 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
     s.t_start = np.array([tracking_window_start(
         [step_time(int(s.fk[j, r]), dt) for j in range(F) if s.fk[j, r] <= N], [],
         scs[r].tracking.settle)[0] for r in range(R0)], dtype=float)
+    s.minima()
     # accumulators
     q = p + m + 3
     S_sig = 2 * n + 3 * m + q
@@ -374,7 +383,6 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
     design_f, plant_f = comp.design_f, comp.plant_f
     h = dt / substeps
     q_idx = n + 1 + p
-    buf = np.empty((S_sig, R0))
     t_prev = 0.0
 
     def finish(mask, k, t, diverged):
@@ -535,41 +543,31 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
                 s.max_z1_25 = np.maximum(s.max_z1_25, az1)
             s.z1sq_prev = z1sq
             s.uc_prev = ucs
-            in_trk = t >= s.t_start - _WINDOW_EPS
-            e_abs = np.abs(s.x[0] - r_ref[0])
-            s.trk_max = np.where(in_trk, np.maximum(s.trk_max, e_abs), s.trk_max)
-            s.trk_n += in_trk
-            if F:
+            if t >= s.t_start_min:
+                in_trk = t >= s.t_start - _WINDOW_EPS
+                e_abs = np.abs(s.x[0] - r_ref[0])
+                s.trk_max = np.where(in_trk, np.maximum(s.trk_max, e_abs), s.trk_max)
+                s.trk_n += in_trk
+            if F and t >= s.w0_min:
                 in_w = (t >= s.w0) & (t <= s.w1)
                 s.f_max = np.where(in_w, np.maximum(s.f_max, az1), s.f_max)
                 s.f_n += in_w
                 s.f_lastout = np.where(in_w & (az1 > band), k, s.f_lastout)
             # every recorded signal of sample k: x, z, u_c, u, v, the estimates the law used
-            buf = np.empty((S_sig, R))
-            o = 0
-            for arr in (s.x, z, ucs, u_out, v_out, th_pre, ka_pre):
-                ln = len(arr)
-                buf[o:o + ln] = np.abs(arr)
-                o += ln
-            buf[o] = np.abs(D_pre)
-            buf[o + 1] = np.abs(b_pre)
+            buf = np.abs(np.concatenate([s.x, z, ucs, u_out, v_out, th_pre, ka_pre,
+                                         D_pre[None], b_pre[None]]))
             s.acc_all = np.maximum(s.acc_all, buf.max(axis=0))
-            seg = t >= s.tlf
-            last = seg & (t >= s.g_thr)
-            early = seg & ~last
-            np.maximum(s.acc_early, buf, out=s.acc_early, where=early[None, :])
-            np.maximum(s.acc_last, buf, out=s.acc_last, where=last[None, :])
-            s.n_early += early
-            s.n_last += last
+            if t >= s.tlf_min:
+                seg = t >= s.tlf
+                last = seg & (t >= s.g_thr)
+                early = seg & ~last
+                np.maximum(s.acc_early, buf, out=s.acc_early, where=early[None, :])
+                np.maximum(s.acc_last, buf, out=s.acc_last, where=last[None, :])
+                s.n_early += early
+                s.n_last += last
             # ---- divergence (simulator._bounded: x_k, u_c and the updated estimates)
-            ok = np.abs(s.x[0]) < BOUND_LIMIT
-            for i in range(1, n):
-                ok &= np.abs(s.x[i]) < BOUND_LIMIT
-            for i in range(m):
-                ok &= np.abs(ucs[i]) < BOUND_LIMIT
-            for arr in (s.theta, s.kappa):
-                ok &= np.all(np.abs(arr) < BOUND_LIMIT, axis=0)
-            ok &= (np.abs(s.D) < BOUND_LIMIT) & (np.abs(s.b) < BOUND_LIMIT)
+            ok = np.all(np.abs(np.concatenate([s.x, ucs, s.theta, s.kappa, s.D[None],
+                                               s.b[None]])) < BOUND_LIMIT, axis=0)
             if k == N:
                 finish(ok, k, t, False)
                 finish(~ok, k, t, True)

@@ -1,7 +1,8 @@
 # Parameter-uncertainty campaign on config/third_order.yaml (n = 3, m = 3): the true theta on a
-# grid over its projection box's inner part, actuator 1's effectiveness after its failure on a
-# grid, the true b_1..b_3 over Assumption 2's interval [b_imin, b_imax] = [0.5, 1.5] and actuator
-# 2's effectiveness (a third failure, added here) drawn at random, 4 draws per grid cell.
+# grid from inside to beyond its projection box theta_bounds [-3, 3] (the controller is told
+# |theta| <= 3), actuator 1's effectiveness after its failure on a grid, the true b_1..b_3 over
+# Assumption 2's interval [b_imin, b_imax] = [0.5, 1.5] and actuator 2's effectiveness (a third
+# failure, added here) drawn at random, 4 draws per grid cell.
 # hyst-adaptive campaign config/campaign_third_order.yaml --out bags/campaign_third_order --workers 2
 name: third_order_uncertainty
 description: >
@@ -16,7 +17,7 @@ set:
 axes:
   - path: plant.theta[0]
     name: theta
-    grid: {start: -1.0, stop: 3.0, num: 9}
+    grid: {start: -1.0, stop: 5.0, num: 13}
   - path: faults[1].rho
     name: rho_1
     grid: {start: 0.05, stop: 0.95, num: 10}

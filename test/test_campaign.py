@@ -167,11 +167,13 @@ def test_cli_refuses_a_bad_spec_before_anything_runs(tmp_path, capsys):
 def test_shipped_specs_load():
     paper = load_campaign(CONFIG / "campaign_paper.yaml")
     assert paper.row_count() == 441
+    # as few batches as the batch size allows, of equal size
+    assert [len(b.rows) for b in plan_batches(paper)[1]] == [221, 220]
     assert {r["u_stuck"] for r in paper.rows()} == set(np.linspace(-8, 8, 21).tolist())
     third = load_campaign(CONFIG / "campaign_third_order.yaml")
-    assert third.row_count() == 9 * 10 * 4
+    assert third.row_count() == 13 * 10 * 4
     _rows, batches = plan_batches(third)
-    assert sum(len(b.rows) for b in batches) == 360 and len({b.key for b in batches}) == 1
+    assert sum(len(b.rows) for b in batches) == 520 and len({b.key for b in batches}) == 1
 
 
 # ----------------------------------------------------------------------------- engine == simulate

@@ -299,10 +299,13 @@ def plot_map(table, x: str, y: str, metric: str, path, title: str = "") -> Path:
     ax.set_xlabel(x)
     ax.set_ylabel(y)
     ax.set_title(title or f"{metric}")
-    handles, labels = ax.get_legend_handles_labels()
-    if handles:
-        ax.legend(loc="upper left", bbox_to_anchor=(0, -0.13), ncol=2, fontsize=8,
-                  frameon=False)
+    from matplotlib.lines import Line2D
+    # proxies: the circles are white on the map, black in the legend
+    ax.legend(handles=[Line2D([], [], marker="x", color="red", linestyle="none"),
+                       Line2D([], [], marker="o", markerfacecolor="none",
+                              markeredgecolor="black", linestyle="none")],
+              labels=["not bounded", "bounded, not tracking"], loc="upper left",
+              bbox_to_anchor=(0, -0.13), ncol=2, fontsize=8, frameon=False)
     fig.tight_layout()
     path = Path(path)
     try:

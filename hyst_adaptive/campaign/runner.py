@@ -65,7 +65,8 @@ def versions() -> dict:
 
 def plan_batches(spec: CampaignSpec, progress: Callable | None = None) -> tuple[list, list]:
     """Every row validated (ConfigError naming the first refused row and field) and the rows
-    grouped into batches of one structure, in row order. Returns (rows, batches)."""
+    grouped into batches of one structure, in row order, at most ``spec.batch_size`` each.
+    Returns (rows, batches)."""
     rows = spec.rows()
     keys: dict[str, str] = {}
     groups: dict[str, list[int]] = {}
@@ -78,8 +79,15 @@ def plan_batches(spec: CampaignSpec, progress: Callable | None = None) -> tuple[
             progress(i + 1, len(rows))
     batches = []
     for key, idx in groups.items():
-        for a in range(0, len(idx), spec.batch_size):
-            batches.append((idx[a], key, idx[a:a + spec.batch_size]))
+        # as few batches as batch_size allows, of equal size (+-1): 441 rows at 256 are two
+        # batches of 221 and 220, not 256 and 185, so that two workers finish together
+        nb = -(-len(idx) // spec.batch_size)
+        size, extra = divmod(len(idx), nb)
+        a = 0
+        for k in range(nb):
+            b = a + size + (1 if k < extra else 0)
+            batches.append((idx[a], key, idx[a:b]))
+            a = b
     batches.sort(key=lambda b: b[0])
     return rows, [Batch(id=k, rows=b[2], key=b[1]) for k, b in enumerate(batches)]
 

@@ -63,7 +63,7 @@ def analysis_document(runs: list, band: float, window) -> dict:
 def cmd_analyze(args) -> int:
     from hyst_adaptive.analysis.analyze import analyze_file
     from hyst_adaptive.analysis.verdict import EXIT_NOT_BOUNDED, EXIT_NOT_TRACKING
-    from hyst_adaptive.cli.app import tracking_args
+    from hyst_adaptive.cli.options import tracking_args
     from hyst_adaptive.analysis.report import format_comparison, format_run, write_report
     from hyst_adaptive.record import RecordingError
     if args.band is not None and not args.band > 0:
@@ -259,7 +259,7 @@ def register(sub, add_command) -> None:
     a.add_argument("--band", type=float, metavar="EPS",
                    help="recovery band: recovered when |z1| <= EPS for the rest of the window "
                         "(default 0.02)")
-    from hyst_adaptive.cli.app import add_tracking_options
+    from hyst_adaptive.cli.options import add_tracking_options
     add_tracking_options(a)
     a.add_argument("--theorem-tol", type=float, default=1e-3, metavar="A",
                    help="theorem check: allowed rise of W = V + int sum K z^2 within an "

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -11,6 +10,7 @@ from pathlib import Path
 
 from hyst_adaptive.cli import analysis as cli_analysis
 from hyst_adaptive.cli import campaign as cli_campaign
+from hyst_adaptive.cli.options import add_tracking_options, tracking_args
 from hyst_adaptive.cli import stack as cli_stack
 
 __all__ = ["main"]
@@ -110,27 +110,6 @@ def _check_outputs(args, names=("out", "json")) -> None:
             check_output(Path(target), option=f"--{name}")
     if getattr(args, "plots", None):
         check_output_dir(Path(args.plots), option="--plots")
-
-
-def add_tracking_options(p: argparse.ArgumentParser) -> None:
-    """--tracking-tol / --tracking-settle: simulate, launch and analyze alike."""
-    p.add_argument("--tracking-tol", type=float, metavar="TOL",
-                   help="largest |y - y_r| after the last fault that counts as tracking "
-                        "(default: the scenario's tracking.tolerance, 0.02 unless set)")
-    p.add_argument("--tracking-settle", type=float, metavar="S",
-                   help="settling window after the last fault before tracking is judged [s] "
-                        "(default: the scenario's tracking.settle, 1 s unless set)")
-
-
-def tracking_args(args) -> tuple:
-    """The tracking overrides of the command line, checked (a ConfigError naming the option)."""
-    from hyst_adaptive.core.config import ConfigError
-    tol, settle = getattr(args, "tracking_tol", None), getattr(args, "tracking_settle", None)
-    if tol is not None and not (math.isfinite(tol) and tol > 0):
-        raise ConfigError(f"--tracking-tol: must be a number > 0, got {tol:g}")
-    if settle is not None and not (math.isfinite(settle) and settle >= 0):
-        raise ConfigError(f"--tracking-settle: must be a number >= 0, got {settle:g}")
-    return tol, settle
 
 
 def cmd_simulate(args) -> int:

@@ -2,7 +2,6 @@
 (docs/campaigns.md). Argument parsing and printing only."""
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -156,7 +155,7 @@ def register(sub, add_command) -> None:
                                 "maps, print the summary or write the report of a finished "
                                 "campaign.")
     cs = c.add_subparsers(dest="campaign_command", required=True, metavar="VERB")
-    r = cs.add_parser("run", help="run a campaign spec (the default verb)")
+    r = cs.add_parser("run", epilog=c.epilog, help="run a campaign spec (the default verb)")
     r.add_argument("spec", help="campaign spec YAML (docs/campaigns.md; config/campaign_*.yaml)")
     r.add_argument("--out", required=True, metavar="DIR",
                    help="results directory: results.parquet, campaign.json, parts/, report.html")
@@ -176,7 +175,7 @@ def register(sub, add_command) -> None:
     r.add_argument("--report", metavar="FILE", help="HTML report (default DIR/report.html)")
     r.add_argument("--quiet", action="store_true", help="no progress output")
     r.set_defaults(func=cmd_run)
-    rr = cs.add_parser("rerun", help="one row again through simulate (an MCAP recording) or the "
+    rr = cs.add_parser("rerun", epilog=c.epilog, help="one row again through simulate (an MCAP recording) or the "
                                      "node stack")
     rr.add_argument("dir", metavar="DIR", help="campaign results directory")
     rr.add_argument("row", type=int, metavar="ROW", help="row index (the results' row column)")
@@ -184,7 +183,7 @@ def register(sub, add_command) -> None:
     rr.add_argument("--stack", action="store_true", help="through the ROS 2 node stack "
                                                          "(lockstep) instead of simulate")
     rr.set_defaults(func=cmd_rerun)
-    mp = cs.add_parser("map", help="PNG heatmap of a metric over two axes")
+    mp = cs.add_parser("map", epilog=c.epilog, help="PNG heatmap of a metric over two axes")
     mp.add_argument("dir", metavar="DIR")
     mp.add_argument("--x", metavar="AXIS", help="x axis (default the second axis)")
     mp.add_argument("--y", metavar="AXIS", help="y axis (default the first axis)")
@@ -192,14 +191,12 @@ def register(sub, add_command) -> None:
                                                    "max_abs_z1_last25)")
     mp.add_argument("--out", metavar="PNG", help="default DIR/map_<metric>.png")
     mp.set_defaults(func=cmd_map)
-    rp = cs.add_parser("report", help="HTML report of a finished campaign")
+    rp = cs.add_parser("report", epilog=c.epilog, help="HTML report of a finished campaign")
     rp.add_argument("dir", metavar="DIR")
     rp.add_argument("--out", required=True, metavar="FILE.html")
     rp.add_argument("--metric", action="append", metavar="M",
                     help="a metric to map (repeatable; default max_abs_z1_last25)")
     rp.set_defaults(func=cmd_report)
-    sm = cs.add_parser("summary", help="print the summary of a finished campaign")
+    sm = cs.add_parser("summary", epilog=c.epilog, help="print the summary of a finished campaign")
     sm.add_argument("dir", metavar="DIR")
     sm.set_defaults(func=cmd_summary)
-    for p in (r, rr, mp, rp, sm):
-        p.formatter_class = argparse.HelpFormatter

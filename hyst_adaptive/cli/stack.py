@@ -40,7 +40,7 @@ def _node_params(items) -> dict:
 
 
 def cmd_launch(args) -> int:
-    from hyst_adaptive.cli.app import tracking_args
+    from hyst_adaptive.cli.options import tracking_args
     from hyst_adaptive.record import check_output, check_output_dir
     from hyst_adaptive.stack.launcher import launch_stack
     _domain(args)
@@ -294,7 +294,7 @@ def register(sub, add_command) -> None:
                          "port (default 8765; 0 = any free port)")
     la.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
                     help="address the live view binds (default %(default)s)")
-    from hyst_adaptive.cli.app import add_tracking_options
+    from hyst_adaptive.cli.options import add_tracking_options
     add_tracking_options(la)
     la.set_defaults(func=cmd_launch)
 

@@ -399,3 +399,24 @@ def test_cli_run_map_report_summary_rerun(tmp_path, capsys):
     assert main(["campaign", "rerun", str(out), "9", "--out", str(rec)]) == 2
     assert "the campaign has 4 rows" in capsys.readouterr().err
     assert main(["campaign", "summary", str(tmp_path)]) == 2
+
+
+def test_rerun_through_the_node_stack(tmp_path, monkeypatch, capsys):
+    """``campaign rerun --stack``: the row through the six-process lockstep stack gives the
+    campaign's verdicts and numbers (lockstep equals simulate, docs/node_stack.md)."""
+    pytest.importorskip("rclpy")
+    from stack_support import isolate  # noqa: F401  (sets an unused ROS domain)
+    from hyst_adaptive.analysis.run import load_run
+    from hyst_adaptive.analysis.summary import summarize
+    isolate(monkeypatch)
+    sp = _spec(axes=[{"path": "faults[0].stuck", "name": "u", "values": [-3.0]}],
+               set={"simulation.duration": 2.0})
+    out = tmp_path / "c"
+    table = run_campaign(sp, out, progress=False)["table"]
+    rec = tmp_path / "row0.mcap"
+    status = main(["campaign", "rerun", str(out), "0", "--out", str(rec), "--stack"])
+    assert status == int(column(table, "exit_status")[0])
+    s = summarize(load_run(rec))
+    assert s["bounded"] == bool(column(table, "bounded")[0])
+    np.testing.assert_allclose(s["rms_z1"], column(table, "rms_z1")[0], rtol=RTOL)
+    np.testing.assert_allclose(s["max_abs_z1"], column(table, "max_abs_z1")[0], rtol=RTOL)

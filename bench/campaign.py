@@ -1,7 +1,8 @@
 """Campaign measurements (docs/results.md, "Fault campaigns"); not a test, no assertions.
 
   throughput  the batch engine's runs/s against simulate run by run in this process
-              (paper_stuck, 20 s runs; target >= 20x)
+              (paper_stuck, 20 s runs, one batch of 256: the default batch size; target >= 20x)
+  throughput1024  the same with one batch of 1024 runs
   grid        wall time of the shipped 441-run paper grid (config/campaign_paper.yaml) with
               2 workers: dask LocalCluster against ProcessPoolExecutor, and 1 worker
               (target <= 60 s)
@@ -41,25 +42,37 @@ def load() -> str:
     return f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
 
 
-def throughput(batch: int = 256, reference_runs: int = 3) -> dict:
+def throughput(batch: int = 256, reference_runs: int = 3, repeats: int = 3) -> dict:
+    """Best of ``repeats`` alternating measurements of each, in wall time and in this process's
+    CPU time (both are single-threaded; CPU time is what other jobs on a shared machine move
+    least)."""
     spec = load_campaign(CONFIG / "campaign_paper.yaml")
     rows = spec.rows()
-    idx = np.random.default_rng(1).choice(len(rows), batch, replace=False)
+    # rows of the paper grid (repeated for a batch beyond its 441 rows)
+    idx = np.random.default_rng(1).choice(len(rows), batch, replace=batch > len(rows))
     scs = [spec.row_scenario(rows[i], int(i)) for i in idx]
     run_batch(scs[:1])                                  # compile the structure once
-    t0 = time.perf_counter()
-    run_batch(scs)
-    eng = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for sc in scs[:reference_runs]:
-        simulate(sc)
-    ref = (time.perf_counter() - t0) / reference_runs
-    out = {"batch": batch, "engine_s": eng, "engine_runs_per_s": batch / eng,
-           "simulate_s_per_run": ref, "simulate_runs_per_s": 1 / ref,
-           "ratio": (batch / eng) * ref, "load": load()}
-    print(f"throughput: engine {batch} runs in {eng:.1f} s = {batch / eng:.2f} runs/s; "
-          f"simulate {ref:.2f} s/run = {1 / ref:.2f} runs/s; ratio {out['ratio']:.1f}x "
-          f"({out['load']})")
+    eng_w, eng_c, ref_w, ref_c = [], [], [], []
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        run_batch(scs)
+        eng_w.append(time.perf_counter() - w0)
+        eng_c.append(time.process_time() - c0)
+        w0, c0 = time.perf_counter(), time.process_time()
+        for sc in scs[:reference_runs]:
+            simulate(sc)
+        ref_w.append((time.perf_counter() - w0) / reference_runs)
+        ref_c.append((time.process_time() - c0) / reference_runs)
+    eng, ref = min(eng_w), min(ref_w)
+    out = {"batch": batch, "repeats": repeats, "engine_s": eng, "engine_cpu_s": min(eng_c),
+           "engine_runs_per_s": batch / eng, "simulate_s_per_run": ref,
+           "simulate_cpu_s_per_run": min(ref_c), "simulate_runs_per_s": 1 / ref,
+           "ratio": (batch / eng) * ref, "ratio_cpu": (batch / min(eng_c)) * min(ref_c),
+           "all_wall": {"engine": eng_w, "simulate": ref_w}, "load": load()}
+    print(f"throughput (best of {repeats}): engine {batch} runs in {eng:.1f} s = "
+          f"{batch / eng:.2f} runs/s (CPU {min(eng_c):.1f} s); simulate {ref:.2f} s/run = "
+          f"{1 / ref:.2f} runs/s (CPU {min(ref_c):.2f} s); ratio {out['ratio']:.1f}x wall, "
+          f"{out['ratio_cpu']:.1f}x CPU ({out['load']})")
     return out
 
 
@@ -146,8 +159,9 @@ def equality(count: int = 100) -> dict:
 
 
 if __name__ == "__main__":
-    parts = sys.argv[1:] or ["throughput", "grid", "rss", "equality"]
+    parts = sys.argv[1:] or ["throughput", "throughput1024", "grid", "rss", "equality"]
     results = {}
     for p in parts:
-        results[p] = globals()[p]()
+        results[p] = (throughput(batch=1024, repeats=2) if p == "throughput1024"
+                      else globals()[p]())
     print(json.dumps(results, indent=1, default=str))

@@ -131,6 +131,8 @@ def _rows(values, R):
     for v in values:
         if isinstance(v, np.ndarray) and v.shape == (R,):
             out.append(v)
+        elif isinstance(v, (int, float)):
+            out.append(np.full(R, float(v)))          # (np.broadcast_to costs 10x more)
         else:
             out.append(np.broadcast_to(np.asarray(v, dtype=float), (R,)).copy())
     return out

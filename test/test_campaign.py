@@ -210,6 +210,8 @@ def _variant_scenarios():
     d["controller"]["robust"]["dead_zone_on"] = "z_n"
     d["controller"]["Gamma_kappa"] = [[1.0, 0.2, 0.0], [0.2, 1.0, 0.0], [0.0, 0.0, 0.5]]
     d["controller"]["robust"]["kappa_bounds"] = None      # a box needs a diagonal gain
+    d["controller"]["Gamma"] = [[5.0, 1.0], [1.0, 3.0]]  # p = 2, a full Gamma (design structure)
+    d["controller"]["robust"]["theta_bounds"] = None
     out.append(("second_order_z_n", d))
     # diverges: a destabilising gain in the boundary layer (dt = 5 ms, narrow layer)
     d = copy.deepcopy(base)

@@ -270,6 +270,7 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
     on_thr, on_kr, on_Dr = (sw0.get("theta_radius") is not None,
                             sw0.get("kappa_radius") is not None, sw0.get("D_radius") is not None)
     G = [list(map(float, row)) for row in c0.Gamma]          # the design's Gamma (structure)
+    any_sigma = on_kr or any(sc.controller.robust.sigma != 0 for sc in scs)
     F = max(len(sc.faults) for sc in scs)
     BIG = N + 10                                             # "never" as a sample index
     s = _State()
@@ -450,8 +451,12 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
                 for j in range(1, m + 1):
                     kn = kn + s.kappa[j] * s.kappa[j]
                 sig = sig + _switching_sigma(np.sqrt(kn), s.k_rad, s.sigma0)
-            leak = sig != 0
-            drive = [np.where(leak, w * zn + sig * kj, w * zn) for w, kj in zip(omega, s.kappa)]
+            if any_sigma:
+                leak = sig != 0
+                drive = [np.where(leak, w * zn + sig * kj, w * zn)
+                         for w, kj in zip(omega, s.kappa)]
+            else:                             # no leakage in any run: (28) as printed
+                drive = [w * zn for w in omega]
             ka_new = np.empty_like(s.kappa)
             for i in range(m + 1):
                 if gk_diag:
@@ -463,8 +468,7 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
                 ka_new[i] = s.kappa[i] - dt * acc
             p_k = np.zeros(R, dtype=bool)
             if on_kb:
-                clipped = np.where(ka_new < s.k_lo, s.k_lo, np.where(ka_new > s.k_hi, s.k_hi,
-                                                                     ka_new))
+                clipped = np.minimum(np.maximum(ka_new, s.k_lo), s.k_hi)     # lo < hi
                 p_k = np.any(clipped != ka_new, axis=0)
                 ka_new = clipped
             if on_kmax:
@@ -492,8 +496,7 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
                     th_new[i] = s.theta[i] + dt * tau[i]
             p_th = np.zeros(R, dtype=bool)
             if on_thb:
-                clipped = np.where(th_new < s.th_lo, s.th_lo, np.where(th_new > s.th_hi,
-                                                                       s.th_hi, th_new))
+                clipped = np.minimum(np.maximum(th_new, s.th_lo), s.th_hi)
                 p_th = np.any(clipped != th_new, axis=0)
                 th_new = clipped
             b_new = s.b + dt * s.Gamma_b * azn * beta
@@ -503,14 +506,8 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             s.kappa = np.where(upd, ka_new, s.kappa)
             s.b = np.where(upd, b_new, s.b)
             s.theta = np.where(f_th, s.theta, th_new)
-            s.cnt[0] += f_th
-            s.cnt[1] += f_zn
-            s.cnt[2] += f_zn
-            s.cnt[3] += f_zn
-            s.cnt[4] += p_th & ~f_th
-            s.cnt[5] += p_k & upd
-            s.cnt[6] += p_D & upd
-            s.cnt[7] += p_b & upd
+            s.cnt += np.array([f_th, f_zn, f_zn, f_zn, p_th & ~f_th, p_k & upd, p_D & upd,
+                               p_b & upd])
             # ---- faults due at t_k (first t_k >= t_f), hysteresis (2), failure map (4)
             due = s.a_k == k
             if due.any():
@@ -548,13 +545,13 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             if t >= s.t_start_min:
                 in_trk = t >= s.t_start - _WINDOW_EPS
                 e_abs = np.abs(s.x[0] - r_ref[0])
-                s.trk_max = np.where(in_trk, np.maximum(s.trk_max, e_abs), s.trk_max)
+                np.maximum(s.trk_max, e_abs, out=s.trk_max, where=in_trk)
                 s.trk_n += in_trk
             if F and t >= s.w0_min:
                 in_w = (t >= s.w0) & (t <= s.w1)
-                s.f_max = np.where(in_w, np.maximum(s.f_max, az1), s.f_max)
+                np.maximum(s.f_max, az1, out=s.f_max, where=in_w)
                 s.f_n += in_w
-                s.f_lastout = np.where(in_w & (az1 > band), k, s.f_lastout)
+                np.copyto(s.f_lastout, k, where=in_w & (az1 > band))
             # every recorded signal of sample k: x, z, u_c, u, v, the estimates the law used
             buf = np.abs(np.concatenate([s.x, z, ucs, u_out, v_out, th_pre, ka_pre,
                                          D_pre[None], b_pre[None]]))

@@ -1,4 +1,5 @@
-"""Options shared by several commands (simulate, launch, analyze)."""
+"""Options shared by several commands (simulate, launch, analyze), in a module of their own so
+that the command modules do not import the entry point (cli/app.py) that imports them."""
 from __future__ import annotations
 
 import argparse

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario, yaml_load
+from hyst_adaptive.core.config import ConfigError, Scenario, check_keys, load_scenario, yaml_load
 
 __all__ = ["Axis", "CampaignSpec", "load_campaign", "parse_path", "get_path", "set_path",
            "MAX_ROWS", "DEFAULT_BATCH_SIZE", "COMBINE_MODES"]
@@ -177,12 +177,7 @@ class Axis:
         w = f"axes[{index}]"
         if not isinstance(d, dict):
             raise ConfigError(f"{w}: must be a mapping with a path and values/grid/random")
-        unknown = set(d) - AXIS_FIELDS
-        if unknown:
-            raise ConfigError(f"{w}: unknown field(s) {', '.join(sorted(map(str, unknown)))} "
-                              f"(allowed: {', '.join(sorted(AXIS_FIELDS))})")
-        if "path" not in d:
-            raise ConfigError(f"{w}: missing required field path")
+        check_keys(d, AXIS_FIELDS, w, {"path"})
         given = [k for k in ("values", "grid", "random") if k in d]
         if len(given) != 1:
             raise ConfigError(f"{w}: give exactly one of values, grid or random, got "

@@ -25,7 +25,7 @@ from hyst_adaptive.core.links import CommConfig, LinkError
 __all__ = [
     "ConfigError", "PlantConfig", "ActuatorConfig", "ControllerConfig", "SignConfig",
     "RobustConfig", "DelayConfig", "SimulationConfig", "Scenario", "load_scenario", "yaml_load",
-    "paper_checks", "check_h_n", "derived_state_range", "TrackingConfig",
+    "paper_checks", "check_h_n", "derived_state_range", "TrackingConfig", "check_keys",
 ]
 
 SIGN_MODES = ("sign", "tanh", "sat")
@@ -90,7 +90,9 @@ def _gain_matrix(value, where: str, dim: int) -> tuple[tuple[float, ...], ...]:
     return rows
 
 
-def _check_keys(data: dict, allowed: set[str], where: str, required: set[str] = frozenset()):
+def check_keys(data: dict, allowed: set[str], where: str, required: set[str] = frozenset()):
+    """``data`` is a mapping with only ``allowed`` keys and every ``required`` one; a
+    ConfigError naming ``where`` and the keys otherwise."""
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: must be a mapping, got {type(data).__name__}")
     unknown = set(data) - allowed
@@ -217,7 +219,7 @@ class PlantConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PlantConfig":
-        _check_keys(d, {"n", "phi0", "phi", "beta", "delta", "theta", "b", "disturbance",
+        check_keys(d, {"n", "phi0", "phi", "beta", "delta", "theta", "b", "disturbance",
                         "eta", "x0"}, "plant", {"n", "phi", "beta", "theta", "b", "x0"})
         return cls(**d)
 
@@ -353,7 +355,7 @@ class RobustConfig:
         if self.D_max is not None:
             self.D_max = _number(self.D_max, f"{w}.D_max", positive=True)
         if self.sigma_switch is not None:
-            _check_keys(self.sigma_switch, set(SIGMA_SWITCH_FIELDS), f"{w}.sigma_switch",
+            check_keys(self.sigma_switch, set(SIGMA_SWITCH_FIELDS), f"{w}.sigma_switch",
                         {"sigma0"})
             sw = {"sigma0": _number(self.sigma_switch["sigma0"], f"{w}.sigma_switch.sigma0",
                                     positive=True)}
@@ -484,7 +486,7 @@ class ControllerConfig:
         if self.h_n is None:
             self.h_n = {"auto": True, "epsilon": 0.01}
         if isinstance(self.h_n, dict):
-            _check_keys(self.h_n, {"auto", "epsilon"}, f"{w}.h_n")
+            check_keys(self.h_n, {"auto", "epsilon"}, f"{w}.h_n")
             if self.h_n.get("auto", True) is not True:
                 raise ConfigError(f"{w}.h_n: give an expression, or {{auto: true, epsilon: e}}")
             eps = _number(self.h_n.get("epsilon", 0.01), f"{w}.h_n.epsilon", positive=True)
@@ -514,18 +516,18 @@ class ControllerConfig:
                               f"b_max = max b_imax^2)")
         if self.sign is None:
             self.sign = SignConfig()
-        if not isinstance(self.sign, SignConfig):   # a mapping, or _check_keys says what's wrong
-            _check_keys(self.sign, {"mode", "epsilon"}, f"{w}.sign")
+        if not isinstance(self.sign, SignConfig):   # a mapping, or check_keys says what's wrong
+            check_keys(self.sign, {"mode", "epsilon"}, f"{w}.sign")
             self.sign = SignConfig(**self.sign)
         if self.robust is None:
             self.robust = RobustConfig()
         if not isinstance(self.robust, RobustConfig):
-            _check_keys(self.robust, set(ROBUST_FIELDS), f"{w}.robust")
+            check_keys(self.robust, set(ROBUST_FIELDS), f"{w}.robust")
             self.robust = RobustConfig(**self.robust)
         if self.delay is None:
             self.delay = DelayConfig()
         if not isinstance(self.delay, DelayConfig):
-            _check_keys(self.delay, {"predictor", "widen_layer", "freeze_when_late"},
+            check_keys(self.delay, {"predictor", "widen_layer", "freeze_when_late"},
                         f"{w}.delay")
             self.delay = DelayConfig(**self.delay)
         self.robust.bind(n, p, m, self.Gamma, self.Gamma_kappa)
@@ -563,7 +565,7 @@ class ControllerConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerConfig":
-        _check_keys(d, {"K", "Gamma", "Gamma_kappa", "Gamma_b", "eta_d", "b_min", "b_max", "h_n",
+        check_keys(d, {"K", "Gamma", "Gamma_kappa", "Gamma_b", "eta_d", "b_min", "b_max", "h_n",
                         "theta_hat0", "kappa_hat0", "D_hat0", "b_hat0", "sign", "robust",
                         "delay", "state_range"},
                     "controller", {"K", "b_min", "b_max"})
@@ -792,7 +794,7 @@ def paper_checks(scenario: "Scenario") -> list[str]:
 # ----------------------------------------------------------------------------- scenario
 def _fault_from_dict(d, k: int) -> Fault:
     w = f"faults[{k}]"
-    _check_keys(d, {"actuator", "time", "stuck", "rho"}, w, {"actuator", "time"})
+    check_keys(d, {"actuator", "time", "stuck", "rho"}, w, {"actuator", "time"})
     if ("stuck" in d) == ("rho" in d):
         raise ConfigError(f"{w}: give exactly one of 'stuck' (total loss, stuck value u_k) or "
                           f"'rho' (partial loss, 0 <= rho < 1)")
@@ -863,7 +865,7 @@ class Scenario:
     @classmethod
     def from_dict(cls, data: dict) -> "Scenario":
         data = copy.deepcopy(data)
-        _check_keys(data, {"name", "description", "plant", "actuators", "controller",
+        check_keys(data, {"name", "description", "plant", "actuators", "controller",
                            "reference", "faults", "simulation", "communication", "tracking"},
                     "scenario",
                     {"plant", "actuators", "controller"})
@@ -873,7 +875,7 @@ class Scenario:
             raise ConfigError("actuators: must be a non-empty list (m >= 1)")
         actuators = []
         for k, a in enumerate(acts):
-            _check_keys(a, {"alpha", "c", "B1", "uc0", "v0"}, f"actuators[{k}]",
+            check_keys(a, {"alpha", "c", "B1", "uc0", "v0"}, f"actuators[{k}]",
                         {"alpha", "c", "B1"})
             actuators.append(ActuatorConfig(index=k + 1, **a))
         controller = ControllerConfig.from_dict(data["controller"])
@@ -886,9 +888,9 @@ class Scenario:
         except LinkError as exc:
             raise ConfigError(str(exc)) from None
         sim = data.get("simulation") or {}
-        _check_keys(sim, {"dt", "duration", "integrator", "substeps"}, "simulation")
+        check_keys(sim, {"dt", "duration", "integrator", "substeps"}, "simulation")
         tracking = data.get("tracking") or {}
-        _check_keys(tracking, {"tolerance", "settle"}, "tracking")
+        check_keys(tracking, {"tolerance", "settle"}, "tracking")
         return cls(plant=plant, actuators=actuators, controller=controller,
                    reference=data.get("reference", "0"), faults=faults,
                    simulation=SimulationConfig(**sim), name=str(data.get("name", "scenario")),

@@ -89,7 +89,7 @@ class ActuatorNode(StackNode):
         return self.cmd_in.horizon
 
     def missing(self) -> list[str]:
-        return self.cmd_in.missing() + self.readers_missing(self.out_pub, 1)   # the plant
+        return self.cmd_in.missing() + self.readers_missing(self.out_pub, ["plant"])
 
     def on_plan(self, plan: FaultPlan) -> None:
         self.plan = plan

@@ -253,19 +253,22 @@ class StackNode(Node):
     def create_publisher(self, msg_type, topic, *args, **kw):
         return super().create_publisher(msg_type, self.stack_topic(topic), *args, **kw)
 
-    def readers_missing(self, pub, need: int) -> list[str]:
-        """What a per-sample publisher still waits for: ``need`` matched subscriptions, the
-        recorder's among the subscriptions the graph shows (``require_recorder``), and every
-        subscription the graph shows matched by this writer (``get_subscription_count`` is the
-        writer's own match count). A count alone can be met by other readers (the plant reads
-        the estimates too): a recorder then missed a run's first samples."""
+    def readers_missing(self, pub, readers=()) -> list[str]:
+        """What a per-sample publisher still waits for: the subscription of each node in
+        ``readers`` (paths under the stack's namespace: ``controller``, ``actuator_2/actuator``)
+        and the recorder's (``require_recorder``) in the graph, and every subscription the
+        graph shows matched by this writer (``get_subscription_count`` is the writer's own match
+        count). A count alone can be met by other readers (the recorder on /plant/state while
+        the controller's subscription is not there yet): the chain then stalled at step 0, or a
+        recorder missed a run's first samples."""
         topic = pub.topic_name
-        matched = pub.get_subscription_count()
         graph = self.get_subscriptions_info_by_topic(topic)
-        miss = [f"{need} subscriber(s) of {topic}"] if matched < need else []
-        if self.require_recorder and not any(i.node_name == "recorder" for i in graph):
-            miss.append(f"the recorder's subscription to {topic}")
-        elif matched < len(graph):
+        have = {R.in_namespace(i.node_namespace, "/" + i.node_name) for i in graph}
+        want = list(readers) + (["recorder"] if self.require_recorder else [])
+        miss = [f"the subscription of {path} to {topic}" for path in want
+                if R.in_namespace(self.stack_namespace, "/" + path) not in have]
+        matched = pub.get_subscription_count()
+        if not miss and matched < len(graph):
             miss.append(f"{len(graph) - matched} subscriber(s) of {topic} to match")
         return miss
 

@@ -74,10 +74,12 @@ class ControllerNode(StackNode):
     def missing(self) -> list[str]:
         miss = []
         # the actuators (+ the plant in lockstep: it waits for the command and the estimates)
-        miss += self.readers_missing(self.cmd_pub, self.m + (1 if self.lockstep else 0))
-        miss += self.readers_missing(self.est_pub, 1 if self.lockstep else 0)
+        plant = ["plant"] if self.lockstep else []
+        miss += self.readers_missing(self.cmd_pub, [f"actuator_{i}/actuator"
+                                                    for i in range(1, self.m + 1)] + plant)
+        miss += self.readers_missing(self.est_pub, plant)
         for pub in (self.ref_pub, self.z_pub, self.act_pub):
-            miss += self.readers_missing(pub, 0)
+            miss += self.readers_missing(pub)
         return self.state_in.missing() + miss
 
     def _on_sample(self, ns: int, t: float, h: float, x, state: str) -> None:

@@ -155,10 +155,10 @@ class PlantNode(StackNode):
             return
 
     def missing(self) -> list[str]:
-        miss = self.readers_missing(self.state_pub, 1)
-        miss += self.readers_missing(self.clock_pub, 0)
+        miss = self.readers_missing(self.state_pub, ["controller"])
+        miss += self.readers_missing(self.clock_pub, ["fault_injector"] if self.lockstep else [])
         if not self.lockstep:
-            miss += self.readers_missing(self.inputs_pub, 0)
+            miss += self.readers_missing(self.inputs_pub, ["controller"])
         for i, s in enumerate(self.out_subs):
             if s.get_publisher_count() < 1:
                 miss.append(f"publisher of {actuator_topic(i + 1)}")

@@ -100,9 +100,12 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     safe = next(t for t, s in trans if s == "safe" and OUTAGE[0] < t <= end + 0.25)
     held = max(t for t, s in trans if s == "held" and t <= safe)
     assert not [t for t, s in trans if s == "fresh" and held < t < safe], trans
-    # safe hold_for after the hold, never earlier, later only by a late tick (10x slack)
+    # safe once the newest state (sampled before the outage) is stale_after + hold_for old:
+    # never earlier than hold_for after the outage start (less one period: that state may be a
+    # sample older), later only by a late tick (10x slack). The hold itself is seen at a poll,
+    # which a loaded machine can delay, so safe - held can be a little under hold_for
     assert held < OUTAGE[0] + 0.25, trans
-    assert HOLD - 0.002 <= safe - held <= HOLD + 0.25, (held, safe)
+    assert OUTAGE[0] + HOLD - 0.002 <= safe <= held + HOLD + 0.25, (held, safe)
     cmd = rec[TOPIC_COMMAND]
     # the poll that saw the input go safe published the safe command at that instant (stamped
     # `safe`), so there is at least that one however few ticks a loaded machine lets the

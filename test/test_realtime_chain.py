@@ -143,8 +143,40 @@ def test_loop_delay_estimate_and_layer():
         est.observe(1, k * 1e-3, k * 1e-3 + 0.5)       # the same sample again: ignored
     np.testing.assert_allclose(est.per_actuator, [0.0004, 0.0009], rtol=1e-4)
     assert est.delay == est.per_actuator[1]
-    assert layer_factor(0.0009) == 1.0 and layer_factor(0.003) == 2.0
-    assert layer_factor(0.012) == pytest.approx(4.0)
+    # eps0 = 0.02 is covered up to 4 ms; then twice as wide, in proportion from 6 ms
+    assert layer_factor(0.003, 0.02) == 1.0 and layer_factor(0.005, 0.02) == 2.0
+    assert layer_factor(0.012, 0.02) == pytest.approx(4.0)
+    assert layer_factor(0.0012, 0.005) == 2.0          # a narrower layer covers less delay
+
+
+@pytest.mark.parametrize("delays, factors", [
+    # a delay wandering about the 4 ms step widens once and stays (no flip per crossing)
+    ([0.0039, 0.0041, 0.0039, 0.0041, 0.0035, 0.0041], [1, 2, 2, 2, 2, 2]),
+    # it narrows back only below 0.75 x 4 ms
+    ([0.0041, 0.0031, 0.0029, 0.0041], [2, 2, 1, 2]),
+    # growing delays widen in proportion (12 ms: 4x), coming back in steps
+    ([0.012, 0.010, 0.007, 0.004], [4, 4, 2 * 0.007 / 0.75 / 0.006, 2]),
+])
+def test_the_boundary_layer_does_not_flip_with_a_wandering_delay(scenario, delays, factors):
+    from hyst_adaptive.core.delay import DelayCompensation
+    seen = []
+    comp = DelayCompensation(scenario, _Layered(), None,
+                             on_layer=lambda eps, d: seen.append(eps))
+    got = []
+    for d in delays:
+        comp._layer(d)
+        got.append(comp.factor)
+    np.testing.assert_allclose(got, factors, rtol=1e-12)
+    # the controller is told only on a change, with the scenario's epsilon times the factor
+    changes = [f for i, f in enumerate(got) if f != ([1.0] + got)[i]]
+    np.testing.assert_allclose(seen, [0.02 * f for f in changes], rtol=1e-12)
+
+
+class _Layered:
+    """The controller's side of the boundary layer (set_epsilon), nothing else."""
+
+    def set_epsilon(self, eps):
+        self.epsilon = eps
 
 
 def test_late_outputs_are_seen_per_tick():

@@ -419,7 +419,7 @@ class DelayConfig:
     ``predictor``: compute the law at the state predicted over the measured loop delay
     (core/delay.py, predictor feedback). ``widen_layer``: widen the boundary layer of the sign
     realisation for a loop delay beyond what the predictor covers (core/delay.py,
-    ``LAYER_STEPS``). ``freeze_when_late``: no adaptation while an actuator's output for the
+    ``layer_factor``). ``freeze_when_late``: no adaptation while an actuator's output for the
     previous sample has not reached the plant by the current one.
     """
 

@@ -160,21 +160,25 @@ class LoopDelay:
         return max(self.per_actuator) if self.per_actuator else 0.0
 
 
-#: How much wider the boundary layer is made for a measured loop delay, with the predictor on:
-#: (delay up to [s], factor on epsilon), then epsilon grows in proportion to the delay. Measured
-#: on paper_stuck in the twin (bench/delay_tolerance.py; docs/results.md, "Delay tolerance"):
-#: tanh eps = 0.005 tracks with a constant loop delay of 0.3 to 1.2 ms, eps = 0.01 from 1.5 to
-#: 6 ms and not at 8 ms; between, small epsilons chatter at some delays and not at others.
-LAYER_STEPS = ((1.2e-3, 1.0), (6.0e-3, 2.0))
+#: The loop delay the predictor covers at the scenario's own boundary layer, per unit of its
+#: epsilon [s]: widening starts beyond COVERED_DELAY * epsilon0. Measured on paper_stuck in the
+#: twin (constant delay, predictor on, docs/results.md "Delay tolerance"): tanh eps = 0.02 (the
+#: default) tracks with 1 to 4 ms and chatters at 5 and 6 ms; eps = 0.04 tracks up to 6 ms and
+#: eps = 0.06 at 8 ms; the pre-issue-11 law (eps = 0.005) held 1.2 ms. The old fixed threshold
+#: (1.2 ms, whatever epsilon) sat inside the jitter of a realtime loop at 1 kHz: the layer flipped
+#: between 0.02 and 0.04 and the command chattered (TV(u_c) 60-200/s against < 3/s without).
+COVERED_DELAY = 0.2
+#: A widened layer narrows back only once the delay has fallen this far below what widened it.
+NARROW_BELOW = 0.75
 
 
-def layer_factor(delay: float) -> float:
-    """The factor on epsilon for a loop delay (``LAYER_STEPS``)."""
-    for upto, factor in LAYER_STEPS:
-        if delay <= upto:
-            return factor
-    upto, factor = LAYER_STEPS[-1]
-    return factor * delay / upto
+def layer_factor(delay: float, epsilon0: float) -> float:
+    """The factor on the scenario's epsilon for a loop delay: 1 up to ``COVERED_DELAY *
+    epsilon0``, then 2, and in proportion to the delay from 1.5 times that."""
+    covered = COVERED_DELAY * epsilon0
+    if delay <= covered:
+        return 1.0
+    return 2.0 * max(1.0, delay / (1.5 * covered))
 
 
 class DelayCompensation:
@@ -209,8 +213,16 @@ class DelayCompensation:
         self._prev = None                  # (x, t) of the previous sample
 
     def _layer(self, d: float) -> None:
-        f = layer_factor(d) if self.widen else 1.0
-        if abs(f - self.factor) > self.HYSTERESIS * self.factor:
+        if not self.widen:
+            return
+        f = layer_factor(d, self.epsilon0)
+        if f <= self.factor * (1 + self.HYSTERESIS):
+            # narrower only as if the delay were a third longer (NARROW_BELOW): a delay that
+            # wanders about a step must not flip the layer, each flip a jump in the command
+            f = layer_factor(d / NARROW_BELOW, self.epsilon0)
+            if f >= self.factor * (1 - self.HYSTERESIS):
+                return
+        if f != self.factor:
             self.factor = f
             self.ctrl.set_epsilon(self.epsilon0 * f)
             if self.on_layer is not None:

@@ -139,13 +139,13 @@ class StackNode(Node):
         self.done = Future()                   # set by nodes that finish on their own
         self._created = time.monotonic()
         self._last_diag = 0.0
+        self._report_due = False               # a change waits for REPORT_INTERVAL (set_state)
         self._last_sent = None
         #: the input that drives this node (``drive``), if any
         self.driven = None
         self.rejects = None                    # set by checks_inputs
         self.future_ns = None
         # realtime bookkeeping of the timer nodes (begin_tick)
-        self._timer = None
         self.ticks = 0
         self.missed = 0
         self.finished = False
@@ -295,7 +295,7 @@ class StackNode(Node):
         """Called once when the run starts: in realtime, arms the watchdog of the node's driven
         input (delayed messages due, stale inputs; the samples themselves drive the node)."""
         if not self.lockstep and self.driven is not None:
-            self._timer = self.create_timer(self.dt, self.driven.watchdog, clock=self._wall)
+            self.driven.start_watchdog()
 
     # ------------------------------------------------------------------ the driving input
     def drive(self, topic: str, names, link: str, initial, on_sample, *, select=None):
@@ -325,8 +325,8 @@ class StackNode(Node):
     def finish_run(self, why: str = "the run's duration is reached") -> None:
         """Realtime: this node is done (``why`` goes to its log)."""
         self.finished = True
-        if self._timer is not None:
-            self._timer.cancel()
+        if self.driven is not None:
+            self.driven.stop_watchdog()
         self.get_logger().info(f"finishing: {why}")
         self.set_state("finished", self.level, self.detail)
 
@@ -345,12 +345,22 @@ class StackNode(Node):
             self.rejects.reject(topic, exc)
             return None
 
+    #: a change of level or detail within one state (a link going held and fresh again, an
+    #: input stale and fresh) is reported at most this often [s]; the latest one goes out with
+    #: the next wall tick. A new state, and anything at ERROR, goes out at once. A loaded
+    #: 1 kHz loop flapped like this ~300 times a second, and every node deserialized each report.
+    REPORT_INTERVAL = 0.1
+
     def set_state(self, state: str, level: int = OK, detail: str = "") -> None:
         changed = (state, level, detail) != (self.state, self.level, self.detail)
         new_state = state != self.state
         self.state, self.level, self.detail = state, level, detail
         if changed:
-            self.publish_diagnostics()
+            if (new_state or level >= ERROR
+                    or time.monotonic() - self._last_diag >= self.REPORT_INTERVAL):
+                self.publish_diagnostics()
+            else:
+                self._report_due = True
         self._log_state(new_state)
 
     def _log_state(self, new_state: bool) -> None:
@@ -457,7 +467,7 @@ class StackNode(Node):
             period = 0.1                           # the start barrier listens for these
         else:
             period = self.diagnostics_period
-        if now - self._last_diag >= period:
+        if now - self._last_diag >= (self.REPORT_INTERVAL if self._report_due else period):
             self.publish_diagnostics()
 
     def on_waiting(self) -> None:
@@ -475,6 +485,7 @@ class StackNode(Node):
 
     def publish_diagnostics(self, extra: list | None = None) -> None:
         self._last_diag = time.monotonic()
+        self._report_due = False
         arr = DiagnosticArray()
         M.set_time(arr.header.stamp, self.stamp_now())
         arr.status = [self.diagnostic_status()] + list(extra or [])

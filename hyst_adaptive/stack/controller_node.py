@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 
 from sensor_msgs.msg import JointState
 
@@ -61,6 +62,7 @@ class ControllerNode(StackNode):
         # realtime: the loop delay the plant reports (/plant/inputs) drives the delay-aware law
         # (core/delay.py); lockstep has no loop delay, and the plain law equals simulate
         self.comp = None
+        self._layer_logged = -math.inf
         if not self.lockstep:
             self.comp = DelayCompensation(sc, self.ctrl, self.ref, on_layer=self._on_layer)
             self._inputs_check = R.InputCheck(R.TOPIC_PLANT_INPUTS, R.plant_input_names(sc.m))
@@ -123,6 +125,12 @@ class ControllerNode(StackNode):
         loop.tick((ns - self.stamp_offset) * 1e-9)
 
     def _on_layer(self, epsilon: float, delay: float) -> None:
+        # at most one line a second: rclpy finds a log call's caller through inspect (8 % of
+        # the controller's CPU in a loaded 1 kHz run), and such a loop moves the layer often
+        now = time.monotonic()
+        if now - self._layer_logged < 1.0:
+            return
+        self._layer_logged = now
         self.get_logger().info(f"loop delay {delay * 1e3:.2f} ms: boundary layer epsilon = "
                                f"{epsilon:g} (controller.delay.widen_layer)")
 

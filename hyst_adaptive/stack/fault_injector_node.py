@@ -307,6 +307,8 @@ class FaultInjectorNode(StackNode):
             return refuse(str(exc))
         self.links = book
         self.plan.generation += 1
+        if not self.lockstep:
+            self._arm_link_timer()
         for kind, link, f in done:
             if kind == "fault":
                 self.get_logger().info(f"accepted: {f.describe()}")
@@ -422,6 +424,12 @@ class FaultInjectorNode(StackNode):
                 self._arm_event_timer(idx, "fault")
                 if e.repaired:
                     self._arm_event_timer(idx, "repair")
+            self._arm_link_timer()
+
+    def _arm_link_timer(self) -> None:
+        """Realtime: announce link-fault starts and ends as run time passes (every 5 ms), once
+        there is a link fault to announce (a wake-up costs every tick of a busy loop)."""
+        if self.links.faults and self._link_timer is None and self.started:
             self._link_timer = self.create_timer(
                 0.005, lambda: self._announce_links(self.run_ns() * 1e-9), clock=self._wall)
 

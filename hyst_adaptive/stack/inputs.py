@@ -15,9 +15,13 @@ modes, so that a node writes only what it does with a sample (``on_sample``):
 * the triggering: lockstep calls ``on_sample`` once per sample k in order, at t_k = k dt with
   h = dt; realtime calls it as soon as a sample arrives (sensor-driven), at the sample's own
   time t (its stamp, the state's sampling time) with h = the time since the previous sample
-  (at most 10 dt), and the node's output carries the same stamp. A watchdog at dt releases
-  messages a link fault delayed, sends the safe value while the link is too old, and ends the
-  node's run at the scenario's duration.
+  (at most 10 dt), and the node's output carries the same stamp. A watchdog marks the link
+  held when no sample came for ``stale_after`` and ends the node's run at the scenario's
+  duration; it ticks every ``stale_after`` but at least every 10 ms (so a link whose samples
+  stop is marked held up to 10 ms late), and every dt only while it has more to do: a message
+  a link fault delayed is waiting, or the link is held or safe (so the safe value comes within
+  dt of its time, and is sent every dt). A 1 kHz timer of its own cost a process about 9 % of
+  a core here (its wake-ups): three of them, a seventh of what the chain had.
 """
 from __future__ import annotations
 
@@ -77,6 +81,8 @@ class DrivenInput:
         self._last_t = None                # realtime: sample time of the previous delivery
         self._delivered = 0                # realtime: stamp (run ns) of the last delivered
         self.samples = 0
+        self._coarse = self._fine = None   # realtime: the watchdog's timers (start_watchdog)
+        self._fine_on = False
         lockstep = node.lockstep
         self.sub = node.create_subscription(
             JointState, topic, self._on_lockstep if lockstep else self._on_realtime,
@@ -150,9 +156,42 @@ class DrivenInput:
         self.rx.offer(ns - node.stamp_offset, self.select(values), now)
         self._deliver(now)
 
+    def start_watchdog(self) -> None:
+        """Realtime, at the run's start: the coarse watchdog (every ``stale_after``, 10 ms at
+        the least); the fine one (every dt) comes and goes with ``_needs_fine``."""
+        node = self.node
+        period = max(self.comm.stale_after, node.dt, 0.01)
+        self._coarse = node.create_timer(period, self.watchdog, clock=node._wall)
+
+    def stop_watchdog(self) -> None:
+        for tm in (self._coarse, self._fine):
+            if tm is not None:
+                tm.cancel()
+        self._coarse = self._fine = None
+        self._fine_on = False
+
+    def _needs_fine(self) -> bool:
+        return self.rx.state != "fresh" or self.rx.next_release is not None
+
+    def _tune_watchdog(self) -> None:
+        """The fine watchdog exists only while a delayed message waits or the link is not
+        fresh (so that a delayed message is released, and the safe value sent, within dt)."""
+        if self._coarse is None:
+            return
+        need = self._needs_fine()
+        if need and not self._fine_on:
+            node = self.node
+            if self._fine is None:
+                self._fine = node.create_timer(node.dt, self.watchdog, clock=node._wall)
+            else:
+                self._fine.reset()
+        elif not need and self._fine_on:
+            self._fine.cancel()                 # (reset() arms it again)
+        self._fine_on = need
+
     def watchdog(self) -> None:
-        """The node's wall timer (realtime, every dt): a delayed message that is due now, a
-        link gone safe (the safe value is sent while it stays so), the end of the run."""
+        """The node's wall timer (realtime): a delayed message that is due now, a link gone
+        held or safe (the safe value is sent while it stays so), the end of the run."""
         node = self.node
         if node.finished or node.epoch_ns is None:
             return
@@ -166,6 +205,8 @@ class DrivenInput:
     def _deliver(self, now: int, watchdog: bool = False) -> None:
         node = self.node
         value, state, _age = self.poll(now)
+        if self._fine_on != self._needs_fine():
+            self._tune_watchdog()
         stamp = self.rx.stamp
         if stamp != self._delivered:                     # a new sample is in use
             self._delivered = stamp

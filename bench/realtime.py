@@ -3,11 +3,13 @@
 
     .venv/bin/python bench/realtime.py [--runs 5] [--duration 60] [--rates 1000,500]
         [--layouts processes,composed] [--delays 0,0.005] [--twin] [--json out.json]
+        [--keep DIR]
 
 For each rate, layout (6 processes or composed) and command-link delay (a delay on
 controller_to_actuator_1 from t = 5 s), RUNS realtime runs of DURATION s, each analysed from
 its recording: bounded, RMS z1 over the last 25 %, TV(u_c)/s over the last 25 %, missed plant
-ticks, outputs late for the next tick, loop delay p50/p99 (from /plant/inputs). With --twin,
+ticks, outputs late for the next tick, loop delay p50/p99 (from /plant/inputs), the CPU the
+run's processes used (cores, /proc; medians over the runs). With --twin,
 each run is replayed by ``simulate --timing-from`` (its own ticks and loop delays) and the
 twin's RMS z1 and verdict are compared with the run's. Prints one Markdown table (the machine,
 date and load average in its head); a measurement, not a test.
@@ -63,7 +65,10 @@ def one_run(cfg: Path, rate: float, composed: bool, duration: float, out: Path, 
            "missed_ticks": dl["plant_ticks"]["missed_share"] if dl["available"] else None,
            "late": (dl["late_share"] + dl["never_share"]) if dl["available"] else None,
            "loop_p50": dl["loop_delay_s"]["p50"] if dl["available"] else None,
-           "loop_p99": dl["loop_delay_s"]["p99"] if dl["available"] else None}
+           "loop_p99": dl["loop_delay_s"]["p99"] if dl["available"] else None,
+           # every process of the run (the launcher too: composed, it hosts the nodes)
+           "cpu_cores": (sum(res.cpu_s.values()) / res.run_time
+                         if res.cpu_s and res.run_time else None)}
     if twin and dl["available"]:
         timing = loop_timing(read_recording(out))
         sc = _twin_scenario(load_scenario(cfg).replace(dt=1.0 / rate), timing)
@@ -83,6 +88,8 @@ def main(argv=None) -> int:
     ap.add_argument("--delays", default="0,0.005")
     ap.add_argument("--twin", action="store_true")
     ap.add_argument("--json")
+    ap.add_argument("--keep", help="keep the first run's recording of each case in this "
+                    "directory (for simulate --timing-from)")
     args = ap.parse_args(argv)
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -100,6 +107,11 @@ def main(argv=None) -> int:
                         out = tmp / f"rt_{rate:g}_{layout}_{delay:g}_{k}.mcap"
                         rows.append(one_run(cfg, rate, layout == "composed", args.duration,
                                             out, args.twin))
+                        if args.keep and k == 0 and out.exists():
+                            Path(args.keep).mkdir(parents=True, exist_ok=True)
+                            cfg_copy = Path(args.keep) / cfg.name
+                            cfg_copy.write_text(cfg.read_text())
+                            out.replace(Path(args.keep) / out.name)
                         out.unlink(missing_ok=True)
                         print(f"  {rate:g} Hz {layout} delay {delay * 1e3:g} ms run {k + 1}: "
                               f"{rows[-1]}", file=sys.stderr, flush=True)
@@ -107,9 +119,10 @@ def main(argv=None) -> int:
                                     "runs": rows})
     print()
     print("| rate | layout | c2a_1 delay from 5 s | bounded | RMS z1 last 25 % (median, max) "
-          "| TV(u_c)/s last 25 % (max) | missed ticks | outputs late | loop delay p50 / p99 |"
+          "| TV(u_c)/s last 25 % (max) | missed ticks | outputs late | loop delay p50 / p99 "
+          "| CPU [cores] |"
           + (" twin RMS / run RMS (min-max), same verdict |" if args.twin else ""))
-    print("|---|---|---|---|---|---|---|---|---|" + ("---|" if args.twin else ""))
+    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|" if args.twin else ""))
     for g in results:
         ok = [r for r in g["runs"] if "error" not in r]
         med = (lambda key: float(np.median([r[key] for r in ok if r[key] is not None]))
@@ -120,7 +133,8 @@ def main(argv=None) -> int:
                 f"{sum(r['bounded'] for r in ok)}/{len(g['runs'])} | "
                 f"{med('rms_z1_last25'):.2e}, {mx('rms_z1_last25'):.2e} | {mx('tv_last25'):.3g} | "
                 f"{100 * med('missed_ticks'):.2f} % | {100 * med('late'):.2f} % | "
-                f"{1e3 * med('loop_p50'):.2f} / {1e3 * med('loop_p99'):.2f} ms |")
+                f"{1e3 * med('loop_p50'):.2f} / {1e3 * med('loop_p99'):.2f} ms | "
+                f"{med('cpu_cores'):.2f} |")
         if args.twin:
             ratios = [r["twin_ratio"] for r in ok if r.get("twin_ratio")]
             same = sum(r.get("twin_bounded") == r["bounded"] for r in ok)

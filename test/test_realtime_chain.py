@@ -143,22 +143,24 @@ def test_loop_delay_estimate_and_layer():
         est.observe(1, k * 1e-3, k * 1e-3 + 0.5)       # the same sample again: ignored
     np.testing.assert_allclose(est.per_actuator, [0.0004, 0.0009], rtol=1e-4)
     assert est.delay == est.per_actuator[1]
-    # eps0 = 0.02 is covered up to 4 ms; then twice as wide, in proportion from 6 ms
-    assert layer_factor(0.003, 0.02) == 1.0 and layer_factor(0.005, 0.02) == 2.0
-    assert layer_factor(0.012, 0.02) == pytest.approx(4.0)
-    assert layer_factor(0.0012, 0.005) == 2.0          # a narrower layer covers less delay
+    # epsilon = max(eps0, d / 0.07 s) without the predictor, d / 0.15 s with it
+    assert layer_factor(0.0014, 0.02) == 1.0
+    assert layer_factor(0.0028, 0.02) == pytest.approx(2.0)
+    assert layer_factor(0.006, 0.02, predictor=True) == pytest.approx(2.0)
+    assert layer_factor(0.0028, 0.04) == 1.0           # a wider layer covers more delay
 
 
 @pytest.mark.parametrize("delays, factors", [
-    # a delay wandering about the 4 ms step widens once and stays (no flip per crossing)
-    ([0.0039, 0.0041, 0.0039, 0.0041, 0.0035, 0.0041], [1, 2, 2, 2, 2, 2]),
-    # it narrows back only below 0.75 x 4 ms
-    ([0.0041, 0.0031, 0.0029, 0.0041], [2, 2, 1, 2]),
-    # growing delays widen in proportion (12 ms: 4x), coming back in steps
-    ([0.012, 0.010, 0.007, 0.004], [4, 4, 2 * 0.007 / 0.75 / 0.006, 2]),
+    # the layer follows a growing delay in proportion (steps of at least 10 %)
+    ([0.0014, 0.0028, 0.0029, 0.0042], [1, 2, 2, 3]),
+    # a delay that wanders back a little does not move it (less than a quarter)
+    ([0.0042, 0.0035, 0.0040, 0.0033], [3, 3, 3, 3]),
+    # it narrows once the delay asks for a quarter less, to what a third more would ask
+    ([0.0042, 0.0028, 0.0007], [3, 2 / 0.75, 1]),
 ])
 def test_the_boundary_layer_does_not_flip_with_a_wandering_delay(scenario, delays, factors):
     from hyst_adaptive.core.delay import DelayCompensation
+    assert not scenario.controller.delay.predictor        # the default
     seen = []
     comp = DelayCompensation(scenario, _Layered(), None,
                              on_layer=lambda eps, d: seen.append(eps))
@@ -318,6 +320,6 @@ def test_the_launcher_prints_what_the_realtime_controller_derived():
     line = realtime_law_line(sc, {"epsilon": "0.04", "loop_delay_ms": "2.500", "late_ticks": 7})
     assert line.startswith("measured loop delay 2.5 ms; boundary layer epsilon 0.04 (the "
                            "scenario's 0.02, widened for the loop delay")
-    assert "predictor on; late ticks 7" in line
+    assert "predictor off; late ticks 7" in line           # the default
     assert "(the scenario's)" in realtime_law_line(sc, {"epsilon": "0.02", "loop_delay_ms": "0.4"})
     assert realtime_law_line(sc, None) == realtime_law_line(sc, {"state": "running"}) == ""

@@ -418,12 +418,12 @@ class DelayConfig:
 
     ``predictor``: compute the law at the state predicted over the measured loop delay
     (core/delay.py, predictor feedback). ``widen_layer``: widen the boundary layer of the sign
-    realisation for a loop delay beyond what the predictor covers (core/delay.py,
+    realisation in proportion to a loop delay beyond what it tolerates (core/delay.py,
     ``layer_factor``). ``freeze_when_late``: no adaptation while an actuator's output for the
     previous sample has not reached the plant by the current one.
     """
 
-    predictor: bool = True
+    predictor: bool = False
     widen_layer: bool = True
     freeze_when_late: bool = False
 

@@ -160,25 +160,23 @@ class LoopDelay:
         return max(self.per_actuator) if self.per_actuator else 0.0
 
 
-#: The loop delay the predictor covers at the scenario's own boundary layer, per unit of its
-#: epsilon [s]: widening starts beyond COVERED_DELAY * epsilon0. Measured on paper_stuck in the
-#: twin (constant delay, predictor on, docs/results.md "Delay tolerance"): tanh eps = 0.02 (the
-#: default) tracks with 1 to 4 ms and chatters at 5 and 6 ms; eps = 0.04 tracks up to 6 ms and
-#: eps = 0.06 at 8 ms; the pre-issue-11 law (eps = 0.005) held 1.2 ms. The old fixed threshold
-#: (1.2 ms, whatever epsilon) sat inside the jitter of a realtime loop at 1 kHz: the layer flipped
-#: between 0.02 and 0.04 and the command chattered (TV(u_c) 60-200/s against < 3/s without).
-COVERED_DELAY = 0.2
-#: A widened layer narrows back only once the delay has fallen this far below what widened it.
+#: The loop delay a boundary layer of width epsilon tolerates, per unit of epsilon [s], without
+#: and with the predictor: the layer is widened to epsilon = max(epsilon0, d / COVERED_DELAY).
+#: Measured on paper_stuck in the twin with a constant loop delay (bench/delay_tolerance.py,
+#: docs/results.md "Delay tolerance"): without the predictor tanh eps = 0.02 tracks up to
+#: 1.5 ms, 0.03 to 2 ms, 0.04 to 3 ms, 0.06 to 4 ms, 0.08 to 6 ms (d / eps <= 0.067-0.075) and
+#: chatters beyond; with it, 0.02 to 4 ms, 0.03 and 0.04 to 6 ms. A layer that grows in
+#: proportion has no step for a jittery delay to flip across (a fixed step at 1.2 ms flipped
+#: the layer between 0.02 and 0.04 in realtime runs at 1 kHz: TV(u_c) 60-200/s).
+COVERED_DELAY = {False: 0.07, True: 0.15}
+#: A widened layer narrows back only once the delay asks for a quarter less than it has.
 NARROW_BELOW = 0.75
 
 
-def layer_factor(delay: float, epsilon0: float) -> float:
-    """The factor on the scenario's epsilon for a loop delay: 1 up to ``COVERED_DELAY *
-    epsilon0``, then 2, and in proportion to the delay from 1.5 times that."""
-    covered = COVERED_DELAY * epsilon0
-    if delay <= covered:
-        return 1.0
-    return 2.0 * max(1.0, delay / (1.5 * covered))
+def layer_factor(delay: float, epsilon0: float, predictor: bool = False) -> float:
+    """The factor on the scenario's epsilon for a loop delay: epsilon = max(epsilon0,
+    delay / COVERED_DELAY[predictor])."""
+    return max(1.0, delay / (COVERED_DELAY[bool(predictor)] * epsilon0))
 
 
 class DelayCompensation:
@@ -215,11 +213,11 @@ class DelayCompensation:
     def _layer(self, d: float) -> None:
         if not self.widen:
             return
-        f = layer_factor(d, self.epsilon0)
+        f = layer_factor(d, self.epsilon0, self.predict)
         if f <= self.factor * (1 + self.HYSTERESIS):
-            # narrower only as if the delay were a third longer (NARROW_BELOW): a delay that
-            # wanders about a step must not flip the layer, each flip a jump in the command
-            f = layer_factor(d / NARROW_BELOW, self.epsilon0)
+            # narrower only once the delay asks for a quarter less (NARROW_BELOW): a delay that
+            # wanders must not move the layer back and forth, each move a jump in the command
+            f = layer_factor(d / NARROW_BELOW, self.epsilon0, self.predict)
             if f >= self.factor * (1 - self.HYSTERESIS):
                 return
         if f != self.factor:

@@ -2,13 +2,13 @@
 """How much loop delay a scenario's law tolerates, in the twin of the realtime chain.
 
     .venv/bin/python bench/delay_tolerance.py [--config config/paper_stuck.yaml]
-        [--delays 0,0.0003,0.0005,0.0008,0.001,0.0015,0.002,0.005,0.008]
-        [--epsilons SCENARIO,0.01] [--duration 20]
+        [--delays 0,0.0005,0.001,0.0015,0.002,0.003,0.004,0.006,0.008]
+        [--epsilons SCENARIO,0.04] [--duration 20]
 
 ``simulate`` with a constant loop delay d (every actuator output applied d after its state was
 sampled, part-way through a period when d < dt): for each boundary layer epsilon and each
 delay, the law with the delay-aware options off (``controller.delay``: predictor and layer
-widening off), the predictor alone, and both (the default). Prints a Markdown table: RMS z1
+widening off), the layer widening alone (the default), the predictor alone, and both. Prints a Markdown table: RMS z1
 over the last 25 % and max TV(u_c)/s over the last 25 %, or where it diverged. The runs are
 deterministic (simulation only): the numbers do not depend on the machine's load.
 """
@@ -29,7 +29,9 @@ from hyst_adaptive.core.config import Scenario, load_scenario  # noqa: E402
 from hyst_adaptive.core.simulator import simulate  # noqa: E402
 from hyst_adaptive.core.timing import LoopTiming  # noqa: E402
 
-OPTIONS = {"off": (False, False), "predictor": (True, False), "default": (True, True)}
+#: (predictor, widen_layer); "default" is the shipped one
+OPTIONS = {"off": (False, False), "default": (False, True), "predictor": (True, False),
+           "predictor + widen": (True, True)}
 
 
 def one(args):
@@ -55,8 +57,8 @@ def one(args):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(ROOT / "config" / "paper_stuck.yaml"))
-    ap.add_argument("--delays", default="0,0.0003,0.0005,0.0008,0.001,0.0015,0.002,0.005,0.008")
-    ap.add_argument("--epsilons", default="SCENARIO,0.01",
+    ap.add_argument("--delays", default="0,0.0005,0.001,0.0015,0.002,0.003,0.004,0.006,0.008")
+    ap.add_argument("--epsilons", default="SCENARIO,0.04",
                     help="boundary layers to try; SCENARIO = the scenario's own")
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--workers", type=int, default=2)

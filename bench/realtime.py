@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--delays", default="0,0.005")
     ap.add_argument("--twin", action="store_true")
     ap.add_argument("--json")
-    ap.add_argument("--keep", help="keep the first run's recording of each case in this "
+    ap.add_argument("--keep", help="keep every run's recording in this "
                     "directory (for simulate --timing-from)")
     args = ap.parse_args(argv)
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
                         out = tmp / f"rt_{rate:g}_{layout}_{delay:g}_{k}.mcap"
                         rows.append(one_run(cfg, rate, layout == "composed", args.duration,
                                             out, args.twin))
-                        if args.keep and k == 0 and out.exists():
+                        if args.keep and out.exists():
                             Path(args.keep).mkdir(parents=True, exist_ok=True)
                             cfg_copy = Path(args.keep) / cfg.name
                             cfg_copy.write_text(cfg.read_text())

@@ -156,7 +156,7 @@ def test_loop_delay_estimate_and_layer():
     # a delay that wanders back a little does not move it (less than a quarter)
     ([0.0042, 0.0035, 0.0040, 0.0033], [3, 3, 3, 3]),
     # it narrows once the delay asks for a quarter less, to what a third more would ask
-    ([0.0042, 0.0028, 0.0007], [3, 2 / 0.75, 1]),
+    ([0.0042, 0.0028, 0.0021, 0.0007], [3, 3, 2, 1]),
 ])
 def test_the_boundary_layer_does_not_flip_with_a_wandering_delay(scenario, delays, factors):
     from hyst_adaptive.core.delay import DelayCompensation
@@ -179,6 +179,18 @@ class _Layered:
 
     def set_epsilon(self, eps):
         self.epsilon = eps
+
+
+def test_the_layer_is_sized_for_the_jitter_not_the_mean():
+    """LoopDelay.upper = mean + 4 mean deviations: a constant delay is itself; a delay that
+    alternates 0.5 / 1.5 ms (mean 1 ms, deviation 0.5 ms) asks for 3 ms."""
+    steady, jittery = LoopDelay(1), LoopDelay(1)
+    for k in range(5000):
+        steady.observe(0, k * 1e-3, k * 1e-3 + 0.001)
+        jittery.observe(0, k * 1e-3, k * 1e-3 + (0.0005 if k % 2 else 0.0015))
+    np.testing.assert_allclose(steady.upper, 0.001, rtol=1e-9)
+    np.testing.assert_allclose(jittery.delay, 0.001, rtol=0.05)
+    np.testing.assert_allclose(jittery.upper, 0.003, rtol=0.05)
 
 
 def test_late_outputs_are_seen_per_tick():

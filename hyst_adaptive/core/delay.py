@@ -17,7 +17,8 @@ t_j + d <= tau. This needs no model of the hysteresis, the failures or b, and it
 kappa_hat adapts; theta_hat stands for theta.
 
 ``LoopDelay`` estimates d from the plant's report of when each actuator's output arrived
-(/plant/inputs): the largest of the actuators' smoothed delays.
+(/plant/inputs): the largest of the actuators' smoothed delays (the predictor's horizon), and
+the largest mean + 4 mean deviations (what the boundary layer is sized for: ``layer_factor``).
 """
 from __future__ import annotations
 
@@ -127,8 +128,17 @@ class LoopDelay:
 
     SMOOTHING = 20
 
+    #: the layer's delay is the mean plus this many mean deviations (as TCP's retransmission
+    #: timeout is srtt + 4 rttvar): a loop whose median delay is 1 ms can have a p99 of 5 ms
+    SPREAD_WEIGHT = 4.0
+    #: time constant [samples] of the mean deviation: slower than the mean, so the layer
+    #: follows the loop's jitter, not each late output (20 moved it ~100 times a second)
+    SPREAD_SMOOTHING = 200
+
     def __init__(self, m: int, initial: float = 0.0):
         self.per_actuator = [initial] * m
+        #: per actuator: the smoothed mean deviation |d - mean| of the delay
+        self.spread = [0.0] * m
         self._seen = [None] * m
         #: per actuator: the newest sample whose output has reached the plant (-inf: none yet)
         self.in_force = [-math.inf] * m
@@ -145,6 +155,7 @@ class LoopDelay:
         d = max(0.0, arrival_t - sample_t)
         prev = self.per_actuator[i]
         self.per_actuator[i] = prev + (d - prev) / self.SMOOTHING
+        self.spread[i] += (abs(d - prev) - self.spread[i]) / self.SPREAD_SMOOTHING
 
     def tick(self, t: float) -> bool:
         prev, self._prev_tick = self._prev_tick, t
@@ -158,6 +169,13 @@ class LoopDelay:
     @property
     def delay(self) -> float:
         return max(self.per_actuator) if self.per_actuator else 0.0
+
+    @property
+    def upper(self) -> float:
+        """The delay the boundary layer is sized for: mean + SPREAD_WEIGHT mean deviations, the
+        largest over the actuators."""
+        w = self.SPREAD_WEIGHT
+        return max((d + w * s for d, s in zip(self.per_actuator, self.spread)), default=0.0)
 
 
 #: The loop delay a boundary layer of width epsilon tolerates, per unit of epsilon [s], without
@@ -189,7 +207,7 @@ class DelayCompensation:
     plain law at the sample, exactly as in lockstep."""
 
     #: the layer is widened (or narrowed back) only when the factor changes by more than this
-    HYSTERESIS = 0.1
+    HYSTERESIS = 0.25
 
     def __init__(self, scenario: Scenario, controller, reference, initial_delay: float = 0.0,
                  on_layer=None):
@@ -235,7 +253,7 @@ class DelayCompensation:
             state = "held"
             self.frozen_late += 1
         d = self.loop.delay
-        self._layer(d)
+        self._layer(self.loop.upper)
         if not self.predict:
             d = 0.0
         if d > 0 and self._prev is not None:

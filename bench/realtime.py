@@ -4,6 +4,7 @@
     .venv/bin/python bench/realtime.py [--runs 5] [--duration 60] [--rates 1000,500]
         [--layouts processes,composed] [--delays 0,0.005] [--twin] [--json out.json]
         [--keep DIR]
+    .venv/bin/python bench/realtime.py --twin-from DIR
 
 For each rate, layout (6 processes or composed) and command-link delay (a delay on
 controller_to_actuator_1 from t = 5 s), RUNS realtime runs of DURATION s, each analysed from
@@ -70,13 +71,34 @@ def one_run(cfg: Path, rate: float, composed: bool, duration: float, out: Path, 
            "cpu_cores": (sum(res.cpu_s.values()) / res.run_time
                          if res.cpu_s and res.run_time else None)}
     if twin and dl["available"]:
-        timing = loop_timing(read_recording(out))
-        sc = _twin_scenario(load_scenario(cfg).replace(dt=1.0 / rate), timing)
-        s = summarize(RunData.from_simulation(simulate(sc, timing=timing)))
-        row.update(twin_rms_z1_last25=s["rms_z1_last25"], twin_bounded=bool(s["bounded"]),
-                   twin_ratio=s["rms_z1_last25"] / r["rms_z1_last25"]
-                   if r["rms_z1_last25"] else None)
+        row.update(twin_row(cfg, rate, out, r))
     return row
+
+
+def twin_row(cfg: Path, rate: float, out: Path, r: dict) -> dict:
+    """The run replayed in ``simulate`` with its own ticks and loop delays (--timing-from)."""
+    timing = loop_timing(read_recording(out))
+    sc = _twin_scenario(load_scenario(cfg).replace(dt=1.0 / rate), timing)
+    s = summarize(RunData.from_simulation(simulate(sc, timing=timing)))
+    return {"twin_rms_z1_last25": s["rms_z1_last25"], "twin_bounded": bool(s["bounded"]),
+            "twin_ratio": s["rms_z1_last25"] / r["rms_z1_last25"] if r["rms_z1_last25"]
+            else None}
+
+
+def twin_from(directory: Path) -> int:
+    """--twin-from DIR: the twin of every recording a --keep run left in DIR."""
+    print("| recording | run: bounded, RMS z1 last 25 % | twin: bounded, RMS z1 last 25 % "
+          "| twin / run |")
+    print("|---|---|---|---|")
+    for out in sorted(directory.glob("rt_*.mcap")):
+        _rt, rate, _layout, delay, _k = out.stem.split("_")
+        cfg = directory / f"paper_stuck_delay{float(delay) * 1e3:g}ms.yaml"
+        r = analyze_file(out)
+        t = twin_row(cfg, float(rate), out, r)
+        print(f"| {out.name} | {'yes' if r['bounded'] else 'NO'}, {r['rms_z1_last25']:.3e} | "
+              f"{'yes' if t['twin_bounded'] else 'NO'}, {t['twin_rms_z1_last25']:.3e} | "
+              f"{t['twin_ratio']:.2f} |", flush=True)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -90,7 +112,11 @@ def main(argv=None) -> int:
     ap.add_argument("--json")
     ap.add_argument("--keep", help="keep every run's recording in this "
                     "directory (for simulate --timing-from)")
+    ap.add_argument("--twin-from", metavar="DIR", help="only replay in the twin the "
+                    "recordings a --keep run left in DIR")
     args = ap.parse_args(argv)
+    if args.twin_from:
+        return twin_from(Path(args.twin_from))
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     print(f"bench/realtime.py {' '.join(argv or sys.argv[1:])}: {os.cpu_count()} cores, load "

@@ -20,8 +20,8 @@ modes, so that a node writes only what it does with a sample (``on_sample``):
   duration; it ticks every ``stale_after`` but at least every 10 ms (so a link whose samples
   stop is marked held up to 10 ms late), and every dt only while it has more to do: a message
   a link fault delayed is waiting, or the link is held or safe (so the safe value comes within
-  dt of its time, and is sent every dt). A 1 kHz timer of its own cost a process about 9 % of
-  a core here (its wake-ups): three of them, a seventh of what the chain had.
+  dt of its time, and is sent every dt). A 1 kHz timer of its own costs a process 5-7 % of a
+  core here in wake-ups (bench/timer_wakeups.py), and three processes had one.
 """
 from __future__ import annotations
 

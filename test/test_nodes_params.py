@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
@@ -252,3 +253,81 @@ def test_params_file_and_command_line_overrides(ctx, tmp_path):
     with pytest.raises(ConfigError, match="Assumption 1"):
         FaultInjectorNode(context=ctx, cli_args=["--ros-args", "--params-file", str(f),
                                                  "-p", "actuator_1.stuck:=1.0"])
+
+
+def test_realtime_events_confirmed_by_the_actuator_or_announced_by_the_fallback(ctx, scenario):
+    """Realtime: an accepted fault's /faults/events message carries the time the actuator
+    reports having applied it; with no report within 1 s of the planned time, the injector's
+    wall tick announces it at the planned time. Each event goes out once. The run's clock is
+    set (the epoch moved), not waited on."""
+    import time
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rosgraph_msgs.msg import Clock as ClockMsg
+    from hyst_adaptive.stack import messages as M
+    from hyst_adaptive.stack.fault_injector_node import FaultInjectorNode
+    inj = FaultInjectorNode(scenario=scenario, context=ctx,
+                            parameter_overrides=_common(mode="realtime"))
+    sent = []
+    inj.events_pub.publish = sent.append          # what goes on /faults/events
+    nodes_timers = len(list(inj.timers))
+
+    def run_at(t):                                 # the run's clock reads t [s] now
+        inj.epoch_ns = time.time_ns() - int(t * 1e9)
+
+    def events():
+        return [(M.values_of(st)["actuator"], M.values_of(st)["kind"], M.stamp_ns(msg) * 1e-9)
+                for msg in sent for st in msg.status]
+    try:
+        start = ClockMsg()
+        start.clock.sec, start.clock.nanosec = divmod(time.time_ns() - 500_000_000, 10**9)
+        inj._on_start_msg(start)                   # the run began 0.5 s ago
+        r = _set(inj, **{"actuator_1.rho": 0.5})  # now: t = 0.5 s
+        assert r.successful, r.reason
+        assert len(list(inj.timers)) == nodes_timers   # deadlines, no timer made while spinning
+        report = DiagnosticArray()
+        report.status = [DiagnosticStatus(hardware_id="actuator_1", values=[
+            KeyValue(key="health", value="loss"), KeyValue(key="applied_time", value="0.52")])]
+        inj._on_diagnostics(report)                # the actuator applied it at t = 0.52 s
+        inj._on_diagnostics(report)                # its next report: no second event
+        stamp0 = inj.stamp_offset * 1e-9
+        assert [(a, k) for a, k, _ in events()] == [("1", "loss")]
+        np.testing.assert_allclose(events()[0][2] - stamp0, 0.52, atol=1e-9)
+        run_at(1.6)
+        inj.on_wall_tick()                         # past its fallback: already announced
+        assert len(events()) == 1
+        run_at(2.9)
+        inj.on_wall_tick()                         # the scheduled stuck (2 s): not yet due
+        assert len(events()) == 1
+        run_at(3.05)
+        inj.on_wall_tick()                         # no actuator confirmed it within 1 s
+        inj.on_wall_tick()
+        assert [(a, k) for a, k, _ in events()] == [("1", "loss"), ("2", "stuck")]
+        np.testing.assert_allclose(events()[1][2] - inj.stamp_offset * 1e-9, 2.0, atol=1e-9)
+    finally:
+        inj.destroy_node()
+
+
+def test_recorder_counts_the_fault_events_it_lacks(ctx, scenario, tmp_path):
+    """Realtime: failures the plan puts more than EVENT_LATENESS s before now, and not recorded,
+    are counted (a Ctrl-C waits for them within its drain, and the file's end warns)."""
+    import time
+    from hyst_adaptive.core.failure import Fault
+    from hyst_adaptive.core.faultplan import FaultPlan
+    from hyst_adaptive.stack.recorder_node import RecorderNode
+    rec = RecorderNode(scenario=scenario, context=ctx, parameter_overrides=_common(
+        mode="realtime", output=str(tmp_path / "r.mcap")))
+    try:
+        rec._plan = FaultPlan(scenario.m, rec.dt, [Fault(2, 2.0, 0.0, 4.5, "schedule")],
+                              grid=False)
+        rec._plan.request(Fault(1, 0.5, 0.5, 0.0, "service"))
+        rec.started = True
+        lateness = rec.EVENT_LATENESS
+        for now, recorded, missing in [(0.5 + lateness - 0.01, 0, 0), (0.5 + lateness + 0.01, 0, 1),
+                                       (2.0 + lateness + 0.01, 0, 2), (2.0 + lateness + 0.01, 1, 1),
+                                       (2.0 + lateness + 0.01, 2, 0)]:
+            rec.epoch_ns = time.time_ns() - int(now * 1e9)
+            rec.events = recorded
+            assert rec._events_missing() == missing, (now, recorded)
+    finally:
+        rec.complete = True
+        rec.destroy_node()

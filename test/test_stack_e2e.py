@@ -137,11 +137,16 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
                 th.start()
             for th in calls:
                 th.join(timeout=120)
-            # every request has been answered: let the run go on for 1 s (and past the
+            # every request has been answered: wait until the accepted fault has taken effect
+            # (its event on /faults/events), let the run go on for 1 s more (and past the
             # scheduled failure at 2 s), then stop it; the run is long enough that this always
             # happens mid-run, however slow discovery of the CLI's client is on a loaded machine
-            t = res.latest_stamp or 0.0
-            res.wait_for_sample(max(t + 1.0, 3.0), timeout=120.0)
+            ev = res.wait_for_event(lambda e: e["source"] == "service", timeout=60.0)
+            if ev is None:
+                report["error_event"] = "no event of the accepted fault on /faults/events"
+                return res.request_stop()
+            res.wait_for_sample(max(ev["t"], res.latest_stamp or 0.0) + 1.0, timeout=120.0)
+            res.wait_for_sample(3.0, timeout=120.0)
             report["stopped_after"] = res.latest_stamp
             res.request_stop()
         driver = threading.Thread(target=drive, daemon=True)

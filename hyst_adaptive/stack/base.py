@@ -467,11 +467,18 @@ class StackNode(Node):
             period = 0.1                           # the start barrier listens for these
         else:
             period = self.diagnostics_period
+            if self.started and not self.finished:
+                self.on_wall_tick()
         if now - self._last_diag >= (self.REPORT_INTERVAL if self._report_due else period):
             self.publish_diagnostics()
 
     def on_waiting(self) -> None:
         """Called every 50 ms of wall time until the run starts."""
+
+    def on_wall_tick(self) -> None:
+        """Called every 50 ms of wall time while the run goes on: deadlines of a node that
+        change at run time are checked here rather than by timers made and cancelled while the
+        executor spins (one fixed timer per node is the pattern every executor handles)."""
 
     def diagnostic_status(self) -> DiagnosticStatus:
         values = {"state": self.state, "mode": self.mode}

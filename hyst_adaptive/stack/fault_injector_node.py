@@ -106,14 +106,14 @@ class FaultInjectorNode(StackNode):
         self._link_announced: set = set()
         self.link_events_pub = self.create_publisher(DiagnosticArray, R.TOPIC_LINK_EVENTS,
                                                      M.EVENTS_QOS)
-        self._link_timer = None
         # the plan: lockstep entries take effect at their sample's time, realtime ones at t_f
         self.plan = FaultPlan(self.m, self.dt, grid=self.lockstep,
                               horizon=min(self.lead if self.lockstep else self.steps, self.steps))
         self.k_now = -1
         self.refused = 0
         self._announced: set[tuple[int, str]] = set()     # (entry index, "fault" | "repair")
-        self._event_timers = []
+        #: realtime: (entry index, "fault" | "repair") -> run time [s] of the fallback
+        self._fallbacks: dict[tuple[int, str], float] = {}
         self._accepted_now: list[PlanEntry] = []
         self._repaired_now: list[int] = []
         self.events_pub = self.create_publisher(DiagnosticArray, R.TOPIC_FAULT_EVENTS,
@@ -174,7 +174,7 @@ class FaultInjectorNode(StackNode):
         now = self.now_s() if fault.source == "service" else None
         e = self.plan.request(fault, now=now, requested=requested)
         if not self.lockstep and self.started:
-            self._arm_event_timer(len(self.entries) - 1, "fault")
+            self._arm_fallback(len(self.entries) - 1, "fault")
         return e
 
     # ------------------------------------------------------------------ requests
@@ -307,8 +307,6 @@ class FaultInjectorNode(StackNode):
             return refuse(str(exc))
         self.links = book
         self.plan.generation += 1
-        if not self.lockstep:
-            self._arm_link_timer()
         for kind, link, f in done:
             if kind == "fault":
                 self.get_logger().info(f"accepted: {f.describe()}")
@@ -361,7 +359,7 @@ class FaultInjectorNode(StackNode):
         e = self.plan.repair(i, now)
         self._repaired_now.append(i)
         if not self.lockstep and self.started:
-            self._arm_event_timer(self.entries.index(e), "repair")
+            self._arm_fallback(self.entries.index(e), "repair")
         self.get_logger().warning(f"test rig: actuator {i} repaired at t = {now:g} s")
         self.set_state(self.state, WARN, f"actuator {i} repaired at t = {now:g} s (test rig)")
 
@@ -414,6 +412,13 @@ class FaultInjectorNode(StackNode):
             ev.update(t=applied, step=int(round(applied / self.dt)))
         self.events_pub.publish(M.diag_array(time_ns(ev["t"]) + self.stamp_offset,
                                              [R.fault_event_status(ev)]))
+        # a line per event, what a user at the terminal waits for (realtime: and how its time
+        # is known)
+        how = ("" if self.lockstep else "; confirmed by the actuator" if applied is not None
+               else "; planned time")
+        kind = {"loss": "partial loss", "repair": "repaired"}.get(ev["kind"], ev["kind"])
+        self.get_logger().info(f"event: actuator {e.actuator} {kind} in effect from "
+                               f"t = {ev['t']:g} s ({e.source}{how})")
         if what == "fault":
             self.set_state(self.state, ERROR if e.fault.total else WARN,
                            f"actuator {e.actuator} {e.kind} at t = {ev['t']:g} s ({e.source})")
@@ -421,33 +426,34 @@ class FaultInjectorNode(StackNode):
     def on_start(self) -> None:
         if not self.lockstep:
             for idx, e in enumerate(self.entries):
-                self._arm_event_timer(idx, "fault")
+                self._arm_fallback(idx, "fault")
                 if e.repaired:
-                    self._arm_event_timer(idx, "repair")
-            self._arm_link_timer()
+                    self._arm_fallback(idx, "repair")
 
-    def _arm_link_timer(self) -> None:
-        """Realtime: announce link-fault starts and ends as run time passes (every 5 ms), once
-        there is a link fault to announce (a wake-up costs every tick of a busy loop)."""
-        if self.links.faults and self._link_timer is None and self.started:
-            self._link_timer = self.create_timer(
-                0.005, lambda: self._announce_links(self.run_ns() * 1e-9), clock=self._wall)
+    def on_wall_tick(self) -> None:
+        """Realtime, every 50 ms: link-fault starts and ends as run time passes, and the
+        fallback announcement of an event no actuator confirmed within 1 s."""
+        if self.lockstep:
+            return
+        now = self.run_ns() * 1e-9
+        if self.links.faults:
+            self._announce_links(now)
+        for key, deadline in list(self._fallbacks.items()):
+            if now < deadline:
+                continue
+            del self._fallbacks[key]
+            if key not in self._announced:
+                idx, what = key
+                self.get_logger().warning(
+                    f"actuator {self.entries[idx].actuator} did not confirm its {what} within "
+                    f"1 s; event stamped with the planned time")
+                self._announce(idx, what)
 
-    def _arm_event_timer(self, idx: int, what: str) -> None:
-        """Realtime fallback: announce at the planned time + 1 s if no actuator confirmed."""
+    def _arm_fallback(self, idx: int, what: str) -> None:
+        """Realtime: announce at the planned time + 1 s if no actuator confirmed by then."""
         e = self.entries[idx]
         planned = e.time if what == "fault" else e.repaired_time
-        delay = planned + 1.0 - self.run_ns() * 1e-9
-
-        def fire():
-            timer.cancel()
-            if (idx, what) not in self._announced:
-                self.get_logger().warning(
-                    f"actuator {e.actuator} did not confirm its {what} within 1 s; event "
-                    f"stamped with the planned time")
-                self._announce(idx, what)
-        timer = self.create_timer(max(delay, 1e-4), fire, clock=self._wall)
-        self._event_timers.append(timer)
+        self._fallbacks[(idx, what)] = planned + 1.0
 
     def missing(self) -> list[str]:
         miss = []

@@ -122,6 +122,28 @@ class LaunchResult:
                 self._progress.wait(min(left, 0.1))
             return self.latest_stamp is not None and self.latest_stamp >= t
 
+    #: the fault events (failures, test-rig repairs) seen on /faults/events, as the recording
+    #: has them (``t`` in run time), in arrival order (only with ``follow_state``)
+    fault_events: list = field(default_factory=list)
+
+    def wait_for_event(self, match, timeout: float) -> dict | None:
+        """Block until a fault event for which ``match(event)`` is true has been seen on
+        /faults/events, the run has ended, or ``timeout`` s passed; the event, or None. Needs
+        ``launch_stack(..., follow_state=True)``."""
+        end = time.monotonic() + timeout
+        with self._progress:
+            while True:
+                found = next((e for e in self.fault_events if match(e)), None)
+                left = end - time.monotonic()
+                if found is not None or left <= 0 or self._ended or self._stop.is_set():
+                    return found
+                self._progress.wait(min(left, 0.1))
+
+    def _event(self, ev: dict) -> None:
+        with self._progress:
+            self.fault_events.append(ev)
+            self._progress.notify_all()
+
     _ended: bool = False
 
     def _seen(self, stamp: float) -> None:
@@ -253,6 +275,16 @@ class _Monitor:
             self.state_sub = self.node.create_subscription(
                 JointState, TOPIC_STATE[1:], self._on_state,
                 M.LATEST_QOS, raw=True)
+            self.events_sub = self.node.create_subscription(
+                DiagnosticArray, R.TOPIC_FAULT_EVENTS[1:], self._on_events, M.EVENTS_QOS)
+
+    def _on_events(self, msg) -> None:
+        from hyst_adaptive.stack.messages import stamp_ns
+        stamp = stamp_ns(msg)
+        for st in msg.status:
+            ev = R.fault_event_from_values({kv.key: kv.value for kv in st.values})
+            ev["t"] = (stamp - self.epoch_ns) * 1e-9 if self.ros_stamps else stamp * 1e-9
+            self.res._event(ev)
 
     def _on_state(self, data: bytes) -> None:
         if self.ros_stamps and self.started_at is None:

@@ -374,6 +374,7 @@ class RecorderNode(StackNode):
         self._finish()
 
     def _finish(self) -> None:
+        self._warn_missing_events()
         self.complete = True
         samples = min(self.counts.values())
         if self.lockstep:
@@ -458,6 +459,7 @@ class RecorderNode(StackNode):
 
     def close(self) -> None:
         if not self.complete:
+            self._warn_missing_events()
             self.complete = True
             self._drain()
             if self._write_error is None:
@@ -493,7 +495,8 @@ class RecorderNode(StackNode):
             now = time.monotonic()
             if self.received != state["received"]:
                 state["received"], state["at"] = self.received, now
-            if now - state["at"] >= self.STOP_QUIET or now - began >= self.STOP_DRAIN_MAX:
+            quiet = now - state["at"] >= self.STOP_QUIET and not self._events_missing()
+            if quiet or now - began >= self.STOP_DRAIN_MAX:
                 timer.cancel()
                 if not self.done.done():
                     self.done.set_result(0)
@@ -501,6 +504,28 @@ class RecorderNode(StackNode):
 
     def stop_watchdog(self) -> float:
         return self.STOP_DRAIN_MAX + self.close_timeout + 2.0
+
+    #: realtime: a fault event is announced when an actuator confirms it, at the latest this
+    #: long after its planned time (the injector's fallback, 1 s, and a margin)
+    EVENT_LATENESS = 1.25
+
+    def _events_missing(self) -> int:
+        """Realtime: how many failures and repairs of the plan, due long enough before now
+        that the injector has announced them (``EVENT_LATENESS``), have not been recorded."""
+        if self.lockstep or self._plan is None or not self.started:
+            return 0
+        due = self.run_ns() * 1e-9 - self.EVENT_LATENESS
+        expected = sum(1 for e in self._plan.entries if e.time <= due) + sum(
+            1 for e in self._plan.entries if e.repaired and e.repaired_time <= due)
+        return max(0, expected - self.events)
+
+    def _warn_missing_events(self) -> None:
+        n = self._events_missing()
+        if n:
+            self.get_logger().warning(
+                f"the recording lacks {n} fault event(s) that the plan puts more than "
+                f"{self.EVENT_LATENESS:g} s before the end (their /faults/events message never "
+                f"arrived): the faults themselves are in the actuators' outputs and the plan")
 
     def extra_values(self) -> dict:
         v = {"messages": self.writer.count, "samples": min(self.counts.values()),

@@ -12,7 +12,8 @@ import pytest
 import yaml
 
 from hyst_adaptive.cli import app as cli
-from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario
+from hyst_adaptive.core.config import (ConfigError, ControllerConfig, RobustConfig, Scenario,
+                                       SignConfig, load_scenario)
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "config" / "paper_stuck.yaml"
@@ -391,3 +392,36 @@ def test_cli_check_prints_the_resolved_scenario(tmp_path, capsys):
     out = capsys.readouterr().out
     resolved = yaml.safe_load(out)
     assert Scenario.from_dict(resolved).to_dict() == Scenario.from_dict(copy.deepcopy(BASE2)).to_dict()
+
+
+def _controller_table() -> dict[str, str]:
+    """The `controller` section's field table of docs/scenarios.md: field -> default column."""
+    text = (ROOT / "docs" / "scenarios.md").read_text()
+    section = text.split("### `controller` (Sect. III)", 1)[1].split("\n### ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 3 and cells[0].startswith("`"):
+            for name in cells[0].split(","):
+                rows[name.strip().strip("`")] = cells[2]
+    return rows
+
+
+@pytest.mark.parametrize("field, default", [
+    ("Gamma", lambda: ControllerConfig.__dataclass_fields__["Gamma"].default),
+    ("Gamma_kappa", lambda: ControllerConfig.__dataclass_fields__["Gamma_kappa"].default),
+    ("Gamma_b", lambda: ControllerConfig.__dataclass_fields__["Gamma_b"].default),
+    ("eta_d", lambda: ControllerConfig.__dataclass_fields__["eta_d"].default),
+    ("sign.epsilon", lambda: SignConfig().epsilon),
+    ("robust.dead_zone", lambda: RobustConfig().dead_zone),
+    ("robust.sigma", lambda: RobustConfig().sigma),
+])
+def test_documented_controller_defaults_are_the_code_defaults(field, default):
+    """docs/scenarios.md once listed epsilon 0.005 and dead zone 0.0025 after the code's defaults
+    had moved to 0.02 and 0.004: the reference table is checked against the dataclasses."""
+    documented = _controller_table()[field]
+    assert float(documented) == float(default()), (field, documented)
+
+
+def test_documented_dead_zone_test_is_the_code_default():
+    assert _controller_table()["robust.dead_zone_on"] == f"`{RobustConfig().dead_zone_on}`"

@@ -8,6 +8,8 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*", "bench"]),
+    # the Fast DDS profile the stack names for its processes (hyst_adaptive/stack/dds.py)
+    package_data={"hyst_adaptive.stack": ["fastdds.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

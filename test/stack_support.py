@@ -10,6 +10,9 @@ from pathlib import Path
 
 import pytest
 
+# the stack's Fast DDS profile (hyst_adaptive/stack/dds.py), named before any test's first Context
+import hyst_adaptive.stack  # noqa: E402,F401
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "paper_stuck.yaml"
 REALTIME_CONFIG = ROOT / "config" / "paper_stuck_realtime.yaml"

@@ -50,19 +50,22 @@ def test_colcon_install_tree_has_ros2_run_layout(tmp_path):
     # venv's editable source tree (the pitfall the docs warn about)
     assert (install / "setup.bash").is_file() and (install / "setup.sh").is_file()
     site = install / "hyst_adaptive" / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}"
-    clean = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "AMENT_PREFIX_PATH",
-                                                               "COLCON_PREFIX_PATH")}
+    clean = {k: v for k, v in os.environ.items() if k not in (
+        "PYTHONPATH", "AMENT_PREFIX_PATH", "COLCON_PREFIX_PATH", "FASTRTPS_DEFAULT_PROFILES_FILE",
+        "FASTDDS_DEFAULT_PROFILES_FILE")}
     for setup in ("setup.bash", "setup.sh"):
         shell = "bash" if setup.endswith("bash") else "sh"
         probe = (f". {install / setup} && {lib / 'hyst-adaptive'} --version && "
-                 f"{sys.executable} -c 'import hyst_adaptive.stack.plant_node as m; "
-                 f"print(m.__file__)'")
+                 f"{sys.executable} -c 'import os, hyst_adaptive.stack.plant_node as m; "
+                 f"print(m.__file__); print(os.environ[\"FASTRTPS_DEFAULT_PROFILES_FILE\"])'")
         p = subprocess.run([shell, "-c", probe], capture_output=True, text=True, timeout=60,
                            env=clean, cwd=tmp_path)
         assert p.returncode == 0, p.stderr
         lines = p.stdout.splitlines()
         assert lines[0].startswith("hyst-adaptive ") and str(site) in lines[0], (setup, lines)
         assert lines[1].startswith(str(site)), (setup, lines)
+        # the installed copy names its own Fast DDS profile (package data), which is there
+        assert lines[2].startswith(str(site)) and os.path.isfile(lines[2]), (setup, lines)
     p = subprocess.run([str(lib / "hyst-adaptive"), "--version"], capture_output=True,
                        text=True, timeout=60, env=clean, cwd=tmp_path)
     assert p.returncode == 0 and str(ROOT / "hyst_adaptive") in p.stdout, p.stdout

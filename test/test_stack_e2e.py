@@ -161,7 +161,9 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
                        log_dir=tmp_path / "logs", summary=False)
     for th in threads:
         th.join(timeout=30)
-    assert not [k for k in report if k.startswith("error")], report
+    injector_log = (tmp_path / "logs" / "fault_injector.log").read_text(errors="replace")
+    assert not [k for k in report if k.startswith("error")], (
+        report, res.node_reports.get("fault_injector"), res.fault_events, injector_log[-3000:])
     assert "stopped_after" in report, res.message
     assert res.status == 130, (res.message, res.summary)   # stopped by the test, file final
     for accepted, reason in report["refused"]:
@@ -176,10 +178,10 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
     assert "actuator 2: stuck at 4.5 from t = 2 s (schedule)" in report["faults"][1]
     rec = read_recording(out)
     evs = sorted(rec.events, key=lambda e: e["t"])
-    assert [(e["actuator"], e["kind"], e["source"]) for e in evs] == [
-        (1, "loss", "service"), (2, "stuck", "schedule")] or \
-        [(e["actuator"], e["kind"], e["source"]) for e in evs] == [
-        (2, "stuck", "schedule"), (1, "loss", "service")]
+    got = sorted((e["actuator"], e["kind"], e["source"]) for e in evs)
+    assert got == [(1, "loss", "service"), (2, "stuck", "schedule")], (
+        got, res.fault_events, injector_log[-3000:],
+        (tmp_path / "logs" / "recorder.log").read_text(errors="replace")[-2000:])
     t_f = [e["t"] for e in evs if e["source"] == "service"][0]
     assert 0.1 < t_f < report["stopped_after"] - 0.9
     assert rec.end["complete"] == "false"

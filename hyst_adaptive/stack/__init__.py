@@ -10,8 +10,13 @@ One node class per file (``ros2 run hyst_adaptive <name>``):
 - :class:`~hyst_adaptive.stack.fault_injector_node.FaultInjectorNode` the single place faults enter;
 - :class:`~hyst_adaptive.stack.recorder_node.RecorderNode` writes the recording (MCAP).
 
-Importing this package does not import rclpy; the node modules do.
+Importing this package does not import rclpy; the node modules do. It names the stack's Fast DDS
+profile in the environment (``dds.use_profile``: heartbeats every 100 ms), before any node,
+launcher or client of ours creates its first DDS participant, unless a profile is named already.
 """
+from hyst_adaptive.stack.dds import use_profile
+
+use_profile()
 
 NODE_NAMES = ("plant_node", "actuator_node", "controller_node", "fault_injector_node",
               "recorder_node")

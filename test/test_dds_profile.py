@@ -10,6 +10,7 @@ import xml.etree.ElementTree as ET
 import pytest
 
 from hyst_adaptive.stack import dds
+from stack_support import ctx  # noqa: F401  (ctx: fixture)
 
 NS = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
 
@@ -44,3 +45,50 @@ def test_importing_the_stack_names_the_profile_before_rclpy():
         env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(dds.PROFILE)
+
+
+@pytest.mark.timeout(180)
+def test_a_leaving_node_waits_for_its_readers_to_acknowledge(ctx):
+    """``flush_publishers``: a reader that cannot acknowledge (its process stopped) makes the
+    topic late after FLUSH_TIMEOUT; once it runs again, everything is acknowledged."""
+    import signal
+    import time
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Header
+    from hyst_adaptive.core.config import load_scenario
+    from hyst_adaptive.stack.actuator_node import ActuatorNode
+    from rclpy.parameter import Parameter
+    from stack_support import CONFIG
+    sc = load_scenario(CONFIG).replace(duration=3.0)
+    node = ActuatorNode(index=1, scenario=sc, context=ctx, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {"scenario": str(CONFIG), "mode": "realtime",
+                                            "duration": 3.0, "index": 1}.items()])
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Header, "/flush_probe", qos)   # absolute: the node has a namespace
+    reader = subprocess.Popen([sys.executable, "-c", (
+        "import rclpy, time\n"
+        "from rclpy.qos import QoSProfile, ReliabilityPolicy\n"
+        "from std_msgs.msg import Header\n"
+        "rclpy.init(); n = rclpy.create_node('flush_reader')\n"
+        "n.create_subscription(Header, '/flush_probe', lambda m: None,"
+        " QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))\n"
+        "print('ready', flush=True)\n"
+        "rclpy.spin(n)\n")], env=dict(os.environ), stdout=subprocess.PIPE, text=True)
+    try:
+        assert reader.stdout.readline().strip() == "ready"
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() < 1:              # discovery, however slow
+            assert time.monotonic() < deadline, "the reader was never matched"
+            time.sleep(0.02)
+        reader.send_signal(signal.SIGSTOP)
+        for _ in range(10):
+            pub.publish(Header())
+        assert "/flush_probe" in node.flush_publishers()      # nobody can acknowledge
+        reader.send_signal(signal.SIGCONT)
+        node.FLUSH_TIMEOUT = 60.0                             # returns once acknowledged
+        assert "/flush_probe" not in node.flush_publishers()
+    finally:
+        reader.send_signal(signal.SIGCONT)
+        reader.kill()
+        reader.wait()
+        node.destroy_node()

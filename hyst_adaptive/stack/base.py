@@ -440,6 +440,28 @@ class StackNode(Node):
         """Seconds this node may take to stop after a signal (see ``STOP_WATCHDOG``)."""
         return STOP_WATCHDOG
 
+    #: on leaving, how long [s] the node waits, in all, for its readers to acknowledge what it
+    #: has published (``flush_publishers``)
+    FLUSH_TIMEOUT = 0.5
+
+    def flush_publishers(self) -> list[str]:
+        """Before the node's DDS writers go away: wait (``FLUSH_TIMEOUT`` s in all) until every
+        reliable reader has acknowledged what they published. A sample a busy reader missed is
+        only re-sent by a writer that still exists; without this a Ctrl-C lost the last samples
+        and fault events that the recorder had missed (docs/node_stack.md, "DDS settings").
+        Returns the topics not acknowledged in time."""
+        from rclpy.duration import Duration
+        end = time.monotonic() + self.FLUSH_TIMEOUT
+        late = []
+        for pub in list(self.publishers):
+            left = max(0.0, end - time.monotonic())
+            try:
+                if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                    late.append(pub.topic_name)
+            except Exception:        # context already shut down: nothing more to deliver
+                break
+        return late
+
     def request_stop(self, reason: str) -> None:
         """Stop now (SIGINT/SIGTERM): no timer fires again, and ``done`` completes, so the spin
         loop returns while the context is still valid (nothing publishes into a dead context)."""
@@ -583,6 +605,12 @@ def run_node(factory, args=None) -> int:
         status = 2
     finally:
         if node is not None:
+            late = node.flush_publishers()
+            if late:
+                node.get_logger().warning(
+                    f"leaving with samples not acknowledged by every reader within "
+                    f"{node.FLUSH_TIMEOUT:g} s (a reader that died or is stalled): "
+                    + ", ".join(late))
             node.close()
             if stop.signum is not None:
                 node.get_logger().info("stopped")

@@ -275,7 +275,9 @@ def test_realtime_events_confirmed_by_the_actuator_or_announced_by_the_fallback(
         inj.epoch_ns = time.time_ns() - int(t * 1e9)
 
     def events():
-        return [(M.values_of(st)["actuator"], M.values_of(st)["kind"], M.stamp_ns(msg) * 1e-9)
+        # the stamp in run time (integer ns first: the epoch is ~1.8e18 ns)
+        return [(M.values_of(st)["actuator"], M.values_of(st)["kind"],
+                 (M.stamp_ns(msg) - inj.stamp_offset) * 1e-9)
                 for msg in sent for st in msg.status]
     try:
         start = ClockMsg()
@@ -289,9 +291,8 @@ def test_realtime_events_confirmed_by_the_actuator_or_announced_by_the_fallback(
             KeyValue(key="health", value="loss"), KeyValue(key="applied_time", value="0.52")])]
         inj._on_diagnostics(report)                # the actuator applied it at t = 0.52 s
         inj._on_diagnostics(report)                # its next report: no second event
-        stamp0 = inj.stamp_offset * 1e-9
         assert [(a, k) for a, k, _ in events()] == [("1", "loss")]
-        np.testing.assert_allclose(events()[0][2] - stamp0, 0.52, atol=1e-9)
+        np.testing.assert_allclose(events()[0][2], 0.52, rtol=0, atol=1e-9)
         run_at(1.6)
         inj.on_wall_tick()                         # past its fallback: already announced
         assert len(events()) == 1
@@ -302,7 +303,7 @@ def test_realtime_events_confirmed_by_the_actuator_or_announced_by_the_fallback(
         inj.on_wall_tick()                         # no actuator confirmed it within 1 s
         inj.on_wall_tick()
         assert [(a, k) for a, k, _ in events()] == [("1", "loss"), ("2", "stuck")]
-        np.testing.assert_allclose(events()[1][2] - inj.stamp_offset * 1e-9, 2.0, atol=1e-9)
+        np.testing.assert_allclose(events()[1][2], 2.0, rtol=0, atol=1e-9)
     finally:
         inj.destroy_node()
 

@@ -57,6 +57,7 @@ def test_a_leaving_node_waits_for_its_readers_to_acknowledge(ctx):
     from std_msgs.msg import Header
     from hyst_adaptive.core.config import load_scenario
     from hyst_adaptive.stack.actuator_node import ActuatorNode
+    from hyst_adaptive.stack.base import flush_publishers
     from rclpy.parameter import Parameter
     from stack_support import CONFIG
     sc = load_scenario(CONFIG).replace(duration=3.0)
@@ -83,10 +84,10 @@ def test_a_leaving_node_waits_for_its_readers_to_acknowledge(ctx):
         reader.send_signal(signal.SIGSTOP)
         for _ in range(10):
             pub.publish(Header())
-        assert "/flush_probe" in node.flush_publishers()      # nobody can acknowledge
+        assert "/flush_probe" in flush_publishers(node)      # nobody can acknowledge
         reader.send_signal(signal.SIGCONT)
-        node.FLUSH_TIMEOUT = 60.0                             # returns once acknowledged
-        assert "/flush_probe" not in node.flush_publishers()
+        # returns once acknowledged
+        assert "/flush_probe" not in flush_publishers(node, timeout=60.0)
     finally:
         reader.send_signal(signal.SIGCONT)
         reader.kill()

@@ -116,6 +116,8 @@ def test_live_view_of_a_running_stack(tmp_path, monkeypatch):
     assert all(b > a for a, b in zip(stamps, stamps[1:])), stamps[:20]   # they advance
     assert stamps[-1] - stamps[0] >= 100 * 1_000_000                       # >= 100 samples
     assert "client watches /controller/tracking_error: subscribed (best effort)" in log
+    # the bridge left cleanly too (its exit once raised in the shared node shutdown)
+    assert "Traceback" not in log and res.exit_codes.get("foxglove") == 0, (res.exit_codes, log)
     # the recording is whole: the viewer's best-effort reader never held the loop back
     rec = R.read_recording(tmp_path / "live.mcap")
     assert rec.end["complete"] == "true" and rec[R.TOPIC_STATE].count == 4001

@@ -440,28 +440,6 @@ class StackNode(Node):
         """Seconds this node may take to stop after a signal (see ``STOP_WATCHDOG``)."""
         return STOP_WATCHDOG
 
-    #: on leaving, how long [s] the node waits, in all, for its readers to acknowledge what it
-    #: has published (``flush_publishers``)
-    FLUSH_TIMEOUT = 0.5
-
-    def flush_publishers(self) -> list[str]:
-        """Before the node's DDS writers go away: wait (``FLUSH_TIMEOUT`` s in all) until every
-        reliable reader has acknowledged what they published. A sample a busy reader missed is
-        only re-sent by a writer that still exists; without this a Ctrl-C lost the last samples
-        and fault events that the recorder had missed (docs/node_stack.md, "DDS settings").
-        Returns the topics not acknowledged in time."""
-        from rclpy.duration import Duration
-        end = time.monotonic() + self.FLUSH_TIMEOUT
-        late = []
-        for pub in list(self.publishers):
-            left = max(0.0, end - time.monotonic())
-            try:
-                if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
-                    late.append(pub.topic_name)
-            except Exception:        # context already shut down: nothing more to deliver
-                break
-        return late
-
     def request_stop(self, reason: str) -> None:
         """Stop now (SIGINT/SIGTERM): no timer fires again, and ``done`` completes, so the spin
         loop returns while the context is still valid (nothing publishes into a dead context)."""
@@ -545,6 +523,30 @@ def _state_key(state: str, detail: str) -> tuple:
 EXIT_GRACE = 0.5
 RECORDER_QUIET = 10.0
 
+#: on leaving, how long [s] a node waits, in all, for its readers to acknowledge what it has
+#: published (``flush_publishers``)
+FLUSH_TIMEOUT = 0.5
+
+
+def flush_publishers(node, timeout: float = FLUSH_TIMEOUT) -> list[str]:
+    """Before ``node``'s DDS writers go away: wait (``timeout`` s in all) until every reliable
+    reader has acknowledged what they published. A sample a busy reader missed is only re-sent
+    by a writer that still exists; without this a Ctrl-C lost the last samples and fault events
+    that the recorder had missed (docs/node_stack.md, "DDS settings"). Any rclpy node (the
+    Foxglove bridge is not a StackNode). Returns the topics not acknowledged in time."""
+    from rclpy.duration import Duration
+    end = time.monotonic() + timeout
+    late = []
+    for pub in list(node.publishers):
+        left = max(0.0, end - time.monotonic())
+        try:
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                late.append(pub.topic_name)
+        except Exception:            # context already shut down: nothing more to deliver
+            break
+    return late
+
+
 #: seconds a node may take to stop after SIGINT/SIGTERM before it dumps its threads' stacks to
 #: its log and exits with status 1 (the launcher waits 10 s before it sends SIGTERM); the
 #: recorder allows for its drain and close (``StackNode.stop_watchdog``)
@@ -605,12 +607,11 @@ def run_node(factory, args=None) -> int:
         status = 2
     finally:
         if node is not None:
-            late = node.flush_publishers()
+            late = flush_publishers(node)
             if late:
                 node.get_logger().warning(
                     f"leaving with samples not acknowledged by every reader within "
-                    f"{node.FLUSH_TIMEOUT:g} s (a reader that died or is stalled): "
-                    + ", ".join(late))
+                    f"{FLUSH_TIMEOUT:g} s (a reader that died or is stalled): " + ", ".join(late))
             node.close()
             if stop.signum is not None:
                 node.get_logger().info("stopped")

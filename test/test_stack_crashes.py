@@ -148,8 +148,11 @@ def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
         assert r["t_end"] <= t_crash + 0.25
         assert z.count >= rec[TOPIC_STATE].count - 2 or role == "plant"
     else:
-        # the others ran on until stopped, and everything up to the crash is there
-        assert z.t[-1] >= t_crash - 0.05 or role == "plant"
+        # the others ran on after the start; a loaded CI machine once gave the controller no
+        # CPU from t = 0.73 s to the stop at 1.07 s while the plant ran on (its actuators went
+        # to the safe command), so "up to the crash" holds only unloaded: require the
+        # controller to have answered states well into the run, as the stop test does
+        assert z.t[-1] >= min(t_crash - 0.05, 0.2) or role == "plant", (z.t[-1], t_crash)
         if own:
             # no hole of half the run before the crash (a loaded node skips samples, its input
             # keeping only the newest, and a loaded machine can stall a process for a few

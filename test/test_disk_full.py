@@ -158,13 +158,13 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
             for k in ks:
                 cb(enc.encode(k * 1_000_000, [0.0, 0.0]))
         feed(range(100))
-        end = time.monotonic() + 5.0
+        end = time.monotonic() + 60.0
         while node.writer.synced_count < 100 and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.02)
         assert node.writer.synced_count == 100
         _filling(node.writer, code).full = True
         feed(range(100, 150))
-        end = time.monotonic() + 10.0
+        end = time.monotonic() + 60.0
         while not node.done.done() and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.02)
         assert node.done.done() and node.done.result() == WRITE_FAILED

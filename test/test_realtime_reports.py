@@ -80,3 +80,37 @@ def test_the_fine_watchdog_runs_only_while_the_link_is_not_fresh(actuator):
     assert driven._fine_on and not driven._fine.is_canceled()
     driven.stop_watchdog()
     assert coarse.is_canceled() and driven._coarse is None and not driven._fine_on
+
+
+def test_a_sample_older_than_the_safe_value_already_sent_is_not_answered(actuator):
+    """A stalled link catching up: the watchdog sent the safe command stamped at its own time;
+    the stale sample that arrives next is stamped before that and is not answered (the plant
+    would reject a command that goes back in time); the next new sample is answered."""
+    node, _published = actuator
+    driven = node.driven
+    node.epoch_ns = 0
+    answered = []
+    real = driven.on_sample
+
+    def record(ns, t, h, value, state):
+        answered.append((ns - node.stamp_offset, state))
+        real(ns, t, h, value, state)
+    driven.on_sample = record
+    ms = 1_000_000
+    hold = driven.comm.stale_after + driven.comm.hold_for
+    driven.rx.offer(1 * ms, (0.5,), 1 * ms)
+    driven._deliver(1 * ms)
+    safe_at = int(round((hold + 0.01) * 1e9))                    # nothing came since 1 ms
+    driven._deliver(safe_at, watchdog=True)
+    assert driven.rx.state == "safe" and answered[-1] == (safe_at, "safe")
+    late = safe_at - 2 * ms                                      # stamped before the safe value
+    driven.rx.offer(late, (0.6,), safe_at + 1 * ms)
+    driven._deliver(safe_at + 1 * ms)
+    assert answered[-1] == (safe_at, "safe") and driven.superseded == 1
+    assert node.driven.values()["link_superseded"] == 1
+    newer = safe_at + 2 * ms                                     # the stream resumes
+    driven.rx.offer(newer, (0.7,), newer)
+    driven._deliver(newer)
+    assert answered[-1] == (newer, "fresh")
+    stamps = [ns for ns, _ in answered]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)

@@ -19,7 +19,7 @@ import pytest
 pytest.importorskip("rclpy")
 
 from hyst_adaptive.core.config import load_scenario  # noqa: E402
-from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_TRACKING_ERROR,  # noqa: E402
+from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_STATE, TOPIC_TRACKING_ERROR,  # noqa: E402
                                      actuator_topic, read_recording)
 from stack_support import (CONFIG, ROOT, env_for, fresh_domain, isolate,  # noqa: E402
                            tolerant_realtime_config)
@@ -279,6 +279,20 @@ def test_ctrl_c_finalizes_the_recording(tmp_path, monkeypatch):
     assert 500 <= n < 20001, n                     # stopped after t = 0.5 s, before the end
 
 
+def _spans(link_events, link: str, state: str) -> list[tuple[float, float]]:
+    """The time intervals over which ``link`` was in ``state`` (/links/events)."""
+    spans, start = [], None
+    for e in link_events:
+        if e["link"] != link or e["event"] != "state":
+            continue
+        if e["state"] == state and start is None:
+            start = e["t"]
+        elif e["state"] != state and start is not None:
+            spans.append((start, e["t"]))
+            start = None
+    return spans + ([(start, np.inf)] if start is not None else [])
+
+
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("mode", ["realtime", "lockstep"])
 def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
@@ -318,5 +332,16 @@ def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
     else:
         # the controller answered states until it was stopped (on a loaded machine it may lag
         # the plant by a fraction of a second, and it stops at once: what it had not computed
-        # by then does not exist)
-        assert z.t[-1] > 0.2 and np.max(np.diff(z.t)) < 0.25, (z.t[-1], np.max(np.diff(z.t)))
+        # by then does not exist). Counted in states, not seconds: a stalled machine stalls
+        # the plant too, and then no state goes unanswered
+        assert z.t[-1] > 0.2, z.t[-1]
+        assert np.all(np.diff(z.t) > 0), "an answer went back in time"
+        states = np.round(rec[TOPIC_STATE].t * 1e9)
+        answers = np.round(z.t * 1e9)
+        # an answer is to a state, or the safe command while the state link was safe
+        safe = _spans(rec.link_events, "plant_to_controller", "safe")
+        for t in z.t[~np.isin(answers, states)]:
+            assert any(a <= t + 1e-9 and t <= b + 1e-9 for a, b in safe), (t, safe)
+        before = states[states <= answers[-1]]
+        answered = np.isin(before, answers)
+        assert answered.mean() >= 0.5, f"{answered.mean():.3f} of {len(before)} states answered"

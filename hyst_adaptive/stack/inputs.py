@@ -79,7 +79,9 @@ class DrivenInput:
         self.newest_ns = None              # realtime: stamp of the newest accepted message
         self._pending = None               # lockstep: a sample beyond the plan's horizon
         self._last_t = None                # realtime: sample time of the previous delivery
-        self._delivered = 0                # realtime: stamp (run ns) of the last delivered
+        self._delivered = 0                # realtime: stamp (run ns) of the last sample used
+        self._out_ns = -1                  # realtime: stamp (run ns) of the last on_sample
+        self.superseded = 0                # realtime: samples older than an output already sent
         self.samples = 0
         self._coarse = self._fine = None   # realtime: the watchdog's timers (start_watchdog)
         self._fine_on = False
@@ -210,6 +212,12 @@ class DrivenInput:
         stamp = self.rx.stamp
         if stamp != self._delivered:                     # a new sample is in use
             self._delivered = stamp
+            if stamp <= self._out_ns:
+                # it arrived after the safe value went out stamped later (a stalled link):
+                # an answer stamped before that would go back in time, and the next node
+                # would refuse it as past. The next sample is answered as usual.
+                self.superseded += 1
+                return
             t = stamp * 1e-9
         elif watchdog and state == "safe":               # nothing new, and too old: act now
             t = now * 1e-9
@@ -218,6 +226,7 @@ class DrivenInput:
             return
         h = node.dt if self._last_t is None else min(max(t - self._last_t, 0.0), 10 * node.dt)
         self._last_t = t
+        self._out_ns = stamp
         self.samples += 1
         self.on_sample(stamp + node.stamp_offset, t, h, value, state)
         if t >= node.duration and not node.finished:
@@ -246,5 +255,7 @@ class DrivenInput:
              "link_stale_after": repr(self.comm.stale_after),
              "link_hold_for": repr(self.comm.hold_for), "horizon_step": self.horizon}
         v.update({f"link_{k}": n for k, n in rx.counts().items()})
+        if not self.node.lockstep:
+            v["link_superseded"] = self.superseded
         v.update({f"link_time_{s}": f"{t:.6f}" for s, t in rx.time_in.items()})
         return v

@@ -26,7 +26,10 @@ PYTHON = ROOT / ".venv" / "bin" / "python"
 _counter = itertools.count()
 
 
-_LOCKS = Path(tempfile.gettempdir()) / "hyst_adaptive_test_domains"
+#: shared by every session on this machine: the system's temp dir, not the session's own
+#: (conftest.py moves that under pytest's base directory)
+_LOCKS = Path(os.environ.get("HYST_ADAPTIVE_SYSTEM_TMP") or tempfile.gettempdir()) \
+    / "hyst_adaptive_test_domains"
 _held: collections.deque = collections.deque()      # (domain, fd) this process holds
 
 

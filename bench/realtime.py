@@ -8,7 +8,7 @@
 
 For each rate, layout (6 processes or composed) and command-link delay (a delay on
 controller_to_actuator_1 from t = 5 s), RUNS realtime runs of DURATION s, each analysed from
-its recording: bounded, RMS z1 over the last 25 %, TV(u_c)/s over the last 25 %, missed plant
+its recording: bounded, tracks (analysis's verdict), RMS z1 over the last 25 %, TV(u_c)/s over the last 25 %, missed plant
 ticks, outputs late for the next tick, loop delay p50/p99 (from /plant/inputs), the CPU the
 run's processes used (cores, /proc; medians over the runs). With --twin,
 each run is replayed by ``simulate --timing-from`` (its own ticks and loop delays) and the
@@ -61,7 +61,11 @@ def one_run(cfg: Path, rate: float, composed: bool, duration: float, out: Path, 
         return {"error": res.message or f"status {res.status}"}
     r = analyze_file(out)
     dl = r["deadlines"]
+    tracking = r["verdicts"]["tracking"]
     row = {"status": res.status, "bounded": bool(r["bounded"]),
+           # the tracking verdict (analysis/verdict.py): None = not judged (a link fault
+           # that lasts to the end of the run)
+           "tracks": tracking["tracks"], "max_error_settled": tracking.get("max_abs_error"),
            "rms_z1_last25": r["rms_z1_last25"], "tv_last25": max(r["tv_uc_per_s_last25"]),
            "missed_ticks": dl["plant_ticks"]["missed_share"] if dl["available"] else None,
            "late": (dl["late_share"] + dl["never_share"]) if dl["available"] else None,
@@ -73,6 +77,16 @@ def one_run(cfg: Path, rate: float, composed: bool, duration: float, out: Path, 
     if twin and dl["available"]:
         row.update(twin_row(cfg, rate, out, r))
     return row
+
+
+def tracks_cell(runs: list[dict]) -> str:
+    """'3/5 (2.9e-02)': runs that track, of those judged, and the largest settled error."""
+    judged = [r for r in runs if r.get("tracks") is not None]
+    if not judged:
+        return "not judged"
+    worst = max(r["max_error_settled"] for r in judged)
+    cell = f"{sum(bool(r['tracks']) for r in judged)}/{len(judged)} ({worst:.1e})"
+    return cell + (f", {len(runs) - len(judged)} not judged" if len(judged) < len(runs) else "")
 
 
 def twin_row(cfg: Path, rate: float, out: Path, r: dict) -> dict:
@@ -144,11 +158,12 @@ def main(argv=None) -> int:
                     results.append({"rate": rate, "layout": layout, "delay": delay,
                                     "runs": rows})
     print()
-    print("| rate | layout | c2a_1 delay from 5 s | bounded | RMS z1 last 25 % (median, max) "
+    print("| rate | layout | c2a_1 delay from 5 s | bounded | tracks (max \\|y − y_r\\| settled) "
+          "| RMS z1 last 25 % (median, max) "
           "| TV(u_c)/s last 25 % (max) | missed ticks | outputs late | loop delay p50 / p99 "
           "| CPU [cores] |"
           + (" twin RMS / run RMS (min-max), same verdict |" if args.twin else ""))
-    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|" if args.twin else ""))
+    print("|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if args.twin else ""))
     for g in results:
         ok = [r for r in g["runs"] if "error" not in r]
         med = (lambda key: float(np.median([r[key] for r in ok if r[key] is not None]))
@@ -156,7 +171,7 @@ def main(argv=None) -> int:
         mx = (lambda key: float(np.max([r[key] for r in ok if r[key] is not None]))
               if ok else float("nan"))
         line = (f"| {g['rate']:g} Hz | {g['layout']} | {g['delay'] * 1e3:g} ms | "
-                f"{sum(r['bounded'] for r in ok)}/{len(g['runs'])} | "
+                f"{sum(r['bounded'] for r in ok)}/{len(g['runs'])} | {tracks_cell(ok)} | "
                 f"{med('rms_z1_last25'):.2e}, {mx('rms_z1_last25'):.2e} | {mx('tv_last25'):.3g} | "
                 f"{100 * med('missed_ticks'):.2f} % | {100 * med('late'):.2f} % | "
                 f"{1e3 * med('loop_p50'):.2f} / {1e3 * med('loop_p99'):.2f} ms | "

@@ -123,7 +123,11 @@ def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
         assert c.kill_stamp - r["t_end"] <= 10 * FLUSH_PERIOD, (r["t_end"], c.kill_stamp)
         from hyst_adaptive.cli import main
         capsys.readouterr()
-        assert main(["analyze", str(c.out), "--quiet"]) == 0
+        # the file ends ~1 s into the run, inside the transient from x0: whether tracking is
+        # judged there depends on how far past t = 1 s the kill landed (a CI run reached
+        # 1.27 s and exited 5). Settling beyond the end leaves it not judged: what is tested
+        # is that a truncated file is read and said so, with the bounded verdict's status
+        assert main(["analyze", str(c.out), "--quiet", "--tracking-settle", str(RUN)]) == 0
         cap = capsys.readouterr()
         assert "TRUNCATED at byte" in cap.out and "truncated" in cap.err
         return

@@ -25,12 +25,11 @@ sys.path.insert(0, str(ROOT))
 
 import hyst_adaptive.core.delay as delay  # noqa: E402
 from hyst_adaptive.analysis.deadlines import loop_timing  # noqa: E402
-from hyst_adaptive.analysis.run import RunData  # noqa: E402
-from hyst_adaptive.analysis.summary import summarize  # noqa: E402
-from hyst_adaptive.cli.app import _twin_scenario  # noqa: E402
 from hyst_adaptive.core.config import Scenario, load_scenario  # noqa: E402
-from hyst_adaptive.core.simulator import simulate  # noqa: E402
 from hyst_adaptive.record import read_recording  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "bench"))
+from realtime import kept_run, twin_summary  # noqa: E402
 
 
 def variant(text: str) -> tuple[float, float]:
@@ -44,12 +43,10 @@ def variant(text: str) -> tuple[float, float]:
 
 
 def twin(out: Path, timing, widen: bool) -> str:
-    _rt, rate, _layout, d, _k = out.stem.split("_")
-    base = load_scenario(out.parent / f"paper_stuck_delay{float(d) * 1e3:g}ms.yaml")
-    raw = base.replace(dt=1.0 / float(rate)).to_dict()
+    cfg, rate = kept_run(out)
+    raw = load_scenario(cfg).replace(dt=1.0 / rate).to_dict()
     raw["controller"].setdefault("delay", {})["widen_layer"] = widen
-    sc = _twin_scenario(Scenario.from_dict(raw), timing)
-    s = summarize(RunData.from_simulation(simulate(sc, timing=timing)))
+    s = twin_summary(Scenario.from_dict(raw), timing)
     tr = s["tracking"]
     verdict = {True: "T", False: "n", None: "-"}[tr["tracks"]]
     return f"{verdict} {tr.get('max_abs_error') or float('nan'):.3f} / {s['rms_z1_last25']:.2e}"

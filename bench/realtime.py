@@ -89,11 +89,23 @@ def tracks_cell(runs: list[dict]) -> str:
     return cell + (f", {len(runs) - len(judged)} not judged" if len(judged) < len(runs) else "")
 
 
+def kept_run(out: Path) -> tuple[Path, float]:
+    """The scenario file and rate of a recording ``--keep DIR`` left: rt_RATE_LAYOUT_DELAY_K."""
+    _rt, rate, _layout, delay, _k = out.stem.split("_")
+    return out.parent / f"paper_stuck_delay{float(delay) * 1e3:g}ms.yaml", float(rate)
+
+
+def twin_summary(scenario, timing) -> dict:
+    """``scenario`` replayed in ``simulate`` with a run's own ticks and loop delays
+    (--timing-from): the summary, verdicts included."""
+    sc = _twin_scenario(scenario, timing)
+    return summarize(RunData.from_simulation(simulate(sc, timing=timing)))
+
+
 def twin_row(cfg: Path, rate: float, out: Path, r: dict) -> dict:
     """The run replayed in ``simulate`` with its own ticks and loop delays (--timing-from)."""
     timing = loop_timing(read_recording(out))
-    sc = _twin_scenario(load_scenario(cfg).replace(dt=1.0 / rate), timing)
-    s = summarize(RunData.from_simulation(simulate(sc, timing=timing)))
+    s = twin_summary(load_scenario(cfg).replace(dt=1.0 / rate), timing)
     return {"twin_rms_z1_last25": s["rms_z1_last25"], "twin_bounded": bool(s["bounded"]),
             "twin_ratio": s["rms_z1_last25"] / r["rms_z1_last25"] if r["rms_z1_last25"]
             else None}
@@ -105,10 +117,9 @@ def twin_from(directory: Path) -> int:
           "| twin / run |")
     print("|---|---|---|---|")
     for out in sorted(directory.glob("rt_*.mcap")):
-        _rt, rate, _layout, delay, _k = out.stem.split("_")
-        cfg = directory / f"paper_stuck_delay{float(delay) * 1e3:g}ms.yaml"
+        cfg, rate = kept_run(out)
         r = analyze_file(out)
-        t = twin_row(cfg, float(rate), out, r)
+        t = twin_row(cfg, rate, out, r)
         print(f"| {out.name} | {'yes' if r['bounded'] else 'NO'}, {r['rms_z1_last25']:.3e} | "
               f"{'yes' if t['twin_bounded'] else 'NO'}, {t['twin_rms_z1_last25']:.3e} | "
               f"{t['twin_ratio']:.2f} |", flush=True)

@@ -122,6 +122,13 @@ def ros_ctx(request):
     return request.getfixturevalue("ctx")
 
 
+def _spin_until(ex, condition) -> None:
+    """Spin until ``condition()`` holds: an event, not a deadline (the test's timeout mark is
+    what ends a hang)."""
+    while not condition():
+        ex.spin_once(timeout_sec=0.02)
+
+
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EIO], ids=["ENOSPC", "EIO"])
 def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code):
@@ -158,15 +165,11 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
             for k in ks:
                 cb(enc.encode(k * 1_000_000, [0.0, 0.0]))
         feed(range(100))
-        end = time.monotonic() + 60.0
-        while node.writer.synced_count < 100 and time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.02)
+        _spin_until(ex, lambda: node.writer.synced_count >= 100)
         assert node.writer.synced_count == 100
         _filling(node.writer, code).full = True
         feed(range(100, 150))
-        end = time.monotonic() + 60.0
-        while not node.done.done() and time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.02)
+        _spin_until(ex, node.done.done)
         assert node.done.done() and node.done.result() == WRITE_FAILED
         feed(range(150, 160))                      # after the failure: not taken any more
         assert node.received == 150 and node.lost == 50
@@ -174,10 +177,8 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
         assert node.failure.startswith(
             f"recording {out}: write failed at t = 0.1 s: {text}; 50 records lost "
             f"(the file keeps 100 messages up to t = 0.10 s, with its end record)"), node.failure
-        end = time.monotonic() + 30.0              # the report on /diagnostics, at ERROR
-        while (not [s for s in reports if M.level_of(s) == ERROR and s.message == node.failure]
-               and time.monotonic() < end):
-            ex.spin_once(timeout_sec=0.05)
+        _spin_until(ex, lambda: [s for s in reports    # the report on /diagnostics, at ERROR
+                                 if M.level_of(s) == ERROR and s.message == node.failure])
         failed = [s for s in reports if M.level_of(s) == ERROR]
         assert failed and failed[-1].message == node.failure
         values = M.values_of(failed[-1])

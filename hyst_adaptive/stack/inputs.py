@@ -78,9 +78,8 @@ class DrivenInput:
         self.next_step = 0                 # lockstep: the only step accepted next
         self.newest_ns = None              # realtime: stamp of the newest accepted message
         self._pending = None               # lockstep: a sample beyond the plan's horizon
-        self._last_t = None                # realtime: sample time of the previous delivery
+        self._last_t = None                # realtime: time of the last on_sample (its stamp)
         self._delivered = 0                # realtime: stamp (run ns) of the last sample used
-        self._out_ns = -1                  # realtime: stamp (run ns) of the last on_sample
         self.superseded = 0                # realtime: samples older than an output already sent
         self.samples = 0
         self._coarse = self._fine = None   # realtime: the watchdog's timers (start_watchdog)
@@ -212,7 +211,7 @@ class DrivenInput:
         stamp = self.rx.stamp
         if stamp != self._delivered:                     # a new sample is in use
             self._delivered = stamp
-            if stamp <= self._out_ns:
+            if self._last_t is not None and stamp * 1e-9 <= self._last_t:
                 # it arrived after the safe value went out stamped later (a stalled link):
                 # an answer stamped before that would go back in time, and the next node
                 # would refuse it as past. The next sample is answered as usual.
@@ -226,7 +225,6 @@ class DrivenInput:
             return
         h = node.dt if self._last_t is None else min(max(t - self._last_t, 0.0), 10 * node.dt)
         self._last_t = t
-        self._out_ns = stamp
         self.samples += 1
         self.on_sample(stamp + node.stamp_offset, t, h, value, state)
         if t >= node.duration and not node.finished:

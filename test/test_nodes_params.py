@@ -144,6 +144,13 @@ def test_fault_requests_validated_refused_with_reason(ctx, scenario):
         assert not r.successful and "only once" in r.reason
         h = inj.health()
         assert [a["state"] for a in h["actuators"]] == ["loss", "stuck"]
+        # in effect from the activation step on (the plan's rule), not before
+        assert [a["in_effect"] for a in h["actuators"]] == [False, False]   # no sample yet
+        inj.k_now = 999
+        assert inj.health()["actuators"][0]["in_effect"] is False
+        inj.k_now = 10 ** 6
+        assert [a["in_effect"] for a in inj.health()["actuators"]] == [True, True]
+        inj.k_now = -1
         assert h["refused_requests"] >= 9     # (+2 refused by rclpy's range check)
     finally:
         inj.destroy_node()

@@ -77,10 +77,14 @@ class PlanEntry:
     def active_at_step(self, k: int) -> bool:
         return self.step <= k and (self.repaired_step is None or self.repaired_step > k)
 
+    def due_by(self, t: float) -> bool:
+        """Has the failure taken effect by run time t (a tick at t applies it)? On the grid
+        t_k this is the activation rule: k >= ``step``."""
+        return self.time <= t + ACTIVATION_TOLERANCE
+
     def active_at_time(self, t: float) -> bool:
-        eps = ACTIVATION_TOLERANCE
-        return self.time <= t + eps and (self.repaired_time is None
-                                         or self.repaired_time > t + eps)
+        return self.due_by(t) and (self.repaired_time is None
+                                   or self.repaired_time > t + ACTIVATION_TOLERANCE)
 
     def event(self) -> dict:
         """The /faults/events record of this failure taking effect (recording format)."""

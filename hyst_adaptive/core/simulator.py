@@ -23,7 +23,7 @@ from hyst_adaptive.core.actuator import HystereticActuator
 from hyst_adaptive.core.config import Scenario
 from hyst_adaptive.core.controller import ACTIVITY_NAMES, AdaptiveController
 from hyst_adaptive.core.delay import DelayCompensation
-from hyst_adaptive.core.faultplan import ACTIVATION_TOLERANCE, FaultPlan
+from hyst_adaptive.core.faultplan import FaultPlan
 from hyst_adaptive.core.links import LinkSet, actuator_input, controller_response
 from hyst_adaptive.core.plant import StrictFeedbackPlant
 from hyst_adaptive.core.reference import Reference
@@ -269,7 +269,7 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
             Z[k] = UC[k] = U[k] = V[k] = ALPHA[k] = math.nan
             diverged, last = t, k
             break
-        while pending and pending[0].fault.time <= t + ACTIVATION_TOLERANCE:
+        while pending and pending[0].due_by(t):
             e = pending.pop(0)
             acts[e.actuator - 1].fail(e.fault)
             ev = e.event()

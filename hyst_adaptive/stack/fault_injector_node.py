@@ -468,9 +468,8 @@ class FaultInjectorNode(StackNode):
         rows = self.plan.health()
         t = self.now_s()
         for r in rows:
-            r["in_effect"] = bool(r["time"] is not None and (
-                self.k_now >= activation_step(r["time"], self.dt) if self.lockstep
-                else t >= r["time"]))
+            r["in_effect"] = (self.plan.active(r["actuator"], step=self.k_now) if self.lockstep
+                              else self.plan.active(r["actuator"], time=t)) is not None
         return {"t": (self.k_now * self.dt if self.lockstep else t), "mode": self.mode,
                 "actuators": rows, "refused_requests": self.refused,
                 "repairs_allowed": self.allow_repair,

@@ -280,9 +280,12 @@ def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
     m = MESSAGE.search(res.message)
     assert m, res.message
     assert m["path"] == str(out) and m["why"] == ENOSPC_TEXT
-    # the run stopped soon after the disk filled, long before its 20 s
-    stopped_after = time.monotonic() - filled["at"]
-    assert res.wall_time < time.monotonic() - t0 + 1 and stopped_after < 15, stopped_after
+    # the run stopped because the disk filled, long before its end: in run time (the sample
+    # the plant had reached), which a stalled machine cannot stretch as it stretches seconds
+    stopped_after = time.monotonic() - filled["at"]          # printed, not asserted
+    assert res.wall_time <= time.monotonic() - t0
+    assert res.latest_stamp is not None and res.latest_stamp < RUN - 1.0, (res.latest_stamp,
+                                                                           stopped_after)
     t_fail, t_kept, lost = float(m["t"]), float(m["t_kept"]), int(m["lost"])
     assert lost > 0 and 0.2 < t_kept <= t_fail < RUN / 2
     r = analyze_file(out)

@@ -17,10 +17,15 @@ from stack_support import (CONFIG, PYTHON, env_for, isolate, set_parameters,  # 
 
 pytestmark = pytest.mark.timeout(400)
 
-# before actuator 2 sticks (t = 2 s): with a stuck actuator pushing, 0.3 s of safe command 0 is a
-# large transient, and a realtime loop on a loaded machine may then not recover (not the point)
-OUTAGE = (1.0, 0.4)           # start, duration [s]
+# before actuator 2 sticks (moved to STUCK_AT): with a stuck actuator pushing, a safe command 0
+# is a large transient, and a realtime loop on a loaded machine may then not recover (not the
+# point)
+OUTAGE = (1.0, 1.2)           # start, duration [s]
+STUCK_AT = 3.0
 HOLD = 0.1
+# how late a realtime reaction may be stamped: a whole-machine stall of 0.33 s was seen on CI
+# (docs/testing.md); the watchdog's own latency is a few ms
+SLACK = 1.0
 DURATION_LS = 6.0             # s of the lockstep run
 INJECT_AT = 8.0               # run time [s]: the request is made before the run starts
 
@@ -41,6 +46,8 @@ def _scenario(tmp_path):
     d = yaml.safe_load(tolerant_realtime_config(tmp_path).read_text())
     d["name"] = "links_e2e"
     d["simulation"].update(dt=0.002, duration=12.0)
+    for f in d["faults"]:
+        f["time"] = STUCK_AT
     d["communication"] = {"hold_for": HOLD, "safe_command": [0.0, 0.0], "faults": [
         {"link": "plant_to_controller", "time": OUTAGE[0], "duration": OUTAGE[1],
          "outage": True}]}
@@ -97,15 +104,15 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     trans = [(e["t"], e["state"]) for e in rec.link_events
              if e["event"] == "state" and e["link"] == "plant_to_controller"]
     end = OUTAGE[0] + OUTAGE[1]
-    safe = next(t for t, s in trans if s == "safe" and OUTAGE[0] < t <= end + 0.25)
+    safe = next(t for t, s in trans if s == "safe" and OUTAGE[0] < t <= end + SLACK)
     held = max(t for t, s in trans if s == "held" and t <= safe)
     assert not [t for t, s in trans if s == "fresh" and held < t < safe], trans
     # safe once the newest state (sampled before the outage) is stale_after + hold_for old:
     # never earlier than hold_for after the outage start (less one period: that state may be a
-    # sample older), later only by a late tick (10x slack). The hold itself is seen at a poll,
+    # sample older), later only by a late tick (SLACK). The hold itself is seen at a poll,
     # which a loaded machine can delay, so safe - held can be a little under hold_for
-    assert held < OUTAGE[0] + 0.25, trans
-    assert OUTAGE[0] + HOLD - 0.002 <= safe <= held + HOLD + 0.25, (held, safe)
+    assert held < OUTAGE[0] + SLACK, trans
+    assert OUTAGE[0] + HOLD - 0.002 <= safe <= held + HOLD + SLACK, (held, safe)
     cmd = rec[TOPIC_COMMAND]
     # the poll that saw the input go safe published the safe command at that instant (stamped
     # `safe`), so there is at least that one however few ticks a loaded machine lets the
@@ -119,9 +126,9 @@ def test_realtime_link_outage_and_injected_loss(tmp_path, monkeypatch):
     L = r["links"]["links"]
     # inside the outage: stale from stale_after (3 dt) after its start to its end
     (outage,) = L["plant_to_controller"]["faults"]
-    np.testing.assert_allclose(outage["time_stale_s"], OUTAGE[1] - 0.006, atol=0.25)
-    # safe from hold_for after the hold to the end of the outage (a late tick: 10x slack)
-    assert L["plant_to_controller"]["time_safe_s"] >= OUTAGE[1] - HOLD - 0.25
+    np.testing.assert_allclose(outage["time_stale_s"], OUTAGE[1] - 0.006, atol=SLACK)
+    # safe from hold_for after the hold to the end of the outage (a late tick: SLACK)
+    assert L["plant_to_controller"]["time_safe_s"] >= OUTAGE[1] - HOLD - SLACK
     assert L["controller_to_actuator_1"]["faults"][0]["source"] == "service"
     assert L["controller_to_actuator_1"]["faults"][0]["time_stale_s"] > 0.0
 

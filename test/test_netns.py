@@ -422,4 +422,5 @@ def test_realtime_link_delay_shows_in_latency(netns_ok, tmp_path):
     # a single early reading says nothing about whether the delay shows.
     assert s2c["p1"] >= 0.95 * DELAY_MS * 1e-3 and s2c["p50"] >= DELAY_MS * 1e-3, lat
     # only the plant's link is slowed: some commands reach an actuator faster than the delay
-    assert c2o["min"] < 0.5 * DELAY_MS * 1e-3, lat
+    # (any command faster than the delay shows it; the typical minimum is ~0.3 ms)
+    assert c2o["min"] < DELAY_MS * 1e-3, lat

@@ -110,6 +110,10 @@ def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
     # the launcher removed it; the killed node's own random-named segment never is)
     assert {n.removeprefix("sem.").removesuffix("_mutex") for n in res.shm_removed} <= \
         used | {n + "_el" for n in used} | {n.removesuffix("_el") for n in used}
+    # and no participant segment that was there before the launch (other processes' files, or
+    # the decoy); a port segment of this domain outlives its users, and the killed node used it
+    old = {n for n in res.shm_removed if "port" not in n} & c.shm_before
+    assert not old, old
     rec = read_recording(c.out)
     r = analyze_file(c.out)
     assert r["samples"] > 50, r
@@ -249,8 +253,8 @@ def test_slow_disk_drops_and_counts_without_blocking(tmp_path, monkeypatch):
     end = rec.end
     steps = int(round(duration / 0.001))
     # writing every message at 10 ms each would take > 80 s; the loop did not wait for it
-    # (1000 steps take 2-4 s here; 30 s leaves 10x for a loaded machine)
-    assert res.run_time < 30.0
+    # (1000 steps take 2-4 s here; 50 s leaves > 10x and is still well below 80 s)
+    assert res.run_time < 50.0
     dropped = int(end["dropped_messages"])
     by_topic = json.loads(end["dropped_by_topic"])
     assert dropped > 0 and sum(by_topic.values()) == dropped

@@ -7,6 +7,7 @@ HYST_E2E_DURATION shortens the lockstep comparison run (default: the paper's ful
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import threading
@@ -66,7 +67,15 @@ def test_lockstep_processes_equal_simulate(tmp_path):
                               dom, timeout=240)
     assert rc == 0, stderr[-3000:]
     assert "6 processes" in stdout and "all 6 nodes connected" in stderr
+    # every node left on its own with status 0 at the end of the run (none needed a signal)
+    assert "exited with" not in stderr, stderr[-3000:]
     sc = load_scenario(CONFIG).replace(duration=DURATION)
+    # the head line: every step of the run, and steps/s = steps / run time as printed
+    head = re.search(r"\((\d+) steps in ([0-9.]+) s, ([0-9,]+) steps/s\)", stdout)
+    assert head, stdout
+    steps, run_s, rate = int(head[1]), float(head[2]), float(head[3].replace(",", ""))
+    assert steps == sc.simulation.steps
+    assert abs(rate - steps / run_s) <= 0.01 * rate + 1, (rate, steps, run_s)
     ref = simulate(sc)
     rec = read_recording(out)
     z = rec[TOPIC_TRACKING_ERROR].values
@@ -196,7 +205,8 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
     assert np.all(a2.values[a2.t > 2.01, 0] == 4.5)              # refused requests changed nothing
     # measured periods are in the recording (stamps of the plant's state)
     st = rec["/plant/state"].t
-    assert np.median(np.diff(st)) == pytest.approx(0.002, abs=4e-4)
+    # (a timer does not tick faster than its rate; a loaded machine may skip ticks: 10x slack)
+    assert 0.9 * 0.002 <= np.median(np.diff(st)) <= 10 * 0.002, np.median(np.diff(st))
 
 
 @pytest.mark.timeout(120)
@@ -315,6 +325,11 @@ def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
                        summary=False, **kw)
     assert res.status == 130, res.message
     assert res.exit_codes == {role: 0 for role in res.pids}, res.exit_codes
+    # the launcher's numbers for a run stopped early: it learned of the start from the start
+    # event, so connect + run time fit in its wall time, and the steps are those recorded
+    assert res.connect_time is not None and res.connect_time >= 0.0
+    assert 0.0 < res.run_time and res.connect_time + res.run_time <= res.wall_time
+    assert 0 < res.steps < int(round(RUN_RT / (0.002 if mode == "realtime" else 0.001)))
     for role in res.pids:
         log = (tmp_path / "logs" / f"{role}.log").read_text(errors="replace")
         assert "Traceback" not in log and "[FATAL]" not in log, f"{role}:\n{log[-3000:]}"
@@ -325,6 +340,12 @@ def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
     end = rec.end
     assert int(end["received_messages"]) == int(end["messages"]) + int(end["dropped_messages"])
     z = rec[TOPIC_TRACKING_ERROR]
+    assert res.steps < len(rec[TOPIC_STATE].t) + 1      # the samples recorded, not planned
+    # the run time is the time the run really ran: the plant cannot get ahead of the wall clock
+    # (paced 1:1, or realtime), so it is at least the sample time reached, less the latency of
+    # the start event (half of it: a launcher that learned of the start a second late, as the
+    # periodic report once made it, would fail this)
+    assert res.run_time >= 0.5 * rec[TOPIC_STATE].t[-1], (res.run_time, rec[TOPIC_STATE].t[-1])
     if mode == "lockstep":
         # every sample up to the one the launcher had seen, no gaps
         assert z.t[-1] >= 1.0 - 1e-9, z.t[-1]

@@ -146,6 +146,7 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
                 th.start()
             for th in calls:
                 th.join(timeout=120)
+            report["calls_done_at"] = res.latest_stamp      # run time: for a failure's message
             # every request has been answered: wait until the accepted fault has taken effect
             # (its event on /faults/events), let the run go on for 1 s more (and past the
             # scheduled failure at 2 s), then stop it; the run is long enough that this always
@@ -174,7 +175,8 @@ def test_realtime_fault_injected_by_service_call(tmp_path, monkeypatch):
     assert not [k for k in report if k.startswith("error")], (
         report, res.node_reports.get("fault_injector"), res.fault_events, injector_log[-3000:])
     assert "stopped_after" in report, res.message
-    assert res.status == 130, (res.message, res.summary)   # stopped by the test, file final
+    # stopped by the test, file final (a run that ended first: see when the calls were done)
+    assert res.status == 130, (res.message, res.summary, report)
     for accepted, reason in report["refused"]:
         assert not accepted and reason
     assert "already failed" in report["refused"][0][1]

@@ -12,6 +12,16 @@ import tempfile
 
 import pytest
 
+try:   # the property tests draw the same examples on every run (a suite that passes every
+    # time); HYPOTHESIS_PROFILE=explore draws new ones, to look for new failures
+    from hypothesis import settings as _hypothesis_settings
+    _hypothesis_settings.register_profile("ci", derandomize=True, database=None,
+                                          print_blob=True)
+    _hypothesis_settings.register_profile("explore", derandomize=False, print_blob=True)
+    _hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+except ImportError:           # hypothesis is in requirements.txt; without it those tests skip
+    pass
+
 _SAVED: dict = {}
 #: the system's temp dir, for what several sessions share (stack_support.fresh_domain's locks)
 SYSTEM_TMP = "HYST_ADAPTIVE_SYSTEM_TMP"

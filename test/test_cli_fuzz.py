@@ -249,6 +249,27 @@ def test_analyze_damaged_recording(recording, data):
     _clean(*run_cli(["analyze", _file(bytes(raw), ".mcap"), "--quiet"]))
 
 
+@pytest.mark.parametrize("key", [b"dt", b"diverged_at"])
+def test_analyze_garbled_metadata_number(tmp_path, recording, key):
+    """A number of the metadata or end record garbled in place (found by the test above: a
+    dt of '\\x00.002' raised ValueError): a clear message or a verdict, no traceback."""
+    src = recording
+    if key == b"diverged_at":                     # only a diverged run's end record has one
+        src = tmp_path / "diverged.mcap"          # the paper-exact law diverges at 15.5 s
+        assert run_cli(["simulate", CONFIG.parent / "paper_normal_sign.yaml", "--quiet",
+                        "--duration", "16", "--out", src])[0] == 3
+    raw = bytearray(src.read_bytes())
+    at = raw.find(len(key).to_bytes(4, "little") + key)
+    if at < 0:
+        pytest.skip(f"no {key!r} in this recording")
+    value = at + 4 + len(key) + 4                 # after the key and the value's length
+    raw[value] = 0
+    rc, text = run_cli(["analyze", _file(bytes(raw), ".mcap"), "--quiet"])
+    _clean(rc, text)
+    if key == b"dt":
+        assert rc == 2 and "dt is not a number" in text, text[-2000:]
+
+
 # ----------------------------------------------------------------------------- real processes
 @pytest.mark.parametrize("case", ["check-binary", "simulate-huge", "analyze-garbage",
                                   "simulate-plots-under-file"])

@@ -38,7 +38,11 @@ class RunData:
         sc = self.scenario
         self.n, self.m, self.p = sc.n, sc.m, sc.p
         rec.require(required_topics(self.m))
-        self.dt = float(self.meta.get("dt", sc.simulation.dt))
+        try:
+            self.dt = float(self.meta.get("dt", sc.simulation.dt))
+        except (TypeError, ValueError):
+            raise RecordingError(f"{rec.path}: the metadata's dt is not a number: "
+                                 f"{self.meta.get('dt')!r}") from None
         if str(self.meta.get("format_version")) == "1" and not getattr(rec, "_v1_read", False):
             rec.topics[TOPIC_ESTIMATES] = _estimates_v1(rec[TOPIC_ESTIMATES], sc)
             rec._v1_read = True             # once per Recording

@@ -61,8 +61,16 @@ def bounded_verdict(d: RunData) -> dict:
             "nonfinite": nonfinite, "over_limit": over, "growing": growing,
             "growth_checked": growth_checked, "growth_ratio": ratios,
             "growth_segment": [json_float(t_last_fault), json_float(t[-1])], "marked_diverged": bool(diverged),
-            "diverged_at": json_float(end.get("diverged_at")) if diverged and end.get(
-                "diverged_at") not in (None, "None", "") else None}
+            "diverged_at": _end_time(end.get("diverged_at")) if diverged else None}
+
+
+def _end_time(raw):
+    """The end record's diverged_at as a float, None if absent or not a number (a damaged
+    record still says the run diverged; when is then unknown)."""
+    try:
+        return json_float(raw) if raw not in (None, "None", "") else None
+    except (TypeError, ValueError):
+        return None
 
 
 # ----------------------------------------------------------------------------- tracks

@@ -63,3 +63,79 @@ def test_fast_message_path_writes_the_file_add_message_writes(tmp_path, monkeypa
         w.close({"complete": "true"})
         files.append(path.read_bytes())
     assert files[0] == files[1]
+
+
+_STAMPS = [0, 1, 999_999_999, 1_000_000_000, 7 * 10**9 + 999_999_999,
+           1_800_000_000 * 10**9 + 123_456_789, (2**31 - 1) * 10**9 + 999_999_999]
+
+
+def _stamped_messages(ns: int, little_endian: bool = True) -> list:
+    """A JointState, a Clock and a DiagnosticArray at ``ns``, serialized by rosbags."""
+    from hyst_adaptive.record import CLOCK, DIAGNOSTIC_ARRAY, clock_message
+    from hyst_adaptive.record.cdr import header
+    ts = typestore()
+    diag = ts.types[DIAGNOSTIC_ARRAY](header=header(ns), status=[])
+    return [ts.serialize_cdr(msg, typ, little_endian=little_endian).tobytes()
+            for msg, typ in ((joint_state(ns, ["x1", "x2"], [0.5, -1.0]), JOINT_STATE),
+                             (clock_message(ns), CLOCK), (diag, DIAGNOSTIC_ARRAY))]
+
+
+def _batch(messages):
+    lengths = np.array([len(m) for m in messages], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    return np.frombuffer(b"".join(messages), dtype=np.uint8), offsets, lengths
+
+
+@pytest.mark.parametrize("little_endian", [True, False])
+@pytest.mark.parametrize("ns", _STAMPS)
+def test_stamp_of_one_message_matches_rosbags(ns, little_endian):
+    """cdr_stamp_ns reads the stamp of every message type of the format, in either byte
+    order, as rosbags wrote it (nanosec up to 999999999, sec up to 2^31 - 1)."""
+    from hyst_adaptive.record import cdr_stamp_ns
+    for data in _stamped_messages(ns, little_endian):
+        assert cdr_stamp_ns(data) == ns
+
+
+def test_stamps_of_a_batch_match_rosbags():
+    """cdr_stamps_ns (the reader's) gives the same stamps as rosbags wrote, for a batch of
+    messages of different types and lengths at once."""
+    from hyst_adaptive.record.cdr import cdr_stamps_ns
+    messages, want = [], []
+    for ns in _STAMPS:
+        for data in _stamped_messages(ns):
+            messages.append(data)
+            want.append(ns)
+    stamps = cdr_stamps_ns(*_batch(messages))
+    assert stamps.dtype == np.int64 and stamps.tolist() == want
+
+
+@pytest.mark.parametrize("head, what", [(b"\x00\x00", "big-endian CDR"),
+                                        (b"\x00\x03", "unknown CDR encapsulation")])
+def test_stamps_of_a_batch_refuse_other_encapsulations(head, what):
+    """A big-endian (or unknown) message among little-endian ones is refused, naming its
+    encapsulation header, rather than read as a wrong time."""
+    from hyst_adaptive.record import RejectedInput
+    from hyst_adaptive.record.cdr import cdr_stamps_ns
+    good = _stamped_messages(5 * 10**9)
+    if head == b"\x00\x00":
+        odd = _stamped_messages(5 * 10**9, little_endian=False)[1]
+    else:
+        odd = head + good[1][2:]
+    with pytest.raises(RejectedInput, match=f"{what}.*{head.hex(' ')}"):
+        cdr_stamps_ns(*_batch(good + [odd]))
+    with pytest.raises(RejectedInput, match="too short"):
+        cdr_stamps_ns(*_batch(good + [good[1][:8]]))
+
+
+def test_reader_refuses_a_big_endian_clock(tmp_path):
+    """A recording with a big-endian /clock message is refused on reading, naming the topic
+    and the encapsulation (the reader's stamps are little-endian columns)."""
+    from hyst_adaptive.record import (CLOCK, TOPIC_CLOCK, RecordingError, RecordingWriter,
+                                      clock_message, read_recording)
+    path = tmp_path / "be.mcap"
+    w = RecordingWriter(path, {"name": "t"}, "test")
+    w.write_raw(TOPIC_CLOCK, CLOCK, typestore().serialize_cdr(
+        clock_message(10**9), CLOCK, little_endian=False).tobytes(), 10**9)
+    w.close({"complete": "true"})
+    with pytest.raises(RecordingError, match=f"{TOPIC_CLOCK}.*big-endian CDR"):
+        read_recording(path)

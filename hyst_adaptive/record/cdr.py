@@ -11,7 +11,9 @@
 * ``InputCheck`` / ``decode_checked``: validation of one input message of the node stack
   (names, length, finite values, well-formed, step or stamp order); refusals are
   ``RejectedInput`` with a reason of ``REJECT_REASONS``;
-* ``cdr_stamp_ns`` and ``parse_diagnostic_array`` for the event topics.
+* the stamp layout every message of the format starts with (``STAMP_OFFSET``, ``STAMP_LE``):
+  ``cdr_stamp_ns`` for one message, ``cdr_stamps_ns`` for a batch (the reader);
+  ``parse_diagnostic_array`` for the event topics.
 """
 from __future__ import annotations
 
@@ -27,12 +29,25 @@ from hyst_adaptive.record.topics import CLOCK, JOINT_STATE
 __all__ = [
     "typestore", "msgdef", "joint_state", "clock_message", "encode_clock", "header",
     "JointStateEncoder",
-    "JointStateLayout", "joint_state_layout", "parse_joint_state", "cdr_stamp_ns",
+    "JointStateLayout", "joint_state_layout", "parse_joint_state", "cdr_stamp_ns", "cdr_stamps_ns",
+    "STAMP_OFFSET", "STAMP_END", "STAMP_LE", "STAMP_BE",
     "parse_diagnostic_array", "RejectedInput", "REJECT_REASONS", "InputCheck", "decode_checked",
 ]
 
 _NS = 1_000_000_000
 _EMPTY = np.array([], dtype=np.float64)
+
+# ----------------------------------------------------------------------------- the stamp
+#: Every message of the format (a JointState's or DiagnosticArray's Header.stamp, a Clock's
+#: clock) starts with a builtin_interfaces/Time right after the 4-byte CDR encapsulation header
+#: (bytes 0..1 the kind: 00 01 little-endian, 00 00 big-endian): int32 sec, uint32 nanosec at
+#: bytes STAMP_OFFSET..STAMP_END. The one definition of that layout.
+STAMP_OFFSET = 4
+STAMP_LE = struct.Struct("<iI")
+STAMP_BE = struct.Struct(">iI")
+STAMP_END = STAMP_OFFSET + STAMP_LE.size
+_TIME = STAMP_LE.format.lstrip("<")            # "iI", for the whole-message formats below
+_CDR_LE = b"\x00\x01\x00\x00"
 
 
 # ----------------------------------------------------------------------------- type store
@@ -91,7 +106,7 @@ class JointStateEncoder:
         sentinel = [1.0e-300 * (7 + i) for i in range(k)]
         tmpl = typestore().serialize_cdr(joint_state(0, self.names, sentinel),
                                          JOINT_STATE).tobytes()
-        if tmpl[:2] != b"\x00\x01":
+        if tmpl[:2] != _CDR_LE[:2]:
             raise RuntimeError("expected little-endian CDR from rosbags")
         packed = struct.pack(f"<{k}d", *sentinel)
         off = tmpl.find(packed) if k else len(tmpl)
@@ -103,17 +118,15 @@ class JointStateEncoder:
         # encapsulation header, header.stamp, frame_id + names + position count, positions,
         # velocity and effort (empty): the whole message as one format ("<": no padding)
         tail = len(tmpl) - off - 8 * k
-        self._whole = struct.Struct(f"<4siI{off - 12}s{k}d{tail}s")
-        self._head, self._mid, self._tail = tmpl[:4], tmpl[12:off], tmpl[off + 8 * k:]
+        self._whole = struct.Struct(f"<{STAMP_OFFSET}s{_TIME}{off - STAMP_END}s{k}d{tail}s")
+        self._head, self._mid = tmpl[:STAMP_OFFSET], tmpl[STAMP_END:off]
+        self._tail = tmpl[off + 8 * k:]
 
     def encode(self, ns: int, values) -> bytes:
         return self._whole.pack(self._head, ns // _NS, ns % _NS, self._mid, *values, self._tail)
 
 
-_STAMP = struct.Struct("<iI")
-_STAMP_BE = struct.Struct(">iI")
-_CLOCK = struct.Struct("<4siI")
-_CDR_LE = b"\x00\x01\x00\x00"
+_CLOCK = struct.Struct(f"<{STAMP_OFFSET}s{_TIME}")
 
 
 def encode_clock(ns: int) -> bytes:
@@ -123,13 +136,37 @@ def encode_clock(ns: int) -> bytes:
 
 
 def cdr_stamp_ns(data: bytes) -> int:
-    """The leading builtin_interfaces/Time of a CDR message (Header.stamp or Clock.clock).
-
-    Every message of the recording format starts with it, after the 4-byte encapsulation
-    header, so the recorder can stamp raw messages without deserializing them.
-    """
-    sec, nsec = (_STAMP if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
+    """The leading builtin_interfaces/Time of a CDR message (Header.stamp or Clock.clock), in
+    either byte order: the recorder stamps raw messages with it, without deserializing them."""
+    sec, nsec = (STAMP_LE if data[1] & 1 else STAMP_BE).unpack_from(data, STAMP_OFFSET)
     return sec * _NS + nsec
+
+
+_STAMP_BYTES = np.arange(STAMP_OFFSET, STAMP_END)
+
+
+def cdr_stamps_ns(buf: np.ndarray, offsets: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """``cdr_stamp_ns`` of a batch of messages at once: ``buf`` (uint8) holds them at
+    ``offsets`` with ``lengths``; int64 ns. Little-endian CDR only (what rclpy and rosbags
+    write): a message of another encapsulation kind, or too short for a stamp, raises
+    ``RejectedInput("malformed", ...)`` naming it (reading its bytes as little-endian would give
+    a wrong time, not an error)."""
+    offsets = np.asarray(offsets, dtype=np.int64)
+    lengths = np.asarray(lengths)
+    short = np.nonzero(lengths < STAMP_END)[0]
+    if short.size:
+        raise RejectedInput("malformed", f"a message of {int(lengths[short[0]])} bytes is too "
+                            f"short for the CDR header and stamp ({STAMP_END} bytes)")
+    kind = buf[offsets[:, None] + np.arange(2)[None, :]]
+    odd = np.nonzero((kind[:, 0] != _CDR_LE[0]) | (kind[:, 1] != _CDR_LE[1]))[0]
+    if odd.size:
+        head = bytes(kind[odd[0]].tolist()).hex(" ")
+        what = "big-endian CDR" if head == "00 00" else "an unknown CDR encapsulation kind"
+        raise RejectedInput("malformed", f"{what} (encapsulation header {head}); only "
+                            f"little-endian CDR (00 01) is read")
+    st = buf[offsets[:, None] + _STAMP_BYTES[None, :]].copy().view("<i4").reshape(-1, 2)
+    # nanosec is a uint32: as int64 (an int32 view would turn >= 2^31 negative; < 1e9 anyway)
+    return st[:, 0].astype(np.int64) * _NS + st[:, 1].view("<u4").astype(np.int64)
 
 
 def _al(o: int, a: int) -> int:
@@ -189,15 +226,15 @@ def joint_state_layout(data) -> JointStateLayout:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise RejectedInput("malformed", f"expected CDR bytes, got {type(data).__name__}")
     end = len(data)
-    if end < 12 or data[0] != 0 or data[1] not in (0, 1):
+    if end < STAMP_END or data[0] != 0 or data[1] not in (0, 1):
         raise RejectedInput("malformed", f"not a CDR message ({end} bytes, header "
                             f"{bytes(data[:4]).hex() or 'empty'})")
     little = bool(data[1] & 1)
     e = "<" if little else ">"
-    sec, nsec = struct.unpack_from(e + "iI", data, 4)
+    sec, nsec = (STAMP_LE if little else STAMP_BE).unpack_from(data, STAMP_OFFSET)
     if nsec >= _NS:
         raise RejectedInput("malformed", f"header.stamp.nanosec = {nsec} >= 1e9")
-    _frame, o = _string(data, 12, end, little)
+    _frame, o = _string(data, STAMP_END, end, little)
     names: list = []
     pos_off = pos_n = 0
     for field in ("name", "position", "velocity", "effort"):
@@ -244,8 +281,8 @@ def _lenient_string(buf, off: int):
 def parse_diagnostic_array(buf: bytes):
     """(stamp ns, [(level, name, message, hardware_id, [(key, value)])]) of a little-endian
     DiagnosticArray CDR (the event topics); raises struct.error / IndexError when cut short."""
-    sec, nsec = struct.unpack_from("<iI", buf, 4)
-    _, off = _lenient_string(buf, 12)          # frame_id
+    sec, nsec = STAMP_LE.unpack_from(buf, STAMP_OFFSET)
+    _, off = _lenient_string(buf, STAMP_END)   # frame_id
     off = _al(off, 4)
     (ns,) = _U32.unpack_from(buf, off)
     off += 4
@@ -270,6 +307,7 @@ def parse_diagnostic_array(buf: bytes):
 
 # ----------------------------------------------------------------------------- input checks
 _isfinite = math.isfinite
+_unpack_stamp = STAMP_LE.unpack_from
 
 
 class InputCheck:
@@ -293,15 +331,16 @@ class InputCheck:
         tmpl = enc.template
         self._len = len(tmpl)
         self._off = enc.values_offset
-        self._head = tmpl[12:self._off]                 # frame_id, names, position count
+        self._head = tmpl[STAMP_END:self._off]          # frame_id, names, position count
         self._tail = tmpl[self._off + 8 * self._k:]     # velocity and effort: empty
         self._fmt = struct.Struct(f"<{self._k}d")
 
     def decode(self, data) -> tuple[int, tuple]:
         """(stamp ns, values) of a message with exactly the expected names, all finite."""
-        if (type(data) is bytes and len(data) == self._len and data.startswith(self._head, 12)
-                and data.endswith(self._tail) and data[:2] == b"\x00\x01"):
-            sec, nsec = _STAMP.unpack_from(data, 4)
+        if (type(data) is bytes and len(data) == self._len
+                and data.startswith(self._head, STAMP_END) and data.endswith(self._tail)
+                and data[:2] == b"\x00\x01"):
+            sec, nsec = _unpack_stamp(data, STAMP_OFFSET)
             vals = self._fmt.unpack_from(data, self._off)
             if nsec < _NS:
                 s = sum(vals)

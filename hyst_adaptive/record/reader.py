@@ -1,5 +1,5 @@
-"""The one reader of hyst_adaptive recordings (MCAP, recording format v1): fast, read-only,
-columnar.
+"""The one reader of hyst_adaptive recordings (MCAP, recording formats 1 and 2): fast,
+read-only, columnar.
 
 The records are read with the mcap package's sequential reader
 (:class:`mcap.stream_reader.StreamReader`): it reads the file from the start and needs no footer
@@ -39,8 +39,8 @@ from mcap.exceptions import McapError, RecordLengthLimitExceeded, UnsupportedCom
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 
-from hyst_adaptive.record.cdr import (RejectedInput, joint_state_layout, parse_diagnostic_array,
-                                     parse_joint_state)
+from hyst_adaptive.record.cdr import (STAMP_END, STAMP_OFFSET, RejectedInput, cdr_stamps_ns,
+                                     joint_state_layout, parse_diagnostic_array, parse_joint_state)
 from hyst_adaptive.record.events import fault_event_from_values, link_event_from_values
 from hyst_adaptive.record.qos import QOS_KEY, parse_offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE,
@@ -76,7 +76,7 @@ _BATCH = 8192
 #: progress callback interval [bytes]
 _PROGRESS_EVERY = 1 << 22
 
-#: types whose first field is a std_msgs/Header (stamp at CDR offset 4)
+#: types whose first field is a std_msgs/Header (its stamp: cdr.STAMP_OFFSET)
 _HEADER_TYPES = {JOINT_STATE, DIAGNOSTIC_ARRAY}
 
 
@@ -184,9 +184,7 @@ class _Channel:
         self.pub.append(pub)
         dt = self.datatype
         if dt == CLOCK or dt in _HEADER_TYPES:
-            idx = data_off[:, None] + np.arange(4, 12)[None, :]
-            st = buf[idx].copy().view("<i4").reshape(-1, 2).astype(np.int64)
-            self.stamp.append(st[:, 0] * 1_000_000_000 + st[:, 1])
+            self.stamp.append(cdr_stamps_ns(buf, data_off, data_len))
         if dt == JOINT_STATE:
             self._joint_states(buf, data_off, data_len)
         elif dt == DIAGNOSTIC_ARRAY:
@@ -209,9 +207,9 @@ class _Channel:
         same = data_len == L
         if same.any():
             rows = buf[data_off[same][:, None] + np.arange(L)[None, :]]
-            # everything but the stamp (bytes 4..12) and the values must match the template
+            # everything but the stamp and the values must match the template
             fixed = np.ones(L, dtype=bool)
-            fixed[4:12] = False
+            fixed[STAMP_OFFSET:STAMP_END] = False
             fixed[pos_off:pos_off + 8 * npos] = False
             ok = np.all(rows[:, fixed] == tmpl[fixed], axis=1)
             vals = rows[:, pos_off:pos_off + 8 * npos].copy().view("<f8").reshape(-1, npos)

@@ -26,7 +26,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer as McapWriter
 from hyst_adaptive import __version__
 from hyst_adaptive.core.config import ConfigError, Scenario
 from hyst_adaptive.core.timebase import time_ns
-from hyst_adaptive.record.cdr import JointStateEncoder, clock_message, msgdef, typestore
+from hyst_adaptive.record.cdr import JointStateEncoder, encode_clock, msgdef, typestore
 from hyst_adaptive.record.events import (diagnostic_array, fault_event_status,
                                          link_event_status)
 from hyst_adaptive.record.qos import QOS_KEY, offered_qos_profiles
@@ -243,7 +243,6 @@ def write_simulation(result, path, source: str = "simulate", namespace: str = "/
     enc = {topic: JointStateEncoder(nm) for topic, nm in names.items()}
     link_events = sorted(((time_ns(ev["t"]), ev) for ev in getattr(result, "link_events", ())),
                          key=lambda p: p[0], reverse=True)     # popped from the end, in order
-    clock = typestore().serialize_cdr(clock_message(0), CLOCK).tobytes()
     vector_topics = [(TOPIC_REFERENCE, result.r), (TOPIC_STATE, result.x),
                      (TOPIC_TRACKING_ERROR, result.z), (TOPIC_COMMAND, result.uc)]
     act = [(actuator_topic(i + 1), np.stack([result.u[:, i], result.v[:, i]], axis=1))
@@ -256,9 +255,7 @@ def write_simulation(result, path, source: str = "simulate", namespace: str = "/
     try:
         for k in range(result.samples):
             ns = time_ns(result.t[k])
-            cbuf = bytearray(clock)
-            struct.pack_into("<iI", cbuf, 4, ns // 1_000_000_000, ns % 1_000_000_000)
-            w.write_raw(full[TOPIC_CLOCK], CLOCK, bytes(cbuf), ns)
+            w.write_raw(full[TOPIC_CLOCK], CLOCK, encode_clock(ns), ns)
             for topic, arr in vector_topics:
                 w.write_raw(full[topic], JOINT_STATE, enc[topic].encode(ns, arr[k].tolist()), ns)
             for ev in ev_by_step.get(k, ()):

@@ -37,7 +37,6 @@ import collections
 import errno
 import json
 import os
-import struct
 import sys
 import threading
 import time
@@ -51,6 +50,7 @@ from sensor_msgs.msg import JointState
 
 from hyst_adaptive import record as R
 from hyst_adaptive.core.config import ConfigError
+from hyst_adaptive.record import cdr
 from hyst_adaptive.stack import messages as M
 from hyst_adaptive.stack.base import ERROR, OK, WARN, StackNode, run_node
 from hyst_adaptive.stack.params import declare
@@ -62,7 +62,6 @@ __all__ = ["RecorderNode", "main", "WRITE_FAILED"]
 #: a deque, never wakes the thread (a queue.put per message woke it 8 times a sample, two
 #: context switches and a GIL hand-over each: ~45 us of CPU per sample, measured)
 BATCH_PERIOD = 0.005
-_STAMP_LE, _STAMP_BE = struct.Struct("<iI"), struct.Struct(">iI")
 
 
 class RecorderNode(StackNode):
@@ -278,15 +277,17 @@ class RecorderNode(StackNode):
 
     def _step_cb(self, topic: str, name: str, datatype: str):
         """The lockstep per-sample topics (9 messages a sample with m = 2): ``cb`` above in one
-        call, the stamp (``record.cdr_stamp_ns``) unpacked here; ``name`` is the topic's full
-        name in the file."""
+        call, with ``record.cdr_stamp_ns`` inlined from the codec's own stamp layout (the call
+        itself cost ~10 % of this callback, measured); ``name`` is the topic's full name in the
+        file."""
         q, put, limit, counts = self._q, self._q.append, self.queue_limit, self.counts
         check_done = topic in (R.TOPIC_ESTIMATES, R.TOPIC_ADAPTATION)
+        le, be, at = cdr.STAMP_LE.unpack_from, cdr.STAMP_BE.unpack_from, cdr.STAMP_OFFSET
 
         def cb(data: bytes) -> None:
             if self.complete:
                 return
-            sec, nsec = (_STAMP_LE if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
+            sec, nsec = (le if data[1] & 1 else be)(data, at)
             stamp = sec * 1_000_000_000 + nsec
             self.received += 1
             if len(q) < limit:

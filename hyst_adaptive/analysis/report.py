@@ -7,6 +7,8 @@ import html
 import os
 from pathlib import Path
 
+from hyst_adaptive.record import EVENT_TOPICS
+
 __all__ = ["comparison_rows", "drops_label", "format_run", "format_comparison",
            "write_report", "fmt"]
 
@@ -39,13 +41,9 @@ def _status(r) -> str:
     return "complete" if r["complete"] else f"stopped at t = {r['t_end']:.6g} s"
 
 
-_EVENT_TOPICS = {"/faults/events", "/diagnostics", "/faults/plan", "/stack/start",
-                 "/links/events"}
-
-
 def _timing_worst(r):
     """Worst per-step topic (event topics such as /diagnostics excluded)."""
-    tops = {k: v for k, v in r["timing"]["topics"].items() if k not in _EVENT_TOPICS}
+    tops = {k: v for k, v in r["timing"]["topics"].items() if k not in EVENT_TOPICS}
     missed = max((v.get("missed_steps", 0) for v in tops.values()), default=0)
     dup = max((v.get("duplicated", 0) for v in tops.values()), default=0)
     p99 = max((v["period_log_s"]["p99"] or 0 for v in tops.values() if "period_log_s" in v),

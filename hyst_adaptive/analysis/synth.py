@@ -11,7 +11,8 @@ from hyst_adaptive.record import (CLOCK, DIAGNOSTIC_ARRAY, JOINT_STATE, TOPIC_CL
                                   TOPIC_ESTIMATES, TOPIC_FAULT_EVENTS, TOPIC_REFERENCE,
                                   TOPIC_STATE, TOPIC_TRACKING_ERROR, RecordingWriter,
                                   actuator_topic, clock_message, diagnostic_array,
-                                  fault_event_status, joint_state, signal_names, typestore)
+                                  fault_event_status, is_actuator_topic, joint_state,
+                                  signal_names, typestore)
 
 __all__ = ["short_scenario", "earlier_realisation", "simulate_to", "write_stamped", "drop_messages"]
 
@@ -80,7 +81,7 @@ def write_stamped(path, result, state_lat=1e-4, cmd_lat=3e-4, out_lat=5e-4, recv
             return
         if node_stamps:
             # one stamp per node and tick (a node publishes all its topics with one stamp)
-            key = (ns, lat, topic if topic.startswith("/actuator_") else "")
+            key = (ns, lat, topic if is_actuator_topic(topic) else "")
             if key not in tick:
                 tick[key] = ns + int(round((lat + abs(rng.normal(0, jitter))) * 1e9))
             pub = tick[key]

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from hyst_adaptive.analysis.metrics import distribution, json_float
-from hyst_adaptive.record import EVENT_TOPICS, TOPIC_COMMAND, TOPIC_STATE, Recording
+from hyst_adaptive.record import (EVENT_TOPICS, TOPIC_COMMAND, TOPIC_STATE, Recording,
+                                  is_actuator_topic)
 
 __all__ = ["timing_report", "latency_report"]
 
@@ -85,7 +86,7 @@ def latency_report(rec: Recording, dt: float = 0.0) -> dict:
       command that had arrived; state -> output chains the two.
     """
     need = [TOPIC_STATE, TOPIC_COMMAND]
-    acts = sorted(t for t in rec.topics if t.startswith("/actuator_") and t.endswith("/output"))
+    acts = sorted(t for t in rec.topics if is_actuator_topic(t))
     if any(t not in rec.topics or rec.topics[t].count == 0 for t in need) or not acts:
         return {"available": False, "reason": "state, command or actuator output topic missing"}
     for topic in need + acts:

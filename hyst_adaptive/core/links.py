@@ -4,7 +4,7 @@ Two kinds of link carry the loop's signals between separate nodes, and both can 
 
 * ``plant_to_controller``: the state x on /plant/state, as the controller receives it;
 * ``controller_to_actuator_<i>``: the command u_c on /controller/command, as actuator i
-  receives it.
+  receives it (record/topics.py ``link_topic``: the topic names are the recording format's).
 
 (The actuator's output reaching the plant is the physical actuator itself, not a message a real
 system would lose, so it is not a link here.)
@@ -37,7 +37,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 __all__ = ["LinkFault", "LinkError", "CommConfig", "LinkReceiver", "link_names", "link_index",
-           "link_receiver_role", "link_topic", "check_link_faults", "STATES", "STATE_LEVEL", "MAX_DELAY",
+           "link_receiver_role", "check_link_faults", "STATES", "STATE_LEVEL", "MAX_DELAY",
            "link_state_event", "link_fault_event", "LinkBook", "LinkSet", "controller_response",
            "actuator_input", "stale_intervals", "link_summary"]
 
@@ -71,10 +71,6 @@ def link_index(name: str, m: int) -> int:
 def link_receiver_role(name: str) -> str:
     """The node that receives on the link (its diagnostics hardware_id)."""
     return "controller" if name == "plant_to_controller" else "actuator_" + name.rsplit("_", 1)[1]
-
-
-def link_topic(name: str) -> str:
-    return "/plant/state" if name == "plant_to_controller" else "/controller/command"
 
 
 def _num(value, where: str, lo: float | None = None, hi: float | None = None) -> float:

@@ -1,4 +1,4 @@
-"""Topic names, message types, signal names and QoS of the recording format (version 1).
+"""Topic names, message types, signal names and QoS of the recording format (version 2).
 
 One message per topic per control period, stamped with the sample time t_k. Vector topics are
 ``sensor_msgs/msg/JointState`` with the values in ``position`` under fixed names; ``velocity``
@@ -12,12 +12,14 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from hyst_adaptive.core.links import link_receiver_role
+
 __all__ = [
     "FORMAT_VERSION", "READABLE_FORMAT_VERSIONS", "METADATA_NAME", "END_METADATA_NAME", "RUN_METADATA_NAME",
     "TOPIC_CLOCK", "TOPIC_REFERENCE", "TOPIC_STATE", "TOPIC_TRACKING_ERROR", "TOPIC_COMMAND",
     "TOPIC_ESTIMATES", "TOPIC_ADAPTATION", "adaptation_names", "TOPIC_PLANT_INPUTS", "plant_input_names", "TOPIC_FAULT_EVENTS", "TOPIC_LINK_EVENTS", "TOPIC_PLAN", "TOPIC_START",
     "TOPIC_DIAGNOSTICS", "EVENT_TOPICS", "JOINT_STATE", "CLOCK", "DIAGNOSTIC_ARRAY",
-    "actuator_topic", "signal_names", "required_topics", "Qos", "STEP_QOS", "LOCKSTEP_QOS",
+    "actuator_topic", "actuator_namespace", "is_actuator_topic", "link_topic", "signal_names", "required_topics", "Qos", "STEP_QOS", "LOCKSTEP_QOS",
     "LATEST_QOS", "LATCHED_QOS", "EVENTS_QOS", "DIAG_QOS", "step_qos", "topic_qos",
     "NAMESPACE_KEY", "stack_topics", "is_stack_topic", "normalize_namespace", "in_namespace",
     "strip_namespace", "find_namespace",
@@ -70,9 +72,24 @@ CLOCK = "rosgraph_msgs/msg/Clock"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
 
+_ACTUATOR, _OUTPUT = "/actuator_", "/output"
+
+
+def actuator_namespace(i: int) -> str:
+    """/actuator_<i>, i from 1: actuator i's node namespace (under the stack's), and so the
+    prefix of its output topic."""
+    return f"{_ACTUATOR}{i}"
+
+
 def actuator_topic(i: int) -> str:
     """/actuator_<i>/output, i from 1."""
-    return f"/actuator_{i}/output"
+    return actuator_namespace(i) + _OUTPUT
+
+
+def link_topic(link: str) -> str:
+    """The topic a link of core/links.py carries: the state to the controller, the command to
+    each actuator (the link names are the core's, the topic names this table's)."""
+    return TOPIC_STATE if link_receiver_role(link) == "controller" else TOPIC_COMMAND
 
 
 def stack_topics() -> frozenset:
@@ -83,13 +100,18 @@ def stack_topics() -> frozenset:
                      if k.startswith("TOPIC_") and isinstance(v, str))
 
 
-_ACTUATOR_RE = re.compile(r"^/actuator_[1-9][0-9]*/output$")
+_ACTUATOR_RE = re.compile(f"^{_ACTUATOR}[1-9][0-9]*{_OUTPUT}$")
+
+
+def is_actuator_topic(topic: str) -> bool:
+    """``topic`` is an actuator's output (un-namespaced: ``/actuator_2/output``)."""
+    return bool(_ACTUATOR_RE.match(topic))
 
 
 def is_stack_topic(topic: str) -> bool:
     """``topic`` is a name of the table (un-namespaced: ``/plant/state``,
     ``/actuator_2/output``)."""
-    return topic in stack_topics() or bool(_ACTUATOR_RE.match(topic))
+    return topic in stack_topics() or is_actuator_topic(topic)
 
 
 # ----------------------------------------------------------------------------- namespaces

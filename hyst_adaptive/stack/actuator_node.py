@@ -43,7 +43,7 @@ class ActuatorNode(StackNode):
 
     def __init__(self, index: int | None = None, **kw):
         if index is not None and kw.get("namespace") is None:
-            kw["namespace"] = f"/actuator_{index}"
+            kw["namespace"] = R.actuator_namespace(index)
         super().__init__("actuator", **kw)
         sc = self.scenario
         self.m = sc.m
@@ -55,7 +55,7 @@ class ActuatorNode(StackNode):
                               f"(1..{sc.m})")
         self.role = f"actuator_{self.index}"
         ns, want = self.get_namespace(), R.in_namespace(self.stack_namespace,
-                                                        f"/actuator_{self.index}")
+                                                        R.actuator_namespace(self.index))
         if ns not in (self.stack_namespace, want):
             self.get_logger().warning(f"namespace {ns}: expected {want}")
         self.actuator = HystereticActuator(sc.actuators[self.index - 1], self.index)
@@ -66,10 +66,9 @@ class ActuatorNode(StackNode):
                                              M.step_qos(self.lockstep))
         self._out = R.JointStateEncoder(("u", "v"))
         col = self.index - 1
-        self.cmd_in = self.drive(
-            R.TOPIC_COMMAND, R.signal_names(sc.n, sc.m, sc.p)[R.TOPIC_COMMAND],
-            f"controller_to_actuator_{self.index}", (self.actuator.hysteresis.uc,),
-            self._on_sample, select=lambda uc: (uc[col],))
+        self.cmd_in = self.drive(f"controller_to_actuator_{self.index}",
+                                 (self.actuator.hysteresis.uc,), self._on_sample,
+                                 select=lambda uc: (uc[col],))
         self._safe = self.cmd_in.comm.safe_command[col]
 
     def _stack_namespace(self) -> str:

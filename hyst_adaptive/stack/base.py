@@ -298,11 +298,15 @@ class StackNode(Node):
             self.driven.start_watchdog()
 
     # ------------------------------------------------------------------ the driving input
-    def drive(self, topic: str, names, link: str, initial, on_sample, *, select=None):
-        """Make ``topic`` this node's driving input (``inputs.DrivenInput``): ``on_sample(ns, t,
-        h, value, state)`` runs once per sample in lockstep and once per tick in realtime."""
+    def drive(self, link: str, initial, on_sample, *, select=None):
+        """Make the topic ``link`` carries (record ``link_topic``) this node's driving input
+        (``inputs.DrivenInput``): ``on_sample(ns, t, h, value, state)`` runs once per sample in
+        lockstep and once per sample that arrives in realtime."""
         from hyst_adaptive.stack.inputs import DrivenInput
         self.checks_inputs()
+        topic = R.link_topic(link)
+        sc = self.scenario
+        names = R.signal_names(sc.n, sc.m, sc.p)[topic]
         self.driven = DrivenInput(self, topic, names, link, initial, on_sample, select=select)
         return self.driven
 

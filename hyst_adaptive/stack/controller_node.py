@@ -55,8 +55,7 @@ class ControllerNode(StackNode):
         self.ref_pub = self.create_publisher(JointState, R.TOPIC_REFERENCE, qos)
         self.z_pub = self.create_publisher(JointState, R.TOPIC_TRACKING_ERROR, qos)
         self.act_pub = self.create_publisher(JointState, R.TOPIC_ADAPTATION, qos)
-        self.state_in = self.drive(R.TOPIC_STATE, names[R.TOPIC_STATE], "plant_to_controller",
-                                   sc.plant.x0, self._on_sample)
+        self.state_in = self.drive("plant_to_controller", sc.plant.x0, self._on_sample)
         self.blown_up_at = None         # sample time where the law's output was not finite
         self.blown_up_step = None
         # realtime: the loop delay the plant reports (/plant/inputs) drives the delay-aware law

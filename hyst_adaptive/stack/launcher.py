@@ -175,7 +175,7 @@ def node_specs(scenario: Scenario, out: Path, node_params: dict | None = None,
              NodeSpec("controller", NODE_MODULES["controller"], ns)]
     for i in range(1, scenario.m + 1):
         specs.append(NodeSpec(f"actuator_{i}", NODE_MODULES["actuator"],
-                              R.in_namespace(ns, f"/actuator_{i}"), {"index": i}))
+                              R.in_namespace(ns, R.actuator_namespace(i)), {"index": i}))
     specs.append(NodeSpec("fault_injector", NODE_MODULES["fault_injector"], ns))
     specs.append(NodeSpec("recorder", NODE_MODULES["recorder"], ns, {"output": str(out)}))
     for s in specs:
@@ -735,7 +735,7 @@ def build_composed(scenario, config, out, common, node_params, context, namespac
                             parameter_overrides=overrides("controller"))]
     for i in range(1, scenario.m + 1):
         nodes.append(ActuatorNode(index=i, scenario=scenario, context=context,
-                                  namespace=R.in_namespace(ns, f"/actuator_{i}"),
+                                  namespace=R.in_namespace(ns, R.actuator_namespace(i)),
                                   parameter_overrides=overrides(f"actuator_{i}", {"index": i})))
     nodes.append(FaultInjectorNode(scenario=scenario, context=context, namespace=ns,
                                    parameter_overrides=overrides("fault_injector")))

@@ -67,3 +67,26 @@ def test_todays_writer_writes_the_same_messages(old, tmp_path):
         elif tc.values is not None:
             np.testing.assert_array_equal(nc.values, tc.values)
     assert {k: v for k, v in new.end.items()} == {k: v for k, v in old.end.items()}
+
+
+def test_a_future_format_version_is_refused_naming_it(tmp_path, capsys):
+    """A file of a newer format than this code reads (here 3) is refused with the version
+    named, by the reader, by replay's raw reader and by ``analyze`` (exit 2), not read as
+    if it were format 2."""
+    from hyst_adaptive.analysis.synth import short_scenario
+    from hyst_adaptive.cli import main
+    from hyst_adaptive.record import (CLOCK, READABLE_FORMAT_VERSIONS, TOPIC_CLOCK,
+                                      RecordingError, RecordingWriter, encode_clock,
+                                      read_raw_messages)
+    assert "3" not in READABLE_FORMAT_VERSIONS
+    future = tmp_path / "future.mcap"
+    w = RecordingWriter(future, short_scenario(duration=0.05, dt=0.01).to_dict(), "simulate",
+                        extra={"format_version": "3", "mode": "simulate"})
+    w.write_raw(TOPIC_CLOCK, CLOCK, encode_clock(0), 0)
+    w.close({"complete": "true"})
+    for read in (read_recording, read_raw_messages):
+        with pytest.raises(RecordingError, match=r"format version '3' is unknown .* reads "
+                                                 r"versions 1, 2"):
+            read(future)
+    assert main(["analyze", str(future)]) == 2
+    assert "recording format version '3'" in capsys.readouterr().err

@@ -44,7 +44,8 @@ from hyst_adaptive.record.cdr import (STAMP_END, STAMP_OFFSET, RejectedInput, cd
 from hyst_adaptive.record.events import fault_event_from_values, link_event_from_values
 from hyst_adaptive.record.qos import QOS_KEY, parse_offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE,
-                                         METADATA_NAME, NAMESPACE_KEY, RUN_METADATA_NAME,
+                                         METADATA_NAME, NAMESPACE_KEY,
+                                         READABLE_FORMAT_VERSIONS, RUN_METADATA_NAME,
                                          TOPIC_CLOCK, TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS,
                                          TOPIC_START, TOPIC_STATE, Qos, find_namespace,
                                          in_namespace, normalize_namespace, strip_namespace)
@@ -313,6 +314,8 @@ class _Records:
                     rec.topic, self.schemas.get(rec.schema_id, ""),
                     parse_offered_qos_profiles((rec.metadata or {}).get(QOS_KEY)))
         elif t is Metadata:
+            if rec.name == METADATA_NAME:
+                _check_version(rec.metadata, self.path)
             self.metadata[rec.name] = dict(rec.metadata)
         elif t is DataEnd:
             self.data_end = True
@@ -505,6 +508,18 @@ def _strip_end(end: dict | None, ns: str) -> dict | None:
         return end
     return dict(end, dropped_by_topic=json.dumps(
         {strip_namespace(ns, k): v for k, v in counts.items()}, sort_keys=True))
+
+
+def _check_version(meta: dict, path) -> None:
+    """A file of a format version this code does not know is refused, at its metadata record
+    (the file's start): what changed in that version (the meaning of a topic, as from 1 to 2)
+    would otherwise be read wrongly without an error. A record without the key is read."""
+    version = meta.get("format_version")
+    if version is not None and str(version) not in READABLE_FORMAT_VERSIONS:
+        reads = ", ".join(READABLE_FORMAT_VERSIONS)
+        raise RecordingError(f"{path}: recording format version {version!r} is unknown to this "
+                             f"hyst_adaptive (it reads versions {reads}): read it with the version "
+                             f"that wrote it (tool_version {meta.get('tool_version', '?')})")
 
 
 def _recording_path(path) -> Path:

@@ -29,7 +29,8 @@ controller:
   D_hat0: 0.0
   b_hat0: 0.6
   # Paper-exact law: the discontinuous sign(z_n) of eq. (23) and the plain update laws (28).
-  # Sampled at dt = 1 ms it chatters and kappa_hat drifts (see README, results).
+  # Sampled at dt = 1 ms it chatters and kappa_hat drifts (docs/results.md, "Sign modes:
+  # paper-exact sign vs the shipped default").
   sign: {mode: sign}
   robust: {dead_zone: 0.0, sigma: 0.0, kappa_max: null}
 reference: "sin(t)"

@@ -1,7 +1,8 @@
 # Section IV failure case tuned for the free-running (realtime) node stack: actuator 2 stuck at 4.5
 # from t = 2 s. A distributed loop with 1-3 ms of latency and missed periods chatters with the
 # lockstep default (tanh eps 0.005) and its estimates drift; a wider boundary layer, a larger dead
-# zone and sigma-modification keep it bounded (README, "Time").
+# zone and sigma-modification keep it bounded (docs/results.md, "The realtime tuning in
+# simulate").
 name: paper_stuck_realtime
 description: >
   Section IV, first-order plant x' = phi(x) theta + b1 beta1 u1 + b2 beta2 u2 + eta with two

@@ -79,7 +79,8 @@ def last_quarter(t):
 
 def tv_per_s(y, t, dt):
     """sum |y_{k+1} - y_k| / time, over the steps no longer than 1.5 dt (a step across dropped
-    samples counts neither its jump nor its time: README, analysis "Drops")."""
+    samples counts neither its jump nor its time: docs/analysis.md, "What is computed (per
+    run)", tv_uc_per_s)."""
     ok = np.diff(t) <= 1.5 * dt
     return float(np.sum(np.abs(np.diff(y))[ok]) / np.sum(np.diff(t)[ok]))
 

@@ -29,7 +29,6 @@ from hyst_adaptive.core.actuator import HystereticActuator
 from hyst_adaptive.core.config import ConfigError
 from hyst_adaptive.core.faultplan import FaultPlan
 from hyst_adaptive.core.links import actuator_input
-from hyst_adaptive.stack import messages as M
 from hyst_adaptive.stack.base import ERROR, OK, WARN, StackNode, run_node
 from hyst_adaptive.stack.params import declare
 
@@ -63,7 +62,7 @@ class ActuatorNode(StackNode):
         self._applied = None               # (fault, step) of the plan entry in force
         self._applied_t = None             # sample/run time it took effect
         self.out_pub = self.create_publisher(JointState, R.actuator_topic(self.index),
-                                             M.step_qos(self.lockstep))
+                                             self.step_qos)
         self._out = R.JointStateEncoder(("u", "v"))
         col = self.index - 1
         self.cmd_in = self.drive(f"controller_to_actuator_{self.index}",

@@ -123,6 +123,11 @@ class StackNode(Node):
         self.duration = self.scenario.simulation.duration
         self.dt_ns = int(round(self.dt * 1e9))
         self.lockstep = self.mode == "lockstep"
+        #: the QoS of per-sample topics in this mode (lockstep: keep-all, the chain throttles;
+        #: realtime: deep keep-last) and of a per-sample input that drives a node (lockstep:
+        #: every sample; realtime: only the newest one, best effort)
+        self.step_qos = M.step_qos(self.lockstep)
+        self.input_qos = self.step_qos if self.lockstep else M.LATEST_QOS
         #: lockstep: the stamp of the newest sample this node has handled (its sim time, the
         #: stamp of what it reports). Not use_sim_time: rclpy's time source would decode every
         #: /clock message in Python in every node (~12 us a node a step, measured), for a time
@@ -151,6 +156,7 @@ class StackNode(Node):
         self.finished = False
         self._start_sub = self.create_subscription(ClockMsg, R.TOPIC_START, self._on_start_msg,
                                                    M.LATCHED_QOS)
+        self._clock_sub = None                 # follow_clock
         self._wall_timer = self.create_timer(0.05, self._wall_tick, clock=self._wall)
         self._logged = None                    # the last state line logged (_log_state)
         if self.exits_when_finished and declare(
@@ -291,11 +297,47 @@ class StackNode(Node):
         self.set_state("running", OK, "run started")
         self.on_start()
 
+    # ------------------------------------------------------------------ the mode's hooks
+    # The base class owns what triggers a node in each mode: the run's start, lockstep's
+    # samples (the driving input, or /clock), realtime's wall time. A node implements the hooks
+    # of what it does; the defaults do nothing.
     def on_start(self) -> None:
-        """Called once when the run starts: in realtime, arms the watchdog of the node's driven
-        input (delayed messages due, stale inputs; the samples themselves drive the node)."""
-        if not self.lockstep and self.driven is not None:
+        """Called once when the run starts: then ``start_lockstep`` or, after arming the watchdog
+        of the node's driven input (delayed messages due, stale inputs; the samples themselves
+        drive the node), ``start_realtime``."""
+        if self.lockstep:
+            self.start_lockstep()
+            return
+        if self.driven is not None:
             self.driven.start_watchdog()
+        self.start_realtime()
+
+    def start_lockstep(self) -> None:
+        """Lockstep: the run has started (t = 0; from here the samples drive the node)."""
+
+    def start_realtime(self) -> None:
+        """Realtime: the run has started (t = 0 is ``epoch_ns``; ``on_wall_tick`` runs)."""
+
+    def follow_clock(self) -> None:
+        """Lockstep: call ``on_clock(k)`` for every sample t_k the plant publishes on /clock,
+        with ``sample_ns`` = t_k (``clock_missing`` while it has no publisher). Realtime:
+        nothing (the node's time is the run time)."""
+        if self.lockstep:
+            self._clock_sub = self.create_subscription(ClockMsg, R.TOPIC_CLOCK, self._on_clock,
+                                                       self.step_qos, raw=True)
+
+    def _on_clock(self, data: bytes) -> None:
+        self.sample_ns = R.cdr_stamp_ns(data)
+        self.on_clock(self.step_of(self.sample_ns))
+
+    def on_clock(self, k: int) -> None:
+        """Lockstep, with ``follow_clock``: sample k is the plant's current one."""
+
+    def clock_missing(self) -> list[str]:
+        """What ``follow_clock`` still waits for (a part of ``missing``)."""
+        if self._clock_sub is not None and self._clock_sub.get_publisher_count() < 1:
+            return [f"publisher of {R.TOPIC_CLOCK}"]
+        return []
 
     # ------------------------------------------------------------------ the driving input
     def drive(self, link: str, initial, on_sample, *, select=None):
@@ -471,7 +513,7 @@ class StackNode(Node):
             period = 0.1                           # the start barrier listens for these
         else:
             period = self.diagnostics_period
-            if self.started and not self.finished:
+            if self.started and not self.finished and not self.lockstep:
                 self.on_wall_tick()
         if now - self._last_diag >= (self.REPORT_INTERVAL if self._report_due else period):
             self.publish_diagnostics()
@@ -480,9 +522,10 @@ class StackNode(Node):
         """Called every 50 ms of wall time until the run starts."""
 
     def on_wall_tick(self) -> None:
-        """Called every 50 ms of wall time while the run goes on: deadlines of a node that
-        change at run time are checked here rather than by timers made and cancelled while the
-        executor spins (one fixed timer per node is the pattern every executor handles)."""
+        """Realtime: called every 50 ms of wall time while the run goes on (lockstep has no
+        deadlines: its samples drive every node). Deadlines of a node that change at run time
+        are checked here rather than by timers made and cancelled while the executor spins (one
+        fixed timer per node is the pattern every executor handles)."""
 
     def diagnostic_status(self) -> DiagnosticStatus:
         values = {"state": self.state, "mode": self.mode}

@@ -49,7 +49,7 @@ class ControllerNode(StackNode):
         self._ref = R.JointStateEncoder(names[R.TOPIC_REFERENCE])
         self._z = R.JointStateEncoder(names[R.TOPIC_TRACKING_ERROR])
         self._act = R.JointStateEncoder(R.adaptation_names())
-        qos = M.step_qos(self.lockstep)
+        qos = self.step_qos
         self.cmd_pub = self.create_publisher(JointState, R.TOPIC_COMMAND, qos)
         self.est_pub = self.create_publisher(JointState, R.TOPIC_ESTIMATES, qos)
         self.ref_pub = self.create_publisher(JointState, R.TOPIC_REFERENCE, qos)

@@ -40,7 +40,6 @@ import sys
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
-from rosgraph_msgs.msg import Clock as ClockMsg
 from std_srvs.srv import Trigger
 
 from hyst_adaptive import record as R
@@ -124,10 +123,8 @@ class FaultInjectorNode(StackNode):
                 self._accept(f, requested=f.time)
         except FaultError as exc:
             raise ConfigError(f"fault schedule: {exc}") from None
-        if self.lockstep:
-            self.clock_sub = self.create_subscription(ClockMsg, R.TOPIC_CLOCK, self._on_clock,
-                                                      M.step_qos(self.lockstep), raw=True)
-        else:
+        self.follow_clock()                    # lockstep: on_clock at every sample
+        if not self.lockstep:
             # realtime: the event carries the time the actuator really applied the fault (its
             # tick), reported on /diagnostics; a plan that reaches a starved actuator late must
             # not make the recording claim an earlier effect
@@ -173,9 +170,13 @@ class FaultInjectorNode(StackNode):
     def _accept(self, fault: Fault, requested: float) -> PlanEntry:
         now = self.now_s() if fault.source == "service" else None
         e = self.plan.request(fault, now=now, requested=requested)
-        if not self.lockstep and self.started:
-            self._arm_fallback(len(self.entries) - 1, "fault")
+        self._arm_fallback(len(self.entries) - 1, "fault")
         return e
+
+    def _run_over(self) -> bool:
+        """Lockstep: the plant's /clock has reached the last sample (realtime: the run's end is
+        the duration, checked against each request's time)."""
+        return self.lockstep and self.k_now >= self.steps
 
     # ------------------------------------------------------------------ requests
     def _on_set_parameters(self, params):
@@ -224,7 +225,7 @@ class FaultInjectorNode(StackNode):
         if not 1 <= i <= self.m:
             raise FaultError(f"actuator {i} does not exist (there are {self.m} actuators, "
                              f"numbered 1..{self.m})")
-        if self.lockstep and self.k_now >= self.steps:
+        if self._run_over():
             raise FaultError("the run has finished")
         if set(g) == {"at"}:
             raise FaultError(f"actuator_{i}.at alone changes nothing: set it together with "
@@ -277,7 +278,7 @@ class FaultInjectorNode(StackNode):
         now = self.now_s()
         done = []
         try:
-            if self.lockstep and self.k_now >= self.steps:
+            if self._run_over():
                 raise LinkError("the run has finished")
             for link, g in sorted(link_groups.items()):
                 if set(g) <= {"at", "duration"}:
@@ -358,8 +359,7 @@ class FaultInjectorNode(StackNode):
         now = self.now_s()
         e = self.plan.repair(i, now)
         self._repaired_now.append(i)
-        if not self.lockstep and self.started:
-            self._arm_fallback(self.entries.index(e), "repair")
+        self._arm_fallback(self.entries.index(e), "repair")
         self.get_logger().warning(f"test rig: actuator {i} repaired at t = {now:g} s")
         self.set_state(self.state, WARN, f"actuator {i} repaired at t = {now:g} s (test rig)")
 
@@ -368,9 +368,8 @@ class FaultInjectorNode(StackNode):
         ns = self.stamp_now()
         self.plan_pub.publish(M.diag_array(ns, R.plan_statuses(self.plan, self.links.faults)))
 
-    def _on_clock(self, data: bytes) -> None:
-        self.sample_ns = R.cdr_stamp_ns(data)
-        k = self.step_of(self.sample_ns)
+    def on_clock(self, k: int) -> None:
+        """Lockstep, sample k: its events, and the next block of samples released in time."""
         self.k_now = k
         for idx, e in enumerate(self.entries):
             if e.step <= k:
@@ -423,18 +422,15 @@ class FaultInjectorNode(StackNode):
             self.set_state(self.state, ERROR if e.fault.total else WARN,
                            f"actuator {e.actuator} {e.kind} at t = {ev['t']:g} s ({e.source})")
 
-    def on_start(self) -> None:
-        if not self.lockstep:
-            for idx, e in enumerate(self.entries):
-                self._arm_fallback(idx, "fault")
-                if e.repaired:
-                    self._arm_fallback(idx, "repair")
+    def start_realtime(self) -> None:
+        for idx, e in enumerate(self.entries):
+            self._arm_fallback(idx, "fault")
+            if e.repaired:
+                self._arm_fallback(idx, "repair")
 
     def on_wall_tick(self) -> None:
         """Realtime, every 50 ms: link-fault starts and ends as run time passes, and the
         fallback announcement of an event no actuator confirmed within 1 s."""
-        if self.lockstep:
-            return
         now = self.run_ns() * 1e-9
         if self.links.faults:
             self._announce_links(now)
@@ -450,7 +446,10 @@ class FaultInjectorNode(StackNode):
                 self._announce(idx, what)
 
     def _arm_fallback(self, idx: int, what: str) -> None:
-        """Realtime: announce at the planned time + 1 s if no actuator confirmed by then."""
+        """Realtime, once the run has started (``start_realtime`` arms the plan's entries so
+        far): announce at the planned time + 1 s if no actuator confirmed by then."""
+        if self.lockstep or not self.started:
+            return
         e = self.entries[idx]
         planned = e.time if what == "fault" else e.repaired_time
         self._fallbacks[(idx, what)] = planned + 1.0
@@ -459,9 +458,7 @@ class FaultInjectorNode(StackNode):
         miss = []
         if self.plan_pub.get_subscription_count() < self.m:
             miss.append(f"{self.m} subscribers of {R.TOPIC_PLAN}")
-        if self.lockstep and self.clock_sub.get_publisher_count() < 1:
-            miss.append(f"publisher of {R.TOPIC_CLOCK}")
-        return miss
+        return miss + self.clock_missing()
 
     # ------------------------------------------------------------------ health
     def health(self) -> dict:

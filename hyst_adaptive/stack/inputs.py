@@ -84,10 +84,9 @@ class DrivenInput:
         self.samples = 0
         self._coarse = self._fine = None   # realtime: the watchdog's timers (start_watchdog)
         self._fine_on = False
-        lockstep = node.lockstep
         self.sub = node.create_subscription(
-            JointState, topic, self._on_lockstep if lockstep else self._on_realtime,
-            M.step_qos(True) if lockstep else M.LATEST_QOS, raw=True)
+            JointState, topic, self._on_lockstep if node.lockstep else self._on_realtime,
+            node.input_qos, raw=True)
         self.events_pub = node.create_publisher(DiagnosticArray, R.TOPIC_LINK_EVENTS,
                                                 M.EVENTS_QOS)
         self.plan_sub = node.create_subscription(DiagnosticArray, R.TOPIC_PLAN, self._on_plan,

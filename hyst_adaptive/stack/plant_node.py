@@ -67,10 +67,9 @@ class PlantNode(StackNode):
         self.k = 0
         self.diverged_at = None
         self._state_msg = R.JointStateEncoder(signal_names(sc.n, sc.m, sc.p)[TOPIC_STATE])
-        self.clock_pub = self.create_publisher(ClockMsg, R.TOPIC_CLOCK, M.step_qos(self.lockstep))
-        self.state_pub = self.create_publisher(JointState, TOPIC_STATE, M.step_qos(self.lockstep))
+        self.clock_pub = self.create_publisher(ClockMsg, R.TOPIC_CLOCK, self.step_qos)
+        self.state_pub = self.create_publisher(JointState, TOPIC_STATE, self.step_qos)
         self.start_pub = self.create_publisher(ClockMsg, R.TOPIC_START, M.LATCHED_QOS)
-        qos = M.step_qos(self.lockstep) if self.lockstep else M.LATEST_QOS
         self.checks_inputs()
         names = signal_names(sc.n, sc.m, sc.p)
         self._out_checks = [R.InputCheck(actuator_topic(i + 1), names[actuator_topic(i + 1)])
@@ -82,8 +81,9 @@ class PlantNode(StackNode):
         self.u = [a.v0 for a in sc.actuators]       # resting output before the first message
         self._got = [False] * self.m
         self._rx_ns = [None] * self.m
+        output_cb = self._lockstep_output_cb if self.lockstep else self._realtime_output_cb
         self.out_subs = [self.create_subscription(
-            JointState, actuator_topic(i + 1), self._output_cb(i), qos, raw=True)
+            JointState, actuator_topic(i + 1), output_cb(i), self.input_qos, raw=True)
             for i in range(self.m)]
         self._uc = None
         self._est = None
@@ -187,25 +187,28 @@ class PlantNode(StackNode):
             self.done.set_result(EXIT_STARTUP_TIMEOUT)
 
     def _start_run(self) -> None:
+        """The start barrier is passed: the plant publishes the run's t = 0 (sim time 0 in
+        lockstep, the wall time ``start_lead`` from now in realtime) and starts its loop
+        (``start_lockstep`` / ``start_realtime``)."""
         self.started = True
+        self.epoch_ns = 0 if self.lockstep else time.time_ns() + int(self.start_lead * 1e9)
         start = ClockMsg()
-        if self.lockstep:
-            self.epoch_ns = 0
-        else:
-            self.epoch_ns = time.time_ns() + int(self.start_lead * 1e9)
-            M.set_time(start.clock, self.epoch_ns)
+        M.set_time(start.clock, self.epoch_ns)
         self.start_pub.publish(start)
         self.set_state("running", OK, "run started")
         self._t0_wall = time.perf_counter()
-        if self.lockstep:
-            self._publish_step()
-            if self.real_time_factor > 0:
-                self._make_pace_timer()
-        else:
-            self._rt_timer = self.create_timer(self.dt, self._rt_tick, clock=self._wall)
+        self.on_start()
 
     def _on_start_msg(self, msg) -> None:   # the plant publishes the start; it never waits for it
         pass
+
+    def start_lockstep(self) -> None:
+        self._publish_step()
+        if self.real_time_factor > 0:
+            self._make_pace_timer()
+
+    def start_realtime(self) -> None:
+        self._rt_timer = self.create_timer(self.dt, self._rt_tick, clock=self._wall)
 
     # ------------------------------------------------------------------ lockstep
     def _publish_step(self) -> None:
@@ -217,43 +220,50 @@ class PlantNode(StackNode):
         for i in range(len(have)):
             have[i] = False
 
-    def _output_cb(self, i: int):
+    def _lockstep_output_cb(self, i: int):
+        """Actuator i's output of step k: one of the inputs the step waits for."""
         check = self._out_checks[i]
         topic = check.topic
         reject = self.rejects.reject
         decode = check.decode
 
         def cb(data: bytes) -> None:
-            if self.lockstep:
-                if self.finished:
-                    return
-                # the input check inlined (StackNode.accept's, which counts a refusal)
-                try:
-                    ns, vals = decode(data)
-                except R.RejectedInput:
-                    ns = None
-                if ns is None or int(round(ns / self.dt_ns)) != self.k:
-                    got = self.accept(check, topic, data, expected_step=self.k)
-                    if got is None:
-                        return
-                    ns, vals = got
-                if self._have[i]:
-                    return reject(topic, R.RejectedInput(
-                        "duplicate", f"second sample for step {self.k}"))
-                self._have[i] = True
-                self.u[i] = vals[0]
-                self._arrived()
-            else:
-                got = self.accept(check, topic, data, newest_ns=self._newest[i])
+            if self.finished:
+                return
+            # the input check inlined (StackNode.accept's, which counts a refusal)
+            try:
+                ns, vals = decode(data)
+            except R.RejectedInput:
+                ns = None
+            if ns is None or int(round(ns / self.dt_ns)) != self.k:
+                got = self.accept(check, topic, data, expected_step=self.k)
                 if got is None:
                     return
                 ns, vals = got
-                self._newest[i] = ns
-                # applied from the moment it arrived (at the next tick, piecewise)
-                self._arrivals.append((self.run_ns() * 1e-9, i, vals[0],
-                                       (ns - self.stamp_offset) * 1e-9))
-                self._got[i] = True
-                self._rx_ns[i] = time.monotonic_ns()
+            if self._have[i]:
+                return reject(topic, R.RejectedInput(
+                    "duplicate", f"second sample for step {self.k}"))
+            self._have[i] = True
+            self.u[i] = vals[0]
+            self._arrived()
+        return cb
+
+    def _realtime_output_cb(self, i: int):
+        """Actuator i's newest output, applied from the moment it arrived (at the next tick,
+        piecewise)."""
+        check = self._out_checks[i]
+        topic = check.topic
+
+        def cb(data: bytes) -> None:
+            got = self.accept(check, topic, data, newest_ns=self._newest[i])
+            if got is None:
+                return
+            ns, vals = got
+            self._newest[i] = ns
+            self._arrivals.append((self.run_ns() * 1e-9, i, vals[0],
+                                   (ns - self.stamp_offset) * 1e-9))
+            self._got[i] = True
+            self._rx_ns[i] = time.monotonic_ns()
         return cb
 
     def _checked(self, check, slot: int, data: bytes):
@@ -409,19 +419,22 @@ class PlantNode(StackNode):
 
     def extra_values(self) -> dict:
         v = {"step": self.k, "steps": self.steps}
+        if self.lockstep:
+            t, rate = self.k * self.dt, {}
+            if self._t0_wall is not None:
+                el = time.perf_counter() - self._t0_wall
+                rate["steps_per_s"] = f"{self.k / el:.0f}" if el > 0 else "0"
+        else:
+            t = (self._t_prev_ns or 0) * 1e-9
+            rate = dict(ticks=self.ticks, missed_periods=self.missed,
+                        max_period_error_ms=f"{self.max_period_error * 1e3:.3f}",
+                        stale_events=self.stale_events)
         if self.started:               # the sample time reached (run time [s])
-            v["t"] = repr(self.k * self.dt if self.lockstep else
-                          (self._t_prev_ns or 0) * 1e-9)
+            v["t"] = repr(t)
         if self.finished:
             v["last_step"] = self.k
             v["diverged_at"] = "none" if self.diverged_at is None else repr(self.diverged_at)
-        if self._t0_wall is not None and self.lockstep:
-            el = time.perf_counter() - self._t0_wall
-            v["steps_per_s"] = f"{self.k / el:.0f}" if el > 0 else "0"
-        if not self.lockstep:
-            v.update(ticks=self.ticks, missed_periods=self.missed,
-                     max_period_error_ms=f"{self.max_period_error * 1e3:.3f}",
-                     stale_events=self.stale_events)
+        v.update(rate)
         return v
 
 

@@ -336,7 +336,7 @@ class RecorderNode(StackNode):
         self._plan = R.plan_from_statuses(M.statuses_of(msg), self.scenario.m, self.dt)[0]
 
     def _step_subscription(self, typ, topic: str, cb):
-        qos = M.step_qos(self.lockstep)
+        qos = self.step_qos
 
         def matched(status) -> None:
             self._matched[topic] = status.current_count

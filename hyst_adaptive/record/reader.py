@@ -1,5 +1,5 @@
-"""The one reader of hyst_adaptive recordings (MCAP, recording format v1): fast, read-only,
-columnar.
+"""The one reader of hyst_adaptive recordings (MCAP, recording formats 1 and 2): fast,
+read-only, columnar.
 
 The records are read with the mcap package's sequential reader
 (:class:`mcap.stream_reader.StreamReader`): it reads the file from the start and needs no footer
@@ -39,12 +39,13 @@ from mcap.exceptions import McapError, RecordLengthLimitExceeded, UnsupportedCom
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 
-from hyst_adaptive.record.cdr import (RejectedInput, joint_state_layout, parse_diagnostic_array,
-                                     parse_joint_state)
+from hyst_adaptive.record.cdr import (STAMP_END, STAMP_OFFSET, RejectedInput, cdr_stamps_ns,
+                                     joint_state_layout, parse_diagnostic_array, parse_joint_state)
 from hyst_adaptive.record.events import fault_event_from_values, link_event_from_values
 from hyst_adaptive.record.qos import QOS_KEY, parse_offered_qos_profiles
 from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_NAME, JOINT_STATE,
-                                         METADATA_NAME, NAMESPACE_KEY, RUN_METADATA_NAME,
+                                         METADATA_NAME, NAMESPACE_KEY,
+                                         READABLE_FORMAT_VERSIONS, RUN_METADATA_NAME,
                                          TOPIC_CLOCK, TOPIC_FAULT_EVENTS, TOPIC_LINK_EVENTS,
                                          TOPIC_START, TOPIC_STATE, Qos, find_namespace,
                                          in_namespace, normalize_namespace, strip_namespace)
@@ -76,7 +77,7 @@ _BATCH = 8192
 #: progress callback interval [bytes]
 _PROGRESS_EVERY = 1 << 22
 
-#: types whose first field is a std_msgs/Header (stamp at CDR offset 4)
+#: types whose first field is a std_msgs/Header (its stamp: cdr.STAMP_OFFSET)
 _HEADER_TYPES = {JOINT_STATE, DIAGNOSTIC_ARRAY}
 
 
@@ -184,9 +185,7 @@ class _Channel:
         self.pub.append(pub)
         dt = self.datatype
         if dt == CLOCK or dt in _HEADER_TYPES:
-            idx = data_off[:, None] + np.arange(4, 12)[None, :]
-            st = buf[idx].copy().view("<i4").reshape(-1, 2).astype(np.int64)
-            self.stamp.append(st[:, 0] * 1_000_000_000 + st[:, 1])
+            self.stamp.append(cdr_stamps_ns(buf, data_off, data_len))
         if dt == JOINT_STATE:
             self._joint_states(buf, data_off, data_len)
         elif dt == DIAGNOSTIC_ARRAY:
@@ -209,9 +208,9 @@ class _Channel:
         same = data_len == L
         if same.any():
             rows = buf[data_off[same][:, None] + np.arange(L)[None, :]]
-            # everything but the stamp (bytes 4..12) and the values must match the template
+            # everything but the stamp and the values must match the template
             fixed = np.ones(L, dtype=bool)
-            fixed[4:12] = False
+            fixed[STAMP_OFFSET:STAMP_END] = False
             fixed[pos_off:pos_off + 8 * npos] = False
             ok = np.all(rows[:, fixed] == tmpl[fixed], axis=1)
             vals = rows[:, pos_off:pos_off + 8 * npos].copy().view("<f8").reshape(-1, npos)
@@ -315,6 +314,8 @@ class _Records:
                     rec.topic, self.schemas.get(rec.schema_id, ""),
                     parse_offered_qos_profiles((rec.metadata or {}).get(QOS_KEY)))
         elif t is Metadata:
+            if rec.name == METADATA_NAME:
+                _check_version(rec.metadata, self.path)
             self.metadata[rec.name] = dict(rec.metadata)
         elif t is DataEnd:
             self.data_end = True
@@ -507,6 +508,18 @@ def _strip_end(end: dict | None, ns: str) -> dict | None:
         return end
     return dict(end, dropped_by_topic=json.dumps(
         {strip_namespace(ns, k): v for k, v in counts.items()}, sort_keys=True))
+
+
+def _check_version(meta: dict, path) -> None:
+    """A file of a format version this code does not know is refused, at its metadata record
+    (the file's start): what changed in that version (the meaning of a topic, as from 1 to 2)
+    would otherwise be read wrongly without an error. A record without the key is read."""
+    version = meta.get("format_version")
+    if version is not None and str(version) not in READABLE_FORMAT_VERSIONS:
+        reads = ", ".join(READABLE_FORMAT_VERSIONS)
+        raise RecordingError(f"{path}: recording format version {version!r} is unknown to this "
+                             f"hyst_adaptive (it reads versions {reads}): read it with the version "
+                             f"that wrote it (tool_version {meta.get('tool_version', '?')})")
 
 
 def _recording_path(path) -> Path:

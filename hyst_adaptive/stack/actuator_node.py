@@ -29,7 +29,6 @@ from hyst_adaptive.core.actuator import HystereticActuator
 from hyst_adaptive.core.config import ConfigError
 from hyst_adaptive.core.faultplan import FaultPlan
 from hyst_adaptive.core.links import actuator_input
-from hyst_adaptive.stack import messages as M
 from hyst_adaptive.stack.base import ERROR, OK, WARN, StackNode, run_node
 from hyst_adaptive.stack.params import declare
 
@@ -43,7 +42,7 @@ class ActuatorNode(StackNode):
 
     def __init__(self, index: int | None = None, **kw):
         if index is not None and kw.get("namespace") is None:
-            kw["namespace"] = f"/actuator_{index}"
+            kw["namespace"] = R.actuator_namespace(index)
         super().__init__("actuator", **kw)
         sc = self.scenario
         self.m = sc.m
@@ -55,7 +54,7 @@ class ActuatorNode(StackNode):
                               f"(1..{sc.m})")
         self.role = f"actuator_{self.index}"
         ns, want = self.get_namespace(), R.in_namespace(self.stack_namespace,
-                                                        f"/actuator_{self.index}")
+                                                        R.actuator_namespace(self.index))
         if ns not in (self.stack_namespace, want):
             self.get_logger().warning(f"namespace {ns}: expected {want}")
         self.actuator = HystereticActuator(sc.actuators[self.index - 1], self.index)
@@ -63,13 +62,12 @@ class ActuatorNode(StackNode):
         self._applied = None               # (fault, step) of the plan entry in force
         self._applied_t = None             # sample/run time it took effect
         self.out_pub = self.create_publisher(JointState, R.actuator_topic(self.index),
-                                             M.step_qos(self.lockstep))
+                                             self.step_qos)
         self._out = R.JointStateEncoder(("u", "v"))
         col = self.index - 1
-        self.cmd_in = self.drive(
-            R.TOPIC_COMMAND, R.signal_names(sc.n, sc.m, sc.p)[R.TOPIC_COMMAND],
-            f"controller_to_actuator_{self.index}", (self.actuator.hysteresis.uc,),
-            self._on_sample, select=lambda uc: (uc[col],))
+        self.cmd_in = self.drive(f"controller_to_actuator_{self.index}",
+                                 (self.actuator.hysteresis.uc,), self._on_sample,
+                                 select=lambda uc: (uc[col],))
         self._safe = self.cmd_in.comm.safe_command[col]
 
     def _stack_namespace(self) -> str:

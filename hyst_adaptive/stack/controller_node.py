@@ -49,14 +49,13 @@ class ControllerNode(StackNode):
         self._ref = R.JointStateEncoder(names[R.TOPIC_REFERENCE])
         self._z = R.JointStateEncoder(names[R.TOPIC_TRACKING_ERROR])
         self._act = R.JointStateEncoder(R.adaptation_names())
-        qos = M.step_qos(self.lockstep)
+        qos = self.step_qos
         self.cmd_pub = self.create_publisher(JointState, R.TOPIC_COMMAND, qos)
         self.est_pub = self.create_publisher(JointState, R.TOPIC_ESTIMATES, qos)
         self.ref_pub = self.create_publisher(JointState, R.TOPIC_REFERENCE, qos)
         self.z_pub = self.create_publisher(JointState, R.TOPIC_TRACKING_ERROR, qos)
         self.act_pub = self.create_publisher(JointState, R.TOPIC_ADAPTATION, qos)
-        self.state_in = self.drive(R.TOPIC_STATE, names[R.TOPIC_STATE], "plant_to_controller",
-                                   sc.plant.x0, self._on_sample)
+        self.state_in = self.drive("plant_to_controller", sc.plant.x0, self._on_sample)
         self.blown_up_at = None         # sample time where the law's output was not finite
         self.blown_up_step = None
         # realtime: the loop delay the plant reports (/plant/inputs) drives the delay-aware law

@@ -391,6 +391,12 @@ def test_cli_run_map_report_summary_rerun(tmp_path, capsys):
     assert main(["campaign", "map", str(out), "--x", "nope"]) == 2
     assert main(["campaign", "summary", str(out)]) == 0
     capsys.readouterr()
+    for verb, name in (("map", "full.png"), ("report", "full.html")):   # a full disk (Linux)
+        full = tmp_path / name
+        full.symlink_to("/dev/full")
+        assert main(["campaign", verb, str(out), "--out", str(full)]) == 6
+        err = capsys.readouterr().err
+        assert f"cannot write {full}: No space left on device" in err, err
     rec = tmp_path / "run.mcap"
     status = main(["campaign", "rerun", str(out), "3", "--out", str(rec)])
     cap = capsys.readouterr()

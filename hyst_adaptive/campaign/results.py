@@ -308,10 +308,10 @@ def plot_map(table, x: str, y: str, metric: str, path, title: str = "") -> Path:
               bbox_to_anchor=(0, -0.13), ncol=2, fontsize=8, frameon=False)
     fig.tight_layout()
     path = Path(path)
+    from hyst_adaptive.record.writer import writing
     try:
-        fig.savefig(path)
-    except OSError as exc:
-        raise ConfigError(f"--out: cannot write {path}: {exc.strerror or exc}") from None
+        with writing(path, "--out"):
+            fig.savefig(path)
     finally:
         plt.close(fig)
     return path
@@ -379,8 +379,7 @@ def write_campaign_report(out, table, doc: dict, path, metrics=(DEFAULT_MAP_METR
     parts.append("<h2>Spec</h2><pre>" + html.escape(json.dumps(spec, indent=1)) + "</pre>")
     parts.append("</body></html>")
     path = Path(path)
-    try:
+    from hyst_adaptive.record.writer import writing
+    with writing(path, "--report"):
         path.write_text("\n".join(parts))
-    except OSError as exc:
-        raise ConfigError(f"--report: cannot write {path}: {exc.strerror or exc}") from None
     return path

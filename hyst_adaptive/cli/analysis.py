@@ -151,20 +151,24 @@ def cmd_analyze(args) -> int:
     if len(runs) > 1:
         print()
         print(format_comparison(runs))
+    # a write that fails (disk full, I/O error) ends the command with WRITE_FAILED, naming the
+    # file; the outputs written before it are kept
+    from hyst_adaptive.record import writing
     figures = {}
     if want_plots:
         from hyst_adaptive.analysis.figures import plot_overlays, plot_recording
         if args.plots:
-            pdir = Path(args.plots)
+            pdir, opt = Path(args.plots), "--plots"
         else:
             rp = Path(args.report)
-            pdir = rp.with_name(rp.stem + "_figures")
-        for k, (d, tr) in enumerate(zip(datas, traces)):
-            sub = pdir if len(datas) == 1 else pdir / f"{k + 1}_{Path(args.bags[k]).stem}"
-            figures[k] = plot_recording(sub, d, tr, title=f"({d.scenario.name})")
-        if len(datas) > 1:
-            labels = [f"[{k + 1}] {Path(b).stem}" for k, b in enumerate(args.bags)]
-            figures["overlay"] = plot_overlays(pdir, datas, labels, traces)
+            pdir, opt = rp.with_name(rp.stem + "_figures"), "--report (its figures)"
+        with writing(pdir, opt):
+            for k, (d, tr) in enumerate(zip(datas, traces)):
+                sub = pdir if len(datas) == 1 else pdir / f"{k + 1}_{Path(args.bags[k]).stem}"
+                figures[k] = plot_recording(sub, d, tr, title=f"({d.scenario.name})")
+            if len(datas) > 1:
+                labels = [f"[{k + 1}] {Path(b).stem}" for k, b in enumerate(args.bags)]
+                figures["overlay"] = plot_overlays(pdir, datas, labels, traces)
         nfig = sum(len(v) for v in figures.values())
         print(f"  plots          : {nfig} PNG files in {pdir}")
     doc = analysis_document(runs, band, args.window)
@@ -173,10 +177,12 @@ def cmd_analyze(args) -> int:
         if args.json == "-":
             print(text)
         else:
-            Path(args.json).write_text(text + "\n")
+            with writing(args.json, "--json"):
+                Path(args.json).write_text(text + "\n")
             print(f"  json           : {args.json}")
     if args.report:
-        write_report(args.report, runs, figures)
+        with writing(args.report, "--report"):
+            write_report(args.report, runs, figures)
         print(f"  report         : {args.report}")
     if not all(r["bounded"] for r in runs):
         return EXIT_NOT_BOUNDED
@@ -239,9 +245,10 @@ def cmd_foxglove_layout(args) -> int:
         namespace = args.namespace
     text = foxglove_layout(*shape, namespace=namespace)
     if args.out:
-        from hyst_adaptive.record import check_output
+        from hyst_adaptive.record import check_output, writing
         check_output(Path(args.out), option="--out")
-        Path(args.out).write_text(text)
+        with writing(args.out, "--out"):
+            Path(args.out).write_text(text)
         print(f"foxglove layout for n={shape[0]}, m={shape[1]}, p={shape[2]}"
               + ("" if namespace == "/" else f", namespace {namespace}") + f": {args.out}",
               file=sys.stderr)
@@ -254,7 +261,9 @@ def register(sub, add_command) -> None:
     a = add_command(
         sub, "analyze", "0 analysed (also a truncated recording, with a warning); 2 a file is "
         "unreadable or not a recording, a bad option, or an output that cannot be written; "
-        "3 a run is not bounded; 5 every run is bounded, but one does not track",
+        "3 a run is not bounded; 4 writing an output failed (disk full, I/O error; the message "
+        "names the file; the outputs written before it are kept); 5 every run is bounded, but "
+        "one does not track",
         help="control metrics, fault recovery, verdicts and timing of recordings",
         description="Analyse hyst_adaptive MCAP recordings (the scenario comes from the MCAP "
                     "metadata).")
@@ -304,7 +313,7 @@ def register(sub, add_command) -> None:
 
     fl = add_command(
         sub, "foxglove-layout", "0 written; 2 an unreadable scenario or recording, or an output "
-        "that cannot be written",
+        "that cannot be written; 4 writing the output failed (disk full, I/O error)",
         help="write a Foxglove layout (plots of z1, u_c, u and the estimates)",
         description="A Foxglove layout for the shape (n, m, p) of a scenario or recording "
                     "(default: the paper's, as shipped in foxglove/hyst_adaptive_layout.json).")

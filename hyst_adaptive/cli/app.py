@@ -115,7 +115,7 @@ def _check_outputs(args, names=("out", "json")) -> None:
 
 def cmd_simulate(args) -> int:
     from hyst_adaptive.core.config import ConfigError
-    from hyst_adaptive.record import write_simulation
+    from hyst_adaptive.record import write_simulation, writing
     from hyst_adaptive.core.simulator import simulate
     from hyst_adaptive.analysis.run import RunData
     from hyst_adaptive.analysis.summary import format_summary, summarize
@@ -155,17 +155,22 @@ def cmd_simulate(args) -> int:
     summ["steps_per_s"] = (res.samples - 1) / res.wall_time if res.wall_time > 0 else None
     print(format_summary(summ, f"{sc.name} ({res.samples - 1} steps in {res.wall_time:.2f} s, "
                                f"{summ['steps_per_s']:,.0f} steps/s)"))
+    # a write that fails (disk full, I/O error) ends the command with WRITE_FAILED, naming the
+    # file; the outputs written before it are kept
     if out is not None:
-        write_simulation(res, out)
+        with writing(out, "--out"):
+            write_simulation(res, out)
         print(f"  recording      : {out}")
     if args.plots:
         from hyst_adaptive.analysis.plots import plot_run
-        files = plot_run(args.plots, res.t, res.z[:, 0], res.uc, res.u, res.v, res.events,
-                         title=f"({sc.name})", estimates=res.estimates,
-                         estimate_names=res.estimate_names)
+        with writing(args.plots, "--plots"):
+            files = plot_run(args.plots, res.t, res.z[:, 0], res.uc, res.u, res.v, res.events,
+                             title=f"({sc.name})", estimates=res.estimates,
+                             estimate_names=res.estimate_names)
         print(f"  plots          : {', '.join(str(f) for f in files)}")
     if args.json:
-        Path(args.json).write_text(json.dumps(summ, indent=2))
+        with writing(args.json, "--json"):
+            Path(args.json).write_text(json.dumps(summ, indent=2))
     return summ["exit_status"]             # 0, 3 not bounded, 5 bounded but not tracking
 
 
@@ -200,11 +205,14 @@ def version_text() -> str:
 
 #: exit statuses, printed at the end of every --help (docs/analysis.md, docs/node_stack.md)
 EXIT_STATUS = {
-    "hyst-adaptive": "0 ok; 2 bad input (the message names the field or option); each command "
-                     "lists its own statuses in its --help",
+    "hyst-adaptive": "0 ok; 2 bad input (the message names the field or option); 4 writing "
+                     "an output failed (disk full, I/O error; the message names the file); "
+                     "each command lists its own statuses in its --help",
     "simulate": "0 the run is bounded and tracks (or tracking is not judged); 2 bad input "
                 "(scenario, option, an output path that cannot be written, a run too large "
-                "for memory); 3 the run is not bounded; 5 bounded but it does not track "
+                "for memory); 3 the run is not bounded; 4 writing an output failed (disk "
+                "full, I/O error; the message names the file; the outputs written before it "
+                "are kept); 5 bounded but it does not track "
                 "(|y - y_r| above the tracking tolerance after the last fault); 130 Ctrl-C",
     "check": "0 the scenario is valid; 2 it is not (the message names the field)",
 }
@@ -331,12 +339,16 @@ def main(argv=None) -> int:
     argv = cli_campaign.normalize_argv(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     from hyst_adaptive.core.config import ConfigError
-    from hyst_adaptive.record import RecordingError
+    from hyst_adaptive.record import OutputError, RecordingError
+    from hyst_adaptive.record.writer import WRITE_FAILED
     try:
         return args.func(args)
     except (ConfigError, RecordingError) as exc:       # bad input: named, exit status 2
         print(f"hyst-adaptive: error: {exc}", file=sys.stderr)
         return 2
+    except OutputError as exc:      # a write failed (disk full): named, the command's status
+        print(f"hyst-adaptive: error: {exc}", file=sys.stderr)
+        return getattr(args, "write_status", WRITE_FAILED)
     except KeyboardInterrupt:
         print("hyst-adaptive: interrupted", file=sys.stderr)
         return 130

@@ -17,9 +17,9 @@ EXIT_CAMPAIGN = ("0 every row ran (whatever its verdicts: they are the results);
                  "and the field; an option; --out already holding another campaign); "
                  f"{EXIT_RUN_FAILED} the campaign could not run (the scheduler is unreachable, a "
                  f"batch failed in a worker); {EXIT_WRITE_FAILED} a result could not be written "
-                 "(e.g. disk full): the finished batches are kept, run again with --resume; "
-                 "130 Ctrl-C (finished batches kept). rerun: the exit status of simulate or "
-                 "launch for that row")
+                 "(e.g. disk full; also the report or a map, naming the file): the finished "
+                 "batches are kept, run again with --resume; 130 Ctrl-C (finished batches "
+                 "kept). rerun: the exit status of simulate or launch for that row")
 
 
 def normalize_argv(argv: list) -> list:
@@ -115,7 +115,7 @@ def cmd_rerun(args) -> int:
     from hyst_adaptive.campaign.spec import CampaignSpec
     from hyst_adaptive.core.config import ConfigError
     from hyst_adaptive.core.simulator import simulate
-    from hyst_adaptive.record import check_output, write_simulation
+    from hyst_adaptive.record import check_output, write_simulation, writing
     doc = load_campaign_file(Path(args.dir))
     spec = CampaignSpec.from_dict(doc["spec"])
     rows = spec.rows()
@@ -129,10 +129,8 @@ def cmd_rerun(args) -> int:
     shown = ", ".join(f"{k} = {v:g}" for k, v in values.items())
     print(f"campaign {spec.name} row {args.row}: {shown}", file=sys.stderr)
     scenario_file = out.with_suffix(".yaml")
-    try:
+    with writing(scenario_file, "--out"):
         scenario_file.write_text(yaml.safe_dump(sc.to_dict(), sort_keys=False))
-    except OSError as exc:
-        raise ConfigError(f"--out: cannot write {scenario_file}: {exc.strerror}") from None
     print(f"  scenario       : {scenario_file}")
     if args.stack:
         from hyst_adaptive.stack.launcher import launch_stack
@@ -141,7 +139,8 @@ def cmd_rerun(args) -> int:
     res = simulate(sc)
     summ = summarize(RunData.from_simulation(res))
     print(format_summary(summ, f"{sc.name}, campaign row {args.row}"))
-    write_simulation(res, out)
+    with writing(out, "--out"):
+        write_simulation(res, out)
     print(f"  recording      : {out}")
     return summ["exit_status"]
 
@@ -174,7 +173,7 @@ def register(sub, add_command) -> None:
                    help="give up connecting to --scheduler after S seconds (default 10)")
     r.add_argument("--report", metavar="FILE", help="HTML report (default DIR/report.html)")
     r.add_argument("--quiet", action="store_true", help="no progress output")
-    r.set_defaults(func=cmd_run)
+    r.set_defaults(func=cmd_run, write_status=EXIT_WRITE_FAILED)
     rr = cs.add_parser("rerun", epilog=c.epilog, help="one row again through simulate (an MCAP recording) or the "
                                      "node stack")
     rr.add_argument("dir", metavar="DIR", help="campaign results directory")
@@ -190,13 +189,13 @@ def register(sub, add_command) -> None:
     mp.add_argument("--metric", metavar="M", help="a numeric result column (default "
                                                    "max_abs_z1_last25)")
     mp.add_argument("--out", metavar="PNG", help="default DIR/map_<metric>.png")
-    mp.set_defaults(func=cmd_map)
+    mp.set_defaults(func=cmd_map, write_status=EXIT_WRITE_FAILED)
     rp = cs.add_parser("report", epilog=c.epilog, help="HTML report of a finished campaign")
     rp.add_argument("dir", metavar="DIR")
     rp.add_argument("--out", required=True, metavar="FILE.html")
     rp.add_argument("--metric", action="append", metavar="M",
                     help="a metric to map (repeatable; default max_abs_z1_last25)")
-    rp.set_defaults(func=cmd_report)
+    rp.set_defaults(func=cmd_report, write_status=EXIT_WRITE_FAILED)
     sm = cs.add_parser("summary", epilog=c.epilog, help="print the summary of a finished campaign")
     sm.add_argument("dir", metavar="DIR")
     sm.set_defaults(func=cmd_summary)

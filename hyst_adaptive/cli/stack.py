@@ -74,9 +74,13 @@ def cmd_launch(args) -> int:
                        stamps=args.stamps,
                        foxglove=args.foxglove, foxglove_host=args.foxglove_host,
                        tracking_tol=tol, tracking_settle=settle, namespace=args.namespace)
+    # a write that fails (disk full, I/O error) ends the command with WRITE_FAILED, naming the
+    # file; the recording and the outputs written before it are kept
+    from hyst_adaptive.record import writing
     if args.plots and res.out is not None and res.out.exists():
         from hyst_adaptive.analysis.plots import plot_recording
-        files = plot_recording(res.out, args.plots)
+        with writing(args.plots, "--plots"):
+            files = plot_recording(res.out, args.plots)
         print(f"  plots          : {', '.join(str(f) for f in files)}")
     if args.json and res.summary is not None:
         s = dict(res.summary)
@@ -84,7 +88,8 @@ def cmd_launch(args) -> int:
                  steps_per_s=(res.steps / res.run_time if res.run_time else None),
                  cpu_s=res.cpu_s, recording=str(res.out), mode=args.mode,
                  composed=args.composed)
-        Path(args.json).write_text(json.dumps(s, indent=2))
+        with writing(args.json, "--json"):
+            Path(args.json).write_text(json.dumps(s, indent=2))
     if res.status and res.out is not None and res.out.exists():
         print(f"launch: recording so far: {res.out}", file=sys.stderr)
     return res.status
@@ -96,9 +101,10 @@ def cmd_launch_file(args) -> int:
     from hyst_adaptive.stack.launch_file import launch_file_text
     text = launch_file_text(args.config, load_scenario(args.config))
     if args.out:
-        from hyst_adaptive.record import check_output
+        from hyst_adaptive.record import check_output, writing
         check_output(Path(args.out), option="--out")
-        Path(args.out).write_text(text)
+        with writing(args.out, "--out"):
+            Path(args.out).write_text(text)
         print(f"launch file: {args.out}", file=sys.stderr)
     else:
         sys.stdout.write(text)
@@ -265,9 +271,10 @@ def cmd_faults(args) -> int:
 
 LAUNCH_EXIT = ("0 complete, bounded and tracking (or tracking not judged); 1 a node died, or "
                "the start barrier failed; 2 bad input (scenario, option, parameter, an output "
-               "that cannot be written); 3 completed, not bounded; 4 the recording could not "
-               "be written; 5 completed and bounded, but it does not track; 124 --timeout "
-               "reached; 130 Ctrl-C")
+               "that cannot be written); 3 completed, not bounded; 4 the recording, or another "
+               "output (--json, --plots), could not be written (disk full, I/O error); 5 "
+               "completed and bounded, but it does not track; 124 --timeout reached; 130 "
+               "Ctrl-C")
 INJECT_EXIT = ("0 accepted (inject) / listed (faults); 1 refused, with the reason; 2 options "
                "that do not go together, or a bad --domain-id; 4 no fault injector answered "
                "within --timeout")
@@ -318,7 +325,7 @@ def register(sub, add_command) -> None:
     la.set_defaults(func=cmd_launch)
 
     lf = add_command(sub, "launch-file", "0 written; 2 an invalid scenario or an output that "
-                     "cannot be written",
+                     "cannot be written; 4 writing the output failed (disk full, I/O error)",
                      help="write a ros2 launch file of the node stack (full ROS 2 installs)",
                      description="Write a launch file (launch_ros) that starts the same nodes "
                                  "with the same ROS arguments as `launch`; the shipped "

@@ -30,8 +30,9 @@ from hyst_adaptive.record.topics import (CLOCK, DIAG_QOS, DIAGNOSTIC_ARRAY, END_
                                          is_stack_topic, normalize_namespace, stack_topics,
                                          strip_namespace)
 from hyst_adaptive.record.qos import offered_qos_profiles, parse_offered_qos_profiles
-from hyst_adaptive.record.writer import (RecordingWriter, check_output, check_output_dir,
-                                         estimate_recording_bytes, write_simulation)
+from hyst_adaptive.record.writer import (OutputError, RecordingWriter, check_output,
+                                         check_output_dir, estimate_recording_bytes,
+                                         write_simulation, writing)
 
 __all__ = [
     "ABSOLUTE_NS",
@@ -51,6 +52,7 @@ __all__ = [
     "LOCKSTEP_QOS",
     "METADATA_NAME",
     "NAMESPACE_KEY",
+    "OutputError",
     "Qos",
     "REJECT_REASONS",
     "RawMessages",
@@ -114,4 +116,5 @@ __all__ = [
     "parse_diagnostic_array",
     "typestore",
     "write_simulation",
+    "writing",
 ]

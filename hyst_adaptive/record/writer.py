@@ -6,6 +6,7 @@ event topics, the resolved scenario as metadata, an end record on a clean finish
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import errno
 import json
@@ -40,11 +41,30 @@ from hyst_adaptive.record.topics import (CLOCK, DIAGNOSTIC_ARRAY, END_METADATA_N
                                          strip_namespace, topic_qos)
 
 __all__ = ["RecordingWriter", "write_simulation", "check_output", "check_output_dir",
-           "estimate_recording_bytes",
+           "estimate_recording_bytes", "OutputError", "writing",
            "BYTES_PER_MESSAGE", "RECORDING_OVERHEAD", "WRITE_FAILED"]
 
-#: exit status of the recorder, and of ``launch``, when writing the recording failed mid-run
+#: exit status of the recorder, and of ``launch``, when writing the recording failed mid-run;
+#: also of every command whose output (a recording, JSON, figures, a report) could not be written
 WRITE_FAILED = 4
+
+
+class OutputError(Exception):
+    """An output could not be written (disk full, I/O error) after the preflight passed: the
+    message names the option, the file and the error. The command exits with WRITE_FAILED; what
+    it wrote before stays as it is."""
+
+
+@contextlib.contextmanager
+def writing(path, option: str):
+    """Turns an OSError raised while writing ``path`` (a file, or the directory figures go to)
+    into an OutputError naming ``option``, the file (the one the error names, if any) and the
+    errno text."""
+    try:
+        yield
+    except OSError as exc:
+        where = exc.filename or path
+        raise OutputError(f"{option}: cannot write {where}: {exc.strerror or exc}") from None
 
 # Recording size, measured on paper_stuck (m = 2) through the stack: lockstep 251-256 B per step
 # for its 8 per-sample messages + /diagnostics (zstd chunks of 256 KiB), i.e. ~32 B per message;
@@ -253,6 +273,8 @@ def write_simulation(result, path, source: str = "simulate", namespace: str = "/
         a_names = adaptation_names()
         enc[TOPIC_ADAPTATION] = JointStateEncoder(a_names)
         flags = np.column_stack([np.asarray(activity[nm], dtype=float) for nm in a_names])
+    end = {"complete": "true" if result.diverged_at is None else "diverged",
+           "diverged_at": result.diverged_at, "samples": result.samples}
     try:
         for k in range(result.samples):
             ns = time_ns(result.t[k])
@@ -275,9 +297,14 @@ def write_simulation(result, path, source: str = "simulate", namespace: str = "/
                             enc[TOPIC_ADAPTATION].encode(ns, flags[k].tolist()), ns)
             w.write_raw(full[TOPIC_ESTIMATES], JOINT_STATE,
                         enc[TOPIC_ESTIMATES].encode(ns, result.estimates[k].tolist()), ns)
+        w.close(end)
+    except OSError:
+        # disk full or an I/O error: close the file without writing into it again (what
+        # reached the disk stays, read as truncated); the caller names the file
+        w.salvage()
+        raise
     finally:
-        w.close({"complete": "true" if result.diverged_at is None else "diverged",
-                 "diverged_at": result.diverged_at, "samples": result.samples})
+        w.close(end)                # interrupted (a no-op once closed or salvaged)
     return Path(path)
 
 
@@ -309,12 +336,13 @@ def check_output(path, need: int | None = None, option: str = "--out") -> Path:
     if not parent.is_dir():
         raise ConfigError(f"{option}: cannot write {path}: {parent} is not a directory")
     try:
-        fd, probe = tempfile.mkstemp(prefix=".hyst_adaptive_probe_", dir=parent)
-        os.close(fd)
-        os.unlink(probe)
-        if path.exists():
+        if path.exists():       # rewritten in place: its directory need not take a new file
             with open(path, "r+b"):
                 pass
+        else:
+            fd, probe = tempfile.mkstemp(prefix=".hyst_adaptive_probe_", dir=parent)
+            os.close(fd)
+            os.unlink(probe)
     except OSError as exc:
         raise ConfigError(f"{option}: cannot write {path}: "
                           f"{exc.strerror or exc} (in {parent})") from None

@@ -1,6 +1,7 @@
 """Bad input never gives a traceback: random bytes, random YAML and mutated scenarios fed to
 ``check``, ``simulate`` and ``analyze`` (in-process ``hyst_adaptive.cli.main``, and a few real
-processes) end with a documented exit status (0, 2 or 3) and a message, never an exception.
+processes), and random bytes and damaged recordings to ``foxglove-layout``, end with a documented
+exit status (0, 2 or 3) and a message, never an exception.
 Also: YAML 1.1 floats the old loader read as strings, outputs checked before the run, and the
 memory estimate of ``simulate`` (docs/scenarios.md, "Numbers"; docs/analysis.md, exit status).
 """
@@ -249,9 +250,44 @@ def test_analyze_damaged_recording(recording, data):
     _clean(*run_cli(["analyze", _file(bytes(raw), ".mcap"), "--quiet"]))
 
 
+# ----------------------------------------------------------------------------- foxglove-layout
+@FAST
+@given(st.binary(max_size=3000))
+def test_foxglove_layout_random_bytes(data):
+    _clean(*run_cli(["foxglove-layout", _file(data, ".mcap")]))
+
+
+def test_foxglove_layout_names_a_file_it_cannot_take_the_shape_from(tmp_path):
+    """Not a scenario or a recording, or a recording cut off before its scenario: exit 2 naming
+    the file, nothing written. Cut off after it (a killed recorder): the recording's own shape
+    (not the paper's default), with a warning naming the truncation."""
+    from hyst_adaptive.analysis.layout import foxglove_layout
+    from hyst_adaptive.core.config import load_scenario
+    from hyst_adaptive.core.simulator import simulate
+    from hyst_adaptive.record import write_simulation
+    sc = load_scenario(ROOT / "config" / "third_order.yaml").replace(duration=0.1)
+    bag = write_simulation(simulate(sc), tmp_path / "third.mcap")
+    raw = bag.read_bytes()
+    out = tmp_path / "layout.json"
+    for what, data in {"garbage": bytes(range(256)) * 8, "empty": b"",
+                       "magic then garbage": b"\x89MCAP0\r\n" + bytes(range(256)),
+                       "cut before its scenario": raw[:100]}.items():
+        path = _file(data, ".mcap")
+        rc, text = run_cli(["foxglove-layout", path, "--out", out])
+        assert rc == 2 and f"hyst-adaptive: error: {path}" in text, (what, text)
+        assert "Traceback" not in text and not out.exists(), (what, text)
+    rc, text = run_cli(["foxglove-layout", tmp_path, "--out", out])
+    assert rc == 2 and f"cannot read {tmp_path}: Is a directory" in text, text
+    cut = _file(raw[:len(raw) // 2], ".mcap")
+    rc, text = run_cli(["foxglove-layout", cut, "--out", out])
+    assert rc == 0, text
+    assert f"warning: {cut} is truncated" in text and f"n={sc.n}, m={sc.m}, p={sc.p}" in text
+    assert (sc.n, sc.m) != (1, 2) and out.read_text() == foxglove_layout(sc.n, sc.m, sc.p)
+
+
 # ----------------------------------------------------------------------------- real processes
 @pytest.mark.parametrize("case", ["check-binary", "simulate-huge", "analyze-garbage",
-                                  "simulate-plots-under-file"])
+                                  "simulate-plots-under-file", "foxglove-layout-garbage"])
 def test_real_process_exits_2_without_traceback(tmp_path, case):
     garbage = tmp_path / "garbage.bin"
     garbage.write_bytes(bytes(range(256)) * 8)
@@ -260,7 +296,8 @@ def test_real_process_exits_2_without_traceback(tmp_path, case):
     args = {"check-binary": ["check", garbage],
             "simulate-huge": ["simulate", CONFIG, "--duration", "1e9"],
             "analyze-garbage": ["analyze", garbage],
-            "simulate-plots-under-file": ["simulate", CONFIG, "--plots", afile / "x"]}[case]
+            "simulate-plots-under-file": ["simulate", CONFIG, "--plots", afile / "x"],
+            "foxglove-layout-garbage": ["foxglove-layout", garbage]}[case]
     p = subprocess.run([HYST] + [str(a) for a in args], capture_output=True, text=True,
                        timeout=120, cwd=ROOT)
     assert p.returncode == 2, (p.stdout, p.stderr)

@@ -217,7 +217,9 @@ def cmd_replay(args) -> int:
 
 def _shape(source) -> tuple[tuple[int, int, int], str]:
     """(n, m, p) of a scenario YAML or of a recording's scenario, and the recording's
-    namespace ("/" for a scenario)."""
+    namespace ("/" for a scenario). A file that is neither, or a recording cut off before its
+    scenario, is a RecordingError/ConfigError naming it; a recording cut off after it (a killed
+    recorder) still has its shape, with a warning."""
     from hyst_adaptive.core.config import Scenario, load_scenario
     path = Path(source)
     try:
@@ -233,6 +235,10 @@ def _shape(source) -> tuple[tuple[int, int, int], str]:
             sc = Scenario.from_dict(rec.scenario_dict)
         except ValueError as exc:
             raise RecordingError(str(exc)) from None
+        if rec.truncated:
+            print(f"hyst-adaptive: warning: {path} is truncated ({rec.truncation['reason']} at "
+                  f"byte {rec.truncation['offset']}); the layout takes the shape of its "
+                  f"scenario (n={sc.n}, m={sc.m}, p={sc.p})", file=sys.stderr)
         return (sc.n, sc.m, sc.p), rec.namespace
     sc = load_scenario(path)
     return (sc.n, sc.m, sc.p), "/"
@@ -312,8 +318,10 @@ def register(sub, add_command) -> None:
     r.set_defaults(func=cmd_replay)
 
     fl = add_command(
-        sub, "foxglove-layout", "0 written; 2 an unreadable scenario or recording, or an output "
-        "that cannot be written; 4 writing the output failed (disk full, I/O error)",
+        sub, "foxglove-layout", "0 written (also for a truncated recording that still has its "
+        "scenario, with a warning); 2 a file that is not a scenario or a recording, a "
+        "recording cut off before its scenario, or an output that cannot be written; 4 "
+        "writing the output failed (disk full, I/O error)",
         help="write a Foxglove layout (plots of z1, u_c, u and the estimates)",
         description="A Foxglove layout for the shape (n, m, p) of a scenario or recording "
                     "(default: the paper's, as shipped in foxglove/hyst_adaptive_layout.json).")

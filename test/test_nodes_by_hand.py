@@ -15,7 +15,8 @@ import pytest
 
 from hyst_adaptive.record import read_recording
 
-from stack_support import CONFIG, PYTHON, ROOT, env_for, fresh_domain, tolerant_realtime_config
+from stack_support import (CONFIG, PYTHON, ROOT, ctx, env_for,  # noqa: F401  (ctx: fixture)
+                           fresh_domain, tolerant_realtime_config)
 
 NODES = [  # (log name, module, extra ROS arguments), in the page's order
     ("plant", "plant_node", []),
@@ -101,3 +102,68 @@ def test_nodes_started_by_hand_leave_by_themselves(tmp_path, mode):
         assert [(e["actuator"], e["kind"], e["t"]) for e in rec.events] == [(2, "stuck", 2.0)]
     else:
         assert rec["/plant/state"].count > 100
+
+
+@pytest.mark.timeout(120)
+def test_nodes_that_stay_up_still_log_that_the_run_finished(ctx, tmp_path):
+    """``exit_when_finished:=false`` (a node kept up, and every node of a composed stack): each
+    node still logs its state changes at INFO, the end of the run too, and stays up. The lines
+    are read from /rosout, where each node's log goes, until every node has said it finished
+    (no deadline of the test's own: the timeout mark ends a hang)."""
+    from rcl_interfaces.msg import Log
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.task import Future
+
+    from hyst_adaptive.core.config import load_scenario
+    from hyst_adaptive.stack.base import make_executor
+    from hyst_adaptive.stack.launcher import build_composed
+    sc = load_scenario(CONFIG).replace(duration=0.2)
+    common = {"scenario": str(CONFIG), "mode": "lockstep", "executor": "events",
+              "duration": sc.simulation.duration, "startup_timeout": 20.0}
+    keep_up = {"exit_when_finished": False}
+    params = {"plant": keep_up, "controller": keep_up, "actuator": keep_up,
+              "fault_injector": keep_up}
+    nodes = build_composed(sc, CONFIG, tmp_path / "run.mcap", common, params, ctx)
+    role_of = {n.get_logger().name: n.role for n in nodes}
+    staying = [n for n in nodes if n.role != "recorder"]
+    assert all(n.get_parameter("exit_when_finished").value is False for n in staying)
+    lines: dict[str, list] = {role: [] for role in role_of.values()}
+    all_finished = Future()
+
+    def on_log(msg: Log) -> None:
+        role = role_of.get(msg.name)
+        if role is None:
+            return
+        lines[role].append((msg.level, msg.msg))
+        if all(any(text.startswith("finished: ") for _lv, text in got)
+               for got in lines.values()):
+            all_finished.done() or all_finished.set_result(True)
+
+    listener = Node("log_listener", context=ctx)
+    listener.create_subscription(Log, "/rosout", on_log, QoSProfile(
+        depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    ex = make_executor("events", ctx)
+    for n in nodes + [listener]:
+        ex.add_node(n)
+    try:
+        while not all_finished.done():
+            ex.spin_until_future_complete(all_finished, timeout_sec=0.5)
+        assert not any(n.done.done() for n in staying), "a node kept up left"
+    finally:
+        for n in nodes:
+            n.close()
+        ex.shutdown()
+        for n in nodes + [listener]:
+            n.destroy_node()
+    for role, got in lines.items():
+        info = [text for level, text in got if level == Log.INFO]
+        assert "running: run started" in info, (role, got)
+        if role == "plant":
+            assert "finished: run complete: 200 steps" in info, got
+        elif role == "recorder":
+            assert any(t.startswith("finished: recording complete: ") for _lv, t in got), got
+        else:       # at INFO whatever its health (the stuck actuator is ERROR on /diagnostics)
+            assert "finished: run over: the plant finished (run complete: 200 steps)" in info, \
+                (role, got)

@@ -65,8 +65,8 @@ class StackNode(Node):
 
     #: key of this node in the stack (DiagnosticStatus.hardware_id), e.g. "plant", "actuator_2"
     role = "node"
-    #: the node ends itself once the run is over (``exit_when_finished``, ``_exit_when_over``);
-    #: the recorder has its own rule (``exit_when_complete``)
+    #: the node logs the end of the run and ends itself then (``exit_when_finished``,
+    #: ``_watch_run_end``); the recorder has its own rule (``exit_when_complete``)
     exits_when_finished = True
 
     def __init__(self, node_name: str, *, scenario: Scenario | None = None, context=None,
@@ -153,11 +153,11 @@ class StackNode(Node):
                                                    M.LATCHED_QOS)
         self._wall_timer = self.create_timer(0.05, self._wall_tick, clock=self._wall)
         self._logged = None                    # the last state line logged (_log_state)
-        if self.exits_when_finished and declare(
+        if self.exits_when_finished:
+            self._watch_run_end(declare(
                 self, "exit_when_finished", True, "Exit with status 0 once the run is over "
                 "(the plant or this node finished) and the recorder has closed its file; "
-                "false: stay up until stopped (SIGINT).", read_only=True):
-            self._exit_when_over()
+                "false: stay up until stopped (SIGINT).", read_only=True))
 
     # ------------------------------------------------------------------ parameters
     def _on_set_parameters(self, params):
@@ -382,12 +382,14 @@ class StackNode(Node):
         else:
             self.get_logger().info(text)
 
-    def _exit_when_over(self) -> None:
-        """Leave by itself when the run is over (docs/node_stack.md, "Starting the nodes one by
-        one"): once this node or the plant (its report on /diagnostics) has finished, and the
-        recorder has finished too (or was never seen, or went away: no report for
-        ``RECORDER_QUIET`` s, or gone from the graph), the node logs why and completes ``done``
-        with 0 after ``EXIT_GRACE`` s, so that the recorder still takes the last messages."""
+    def _watch_run_end(self, leave: bool) -> None:
+        """The end of the run (docs/node_stack.md, "Starting the nodes one by one"): once this
+        node or the plant (its report on /diagnostics) has finished, the node logs it and reports
+        ``finished``, whatever ``exit_when_finished``. With ``leave`` (exit_when_finished) it
+        then leaves by itself: once the recorder has finished too (or was never seen, or went
+        away: no report for ``RECORDER_QUIET`` s, or gone from the graph), the node logs why and
+        completes ``done`` with 0 after ``EXIT_GRACE`` s, so that the recorder still takes the
+        last messages."""
         seen = {"over": None, "recorder": None, "since": None}
 
         def on_diagnostics(data: bytes) -> None:
@@ -417,6 +419,8 @@ class StackNode(Node):
                 self._logged = _state_key("finished", detail)
                 self.get_logger().info(f"finished: {detail}")
                 self.set_state("finished", self.level, detail)
+            if not leave:                          # exit_when_finished:=false: stay up
+                return timer.cancel()
             rec, now = seen["recorder"], time.monotonic()
             if rec is not None and rec[0] not in ("finished", "failed") \
                     and now - rec[1] < RECORDER_QUIET and ("recorder", self.stack_namespace) \

@@ -1,11 +1,12 @@
 """`colcon build` (colcon from PyPI) puts the node executables where `ros2 run` looks, installs
 the launch file and the Foxglove layout, and writes install/setup.bash (colcon-bash); once that
-is sourced the installed executables import the installed copy, not the source tree
-(docs/node_stack.md, "colcon")."""
+is sourced the installed executables, run by the path the docs give, import the installed copy,
+not the source tree (docs/node_stack.md, "colcon": every install/... path its commands name)."""
 from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 
@@ -46,6 +47,15 @@ def test_colcon_install_tree_has_ros2_run_layout(tmp_path):
     assert (share / "hyst_adaptive" / "launch" / "stack.launch.py").is_file()
     assert (share / "hyst_adaptive" / "foxglove" / "hyst_adaptive_layout.json").is_file()
     assert (share / "hyst_adaptive" / "config" / "paper_stuck.yaml").is_file()
+    # every install/... path the docs' colcon commands name is there (they are run from the
+    # directory holding install/, as here)
+    doc = (ROOT / "docs" / "node_stack.md").read_text()
+    block = re.search(r"\n## colcon\n.*?```bash\n(.*?)```", doc, re.S).group(1)
+    named = set(re.findall(r"(?<![\w<>/])install/[\w/.-]*\w", block))
+    assert {"install/setup.bash", "install/setup.sh",
+            "install/hyst_adaptive/lib/hyst_adaptive/hyst-adaptive"} <= named, named
+    for rel in named:
+        assert (tmp_path / rel).exists(), f"docs/node_stack.md names {rel}, the build has not"
     # which copy the installed executables import: sourced, the built one; not sourced, the
     # venv's editable source tree (the pitfall the docs warn about)
     assert (install / "setup.bash").is_file() and (install / "setup.sh").is_file()
@@ -55,7 +65,8 @@ def test_colcon_install_tree_has_ros2_run_layout(tmp_path):
         "FASTDDS_DEFAULT_PROFILES_FILE")}
     for setup in ("setup.bash", "setup.sh"):
         shell = "bash" if setup.endswith("bash") else "sh"
-        probe = (f". {install / setup} && {lib / 'hyst-adaptive'} --version && "
+        probe = (f". {install / setup} && install/hyst_adaptive/lib/hyst_adaptive/hyst-adaptive "
+                 f"--version && "
                  f"{sys.executable} -c 'import os, hyst_adaptive.stack.plant_node as m; "
                  f"print(m.__file__); print(os.environ[\"FASTRTPS_DEFAULT_PROFILES_FILE\"])'")
         p = subprocess.run([shell, "-c", probe], capture_output=True, text=True, timeout=60,

@@ -91,6 +91,11 @@ def test_nodes_started_by_hand_leave_by_themselves(tmp_path, mode):
     if mode == "lockstep":       # in realtime the controller finishes on its own clock
         assert "finished: run over: the plant finished" in logs["controller"]
     assert "finished: recording complete:" in logs["recorder"]
+    if mode == "lockstep":       # the page's example: the plant's first line, started alone
+        page = (ROOT / "docs" / "node_stack.md").read_text()
+        example = next(ln for ln in page.splitlines() if ln.startswith("[INFO] [...] [plant]: "))
+        first = next(ln for ln in logs["plant"].splitlines() if "[plant]: " in ln)
+        assert first.split("[plant]: ", 1)[1] == example.split("[plant]: ", 1)[1], (first, example)
     assert "exiting: the recording is complete" in logs["recorder"]
     # the end of the run is logged at INFO even by a node whose health is ERROR (stuck)
     assert "[ERROR]" not in "".join(ln for ln in logs["actuator_2"].splitlines(True)

@@ -14,12 +14,12 @@ from stack_support import CONFIG, ROOT
 HYST = str(ROOT / ".venv" / "bin" / "hyst-adaptive")
 
 
-def _through_head(args: list[str], lines: int = 1, timeout: float = 120.0):
+def _through_head(args: list[str], lines: int = 1, timeout: float = 120.0, env=None):
     """Run ``hyst-adaptive ARGS 2>&1 | head -LINES``; (exit status, what head printed, the
     command's stderr as the shell would show it: nothing once the pipe closed)."""
     cmd = f"'{HYST}' " + " ".join(f"'{a}'" for a in args) + f" 2>&1 | head -{lines}"
     p = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True,
-                       timeout=timeout, cwd=ROOT)
+                       timeout=timeout, cwd=ROOT, env=env)
     return p.returncode, p.stdout, p.stderr
 
 
@@ -41,8 +41,14 @@ def bag(tmp_path_factory):
     ["inject", "--help"],
     ["faults", "--help"],
     ["launch", "--help"],
+    ["launch-file", str(CONFIG)],
+    ["foxglove-layout"],
+    ["foxglove-layout", "BAG"],
+    ["campaign", "--help"],
+    ["replay", "--help"],
 ], ids=["help", "simulate-help", "check", "simulate", "analyze", "analyze-json",
-        "inject-help", "faults-help", "launch-help"])
+        "inject-help", "faults-help", "launch-help", "launch-file", "foxglove-layout",
+        "foxglove-layout-bag", "campaign-help", "replay-help"])
 def test_closed_pipe_is_quiet(args, bag):
     args = [str(bag) if a == "BAG" else a for a in args]
     rc, out, err = _through_head(args)
@@ -59,3 +65,19 @@ def test_closed_pipe_still_completes_the_recording(tmp_path):
     rec = read_recording(out)
     assert rec.end["complete"] == "true"
     assert len(rec["/plant/state"].t) == 2001
+
+
+@pytest.mark.timeout(180)
+def test_closed_pipe_during_a_launch(tmp_path):
+    """A short composed lockstep run (0.2 s) whose output reader goes away at the first line:
+    quiet, status 0, and its recording complete."""
+    pytest.importorskip("rclpy")
+    from hyst_adaptive.record import read_recording
+    from stack_support import env_for, fresh_domain
+    out = tmp_path / "run.mcap"
+    rc, text, err = _through_head(["launch", str(CONFIG), "--composed", "--duration", "0.2",
+                                   "--out", str(out)], timeout=170, env=env_for(fresh_domain()))
+    assert rc == 0, (text, err)
+    assert len(text.splitlines()) == 1
+    assert "Traceback" not in text + err and "BrokenPipeError" not in text + err
+    assert read_recording(out).end["complete"] == "true"

@@ -205,9 +205,8 @@ def version_text() -> str:
 
 #: exit statuses, printed at the end of every --help (docs/analysis.md, docs/node_stack.md)
 EXIT_STATUS = {
-    "hyst-adaptive": "0 ok; 2 bad input (the message names the field or option); 4 writing "
-                     "an output failed (disk full, I/O error; the message names the file); "
-                     "each command lists its own statuses in its --help",
+    "hyst-adaptive": "0 ok; 2 bad input (the message names the field or option); each command "
+                     "lists its own statuses in its --help",
     "simulate": "0 the run is bounded and tracks (or tracking is not judged); 2 bad input "
                 "(scenario, option, an output path that cannot be written, a run too large "
                 "for memory); 3 the run is not bounded; 4 writing an output failed (disk "

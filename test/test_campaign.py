@@ -1,6 +1,7 @@
 """Fault campaigns (docs/campaigns.md): the spec and its refusals, the batch engine against
-``simulate`` row by row, the results directory (parquet parts, resume, a full disk), the summary,
-the boundary, maps and the CLI.
+``simulate`` row by row, the results directory (parquet parts, resume, a full disk, an
+unreachable scheduler, a failing batch, the default workers), the summary, the boundary, maps and
+the CLI.
 
 The engine's rows are compared with ``row_from_simulation(simulate(scenario))``, which computes
 every number through the analysis layer (summarize, fault_report): metrics to 1e-6 relative on
@@ -12,6 +13,7 @@ import copy
 import errno
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -157,11 +159,12 @@ def test_cli_refuses_a_bad_spec_before_anything_runs(tmp_path, capsys):
     assert main(["campaign", str(spec), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "row 1 (faults[1].rho = 1.5)" in err and "rho = 1.5 is outside [0, 1]" in err
-    assert not (out / "parts").exists() or not any((out / "parts").iterdir())
+    assert not out.exists()                        # refused before anything is written
     spec.write_text(f"scenario: {CONFIG / 'third_order.yaml'}\naxes:\n"
                     "  - {path: 'plant.thta[0]', values: [0.5]}\n")
     assert main(["campaign", str(spec), "--out", str(out), "--quiet"]) == 2
     assert "plant has no field 'thta'" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_shipped_specs_load():
@@ -277,7 +280,7 @@ def test_fault_after_the_end_and_no_fault():
 def test_campaign_directory_parquet_summary_and_resume(tmp_path):
     sp = _spec(batch_size=3)
     out = tmp_path / "c"
-    doc = run_campaign(sp, out, progress=False)
+    doc = run_campaign(sp, out, workers=1, progress=False)
     t = doc.pop("table")
     assert t.num_rows == 4 and column(t, "row").tolist() == [0, 1, 2, 3]
     assert sorted(p.name for p in (out / "parts").iterdir()) == ["batch-000000.parquet",
@@ -307,7 +310,7 @@ def test_campaign_directory_parquet_summary_and_resume(tmp_path):
     # resume after losing a part: only that batch runs again, the table is the same
     (out / "parts" / "batch-000001.parquet").unlink()
     ran = []
-    doc2 = run_campaign(sp, out, resume=True, progress=False, on_batch=ran.append)
+    doc2 = run_campaign(sp, out, workers=1, resume=True, progress=False, on_batch=ran.append)
     assert ran == [1]
     assert same_tables(doc2.pop("table"), t, drop=("batch_wall_s",))
 
@@ -328,13 +331,14 @@ def test_full_disk_keeps_finished_batches_then_resume(tmp_path, monkeypatch):
     monkeypatch.setattr(pq, "write_table", filling)
     with pytest.raises(results_mod.CampaignWriteError, match=r"cannot write batch 1 .*no space "
                                                               r"left on device.*--resume"):
-        run_campaign(sp, out, progress=False)
+        run_campaign(sp, out, workers=1, progress=False)
     parts = sorted(p.name for p in (out / "parts").iterdir())
     assert parts == ["batch-000000.parquet"]           # finished kept, no temporary left
     assert json.loads((out / "campaign.json").read_text())["status"] == "failed"
     monkeypatch.setattr(pq, "write_table", real)
     ran = []
-    t = run_campaign(sp, out, resume=True, progress=False, on_batch=ran.append)["table"]
+    t = run_campaign(sp, out, workers=1, resume=True, progress=False,
+                     on_batch=ran.append)["table"]
     assert ran == [1, 2, 3] and column(t, "row").tolist() == [0, 1, 2, 3]
 
 
@@ -350,6 +354,78 @@ def test_cli_full_disk_exit_status(tmp_path, monkeypatch, capsys):
                     "set: {simulation.duration: 1.0}\n")
     assert main(["campaign", str(spec), "--out", str(tmp_path / "o"), "--quiet"]) == 6
     assert "no space left on device" in capsys.readouterr().err
+
+
+def test_unreachable_scheduler_leaves_nothing_so_a_plain_retry_runs(tmp_path, monkeypatch):
+    from hyst_adaptive.campaign import runner
+
+    def unreachable(executor, workers, scheduler, timeout):
+        raise results_mod.CampaignError(f"--scheduler {scheduler}: cannot connect to the dask "
+                                        f"scheduler there (OSError: refused)")
+    sp = _spec(set={"simulation.duration": 1.0})
+    out = tmp_path / "c"
+    with monkeypatch.context() as m:
+        m.setattr(runner, "_executor_submit", unreachable)
+        with pytest.raises(results_mod.CampaignError, match="cannot connect"):
+            run_campaign(sp, out, scheduler="tcp://127.0.0.1:9", progress=False)
+    assert not out.exists()
+    doc = run_campaign(sp, out, workers=1, progress=False)          # no --resume needed
+    assert doc["status"] == "complete" and doc["table"].num_rows == 4
+    # a resume that cannot reach its scheduler leaves the campaign as it was
+    before = (out / "campaign.json").read_text()
+    (out / "parts" / "batch-000000.parquet").unlink()
+    with monkeypatch.context() as m:
+        m.setattr(runner, "_executor_submit", unreachable)
+        with pytest.raises(results_mod.CampaignError, match="cannot connect"):
+            run_campaign(sp, out, scheduler="tcp://127.0.0.1:9", resume=True, progress=False)
+    assert (out / "campaign.json").read_text() == before
+
+
+def test_a_failing_batch_marks_the_campaign_failed(tmp_path, monkeypatch):
+    from hyst_adaptive.campaign import runner
+    sp = _spec(batch_size=2, set={"simulation.duration": 1.0})
+    out = tmp_path / "c"
+    real = runner.run_batch
+    calls = []
+
+    def second_fails(scs, band):
+        calls.append(len(scs))
+        if len(calls) == 2:
+            raise RuntimeError("the engine broke")
+        return real(scs, band)
+    monkeypatch.setattr(runner, "run_batch", second_fails)
+    with pytest.raises(results_mod.CampaignError,
+                       match="a batch failed: RuntimeError: the engine broke"):
+        run_campaign(sp, out, workers=1, progress=False)
+    stored = json.loads((out / "campaign.json").read_text())
+    assert stored["status"] == "failed" and "the engine broke" in stored["error"]
+    assert [p.name for p in (out / "parts").iterdir()] == ["batch-000000.parquet"]
+    monkeypatch.setattr(runner, "run_batch", real)
+    doc = run_campaign(sp, out, workers=1, resume=True, progress=False)
+    assert doc["status"] == "complete" and "error" not in json.loads(
+        (out / "campaign.json").read_text())
+
+
+def test_default_workers_are_the_local_cores(tmp_path, monkeypatch):
+    from hyst_adaptive.campaign import runner
+    assert runner.default_workers() == len(os.sched_getaffinity(0))
+    chosen = []
+    real = runner._executor_submit
+
+    def spy(executor, workers, scheduler, timeout):
+        chosen.append((executor, workers))
+        return real("serial", 1, None, timeout)      # run here: the choice is what is tested
+    monkeypatch.setattr(runner, "_executor_submit", spy)
+    monkeypatch.setattr(runner, "default_workers", lambda: 3)
+    for k, (batch_size, want) in enumerate(((1, ("dask", 3)),       # 4 batches: 3 workers
+                                            (2, ("dask", 2)),       # at most one per batch
+                                            (4, ("serial", 1)))):   # one batch: this process
+        doc = run_campaign(_spec(batch_size=batch_size, set={"simulation.duration": 1.0}),
+                           tmp_path / str(k), progress=False)
+        assert chosen[-1] == want and (doc["executor"], doc["workers"]) == want
+    run_campaign(_spec(batch_size=1, set={"simulation.duration": 1.0}), tmp_path / "one",
+                 workers=1, progress=False)
+    assert chosen[-1] == ("serial", 1)
 
 
 def test_boundary_and_map(tmp_path):
@@ -384,6 +460,9 @@ def test_cli_run_map_report_summary_rerun(tmp_path, capsys):
     cap = capsys.readouterr()
     assert "campaign tiny: 4 runs" in cap.out and "boundary" in cap.out
     assert "runs/s" in cap.err and "eta" in cap.err                    # the progress bar
+    # no --workers: one per local core, at most one per batch; one batch runs in this process
+    stored = json.loads((out / "campaign.json").read_text())
+    assert (stored["executor"], stored["workers"]) == ("serial", 1)
     assert (out / "report.html").read_text().startswith("<!DOCTYPE html>")
     assert main(["campaign", "map", str(out), "--x", "tf", "--y", "u", "--metric", "rms_z1",
                  "--out", str(tmp_path / "m.png")]) == 0

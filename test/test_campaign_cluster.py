@@ -2,10 +2,11 @@
 run's table; a real ``dask scheduler`` and two ``dask worker`` processes on localhost (started
 here on free ports, ended by PID) give it too, also when one worker is killed mid-campaign (its
 batch is run again on the other: no row lost or duplicated); an unreachable scheduler is a
-clear error with exit status 4. Nothing waits on wall time: the tests wait for events (the
-scheduler answering, the workers registered, a batch written)."""
+clear error with exit status 4 that leaves no campaign behind. Nothing waits on wall time: the
+tests wait for events (the scheduler answering, the workers registered, a batch written)."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -45,7 +46,8 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def serial_table(tmp_path_factory):
-    return run_campaign(_spec(), tmp_path_factory.mktemp("serial") / "c", progress=False)["table"]
+    return run_campaign(_spec(), tmp_path_factory.mktemp("serial") / "c", workers=1,
+                        progress=False)["table"]
 
 
 @pytest.fixture
@@ -147,3 +149,8 @@ def test_unreachable_scheduler_exit_status(tmp_path, capsys):
     assert status == 4
     err = capsys.readouterr().err
     assert f"--scheduler tcp://127.0.0.1:{port}: cannot connect to the dask scheduler" in err
+    # nothing left behind: the same command without --resume runs (here in this process)
+    assert not (tmp_path / "o").exists()
+    assert main(["campaign", str(spec), "--out", str(tmp_path / "o"), "--quiet",
+                 "--workers", "1"]) == 0
+    assert json.loads((tmp_path / "o" / "campaign.json").read_text())["status"] == "complete"

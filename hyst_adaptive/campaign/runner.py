@@ -8,10 +8,10 @@ a killed campaign keeps every finished batch and ``--resume`` runs only the othe
 lost with a dask worker is run again by the scheduler on another worker, and its rows are
 written once. Workers need only the package (no shared file system).
 
-Executors: ``serial`` (this process; ``--workers 1``), ``dask`` (an embedded
-``distributed.LocalCluster`` of worker processes, the default for ``--workers`` > 1), ``pool``
-(``concurrent.futures.ProcessPoolExecutor``), and a running dask scheduler (``--scheduler
-tcp://HOST:PORT``). docs/results.md has the measured comparison.
+Executors: ``serial`` (this process; ``--workers 1``, or a campaign of one batch), ``dask`` (an
+embedded ``distributed.LocalCluster`` of worker processes, the default: one per local core, at
+most one per batch), ``pool`` (``concurrent.futures.ProcessPoolExecutor``), and a running dask
+scheduler (``--scheduler tcp://HOST:PORT``). docs/results.md has the measured comparison.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ import os
 import platform
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -34,8 +34,8 @@ from hyst_adaptive.campaign.spec import CampaignSpec
 from hyst_adaptive.core.config import ConfigError, Scenario
 
 __all__ = ["CampaignError", "CampaignWriteError", "Batch", "plan_batches", "run_campaign",
-           "run_batch_task", "EXECUTORS", "CAMPAIGN_FILE", "PARTS_DIR", "RESULTS_FILE",
-           "FORMAT_VERSION", "part_path", "load_campaign_file", "versions"]
+           "run_batch_task", "default_workers", "EXECUTORS", "CAMPAIGN_FILE", "PARTS_DIR",
+           "RESULTS_FILE", "FORMAT_VERSION", "part_path", "load_campaign_file", "versions"]
 
 EXECUTORS = ("serial", "dask", "pool")
 #: connecting to a scheduler gives up after this long [s]
@@ -47,6 +47,17 @@ class Batch:
     id: int
     rows: list          # row indices into spec.rows()
     key: str            # the structure key (engine.structure_key) shared by its rows
+    #: the rows' validated scenarios, kept for a run in this process (plan_batches)
+    scenarios: list | None = field(default=None, repr=False, compare=False)
+
+
+def default_workers() -> int:
+    """The default ``--workers``: the cores this process may run on (its CPU affinity where the
+    system has one, else ``os.cpu_count``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 def versions() -> dict:
@@ -63,18 +74,23 @@ def versions() -> dict:
     return out
 
 
-def plan_batches(spec: CampaignSpec, progress: Callable | None = None) -> tuple[list, list]:
+def plan_batches(spec: CampaignSpec, progress: Callable | None = None,
+                 keep_scenarios: bool = False) -> tuple[list, list]:
     """Every row validated (ConfigError naming the first refused row and field) and the rows
     grouped into batches of one structure, in row order, at most ``spec.batch_size`` each.
-    Returns (rows, batches)."""
+    Returns (rows, batches); ``keep_scenarios``: each batch keeps its rows' Scenario objects
+    (``Batch.scenarios``) for a run in this process."""
     rows = spec.rows()
     keys: dict[str, str] = {}
     groups: dict[str, list[int]] = {}
+    kept: dict[int, Scenario] = {}
     for i, values in enumerate(rows):
         sc = spec.row_scenario(values, i)
         key = structure_key(sc)
         key = keys.setdefault(key, key)
         groups.setdefault(key, []).append(i)
+        if keep_scenarios:
+            kept[i] = sc
         if progress is not None:
             progress(i + 1, len(rows))
     batches = []
@@ -89,12 +105,15 @@ def plan_batches(spec: CampaignSpec, progress: Callable | None = None) -> tuple[
             batches.append((idx[a], key, idx[a:b]))
             a = b
     batches.sort(key=lambda b: b[0])
-    return rows, [Batch(id=k, rows=b[2], key=b[1]) for k, b in enumerate(batches)]
+    return rows, [Batch(id=k, rows=b[2], key=b[1],
+                        scenarios=[kept[i] for i in b[2]] if keep_scenarios else None)
+                  for k, b in enumerate(batches)]
 
 
-def run_batch_task(batch_id: int, row_ids: list, scenario_dicts: list, band: float):
-    """The work of one batch, in a worker: the rows' scenarios rebuilt and run by the engine."""
-    scs = [Scenario.from_dict(d) for d in scenario_dicts]
+def run_batch_task(batch_id: int, row_ids: list, scenarios: list, band: float):
+    """The work of one batch: the rows' scenarios (dicts, rebuilt here in a worker; or the
+    validated Scenario objects, in the campaign's own process) run by the engine."""
+    scs = [sc if isinstance(sc, Scenario) else Scenario.from_dict(sc) for sc in scenarios]
     t0 = time.perf_counter()
     rows = run_batch(scs, band)
     wall = time.perf_counter() - t0
@@ -244,20 +263,27 @@ def _executor_submit(executor: str, workers: int, scheduler: str | None,
     return (lambda fn, *args, key=None: _Done(fn, args)), iter, lambda: None
 
 
-def run_campaign(spec: CampaignSpec, out, workers: int = 1, scheduler: str | None = None,
-                 resume: bool = False, executor: str | None = None, progress: bool = True,
+def run_campaign(spec: CampaignSpec, out, workers: int | None = None,
+                 scheduler: str | None = None, resume: bool = False,
+                 executor: str | None = None, progress: bool = True,
                  connect_timeout: float = CONNECT_TIMEOUT, stream=None,
                  on_batch: Callable | None = None) -> dict:
     """Run every row of ``spec`` into ``out``; returns the campaign.json document.
 
+    ``workers``: local worker processes, default one per local core (``default_workers``), at
+    most one per batch to run; with one, the campaign runs in this process (``serial``) unless
+    ``executor`` says otherwise. Every row is validated before anything is written: a refused
+    spec leaves ``out`` as it was. campaign.json is written once the executor is up (a
+    scheduler that cannot be reached leaves no campaign behind, so the same command can simply
+    be run again); a campaign that stops on an error is marked ``failed``.
     ``on_batch(batch_id)`` is called after each part file is written (tests)."""
     stream = stream or sys.stderr
     out = Path(out)
+    if workers is None:
+        workers = default_workers()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"--workers: must be an integer >= 1, got {workers!r}")
-    if executor is None:
-        executor = "serial" if workers == 1 and scheduler is None else "dask"
-    if executor not in EXECUTORS:
+    if executor is not None and executor not in EXECUTORS:
         raise ConfigError(f"--executor: must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     t_start = time.perf_counter()
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
@@ -275,15 +301,19 @@ def run_campaign(spec: CampaignSpec, out, workers: int = 1, scheduler: str | Non
         raise ConfigError(f"--resume: {out} holds no {CAMPAIGN_FILE} (not a campaign directory)")
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
-    try:
-        (out / PARTS_DIR).mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out: cannot create {out / PARTS_DIR}: {exc.strerror}") from None
     if progress:
         stream.write(f"campaign {spec.name}: {spec.row_count()} runs; validating every row\n")
     t_val = time.perf_counter()
-    rows, batches = plan_batches(spec)
+    # the validated scenarios are kept for a run in this process (no second validation)
+    in_process = executor == "serial" or (executor is None and scheduler is None
+                                          and workers == 1)
+    rows, batches = plan_batches(spec, keep_scenarios=in_process)
     validate_s = time.perf_counter() - t_val
+    todo = [b for b in batches if not part_path(out, b.id).exists()]
+    if scheduler is None:
+        workers = max(1, min(workers, len(todo)))      # no idle worker processes
+    if executor is None:
+        executor = "serial" if workers == 1 and scheduler is None else "dask"
     axis_names = [a.name for a in spec.axes]
     doc = {"format": FORMAT_VERSION, "name": spec.name, "digest": spec.digest(),
            "spec": spec.to_dict(), "rows": len(rows), "batch_size": spec.batch_size,
@@ -293,26 +323,38 @@ def run_campaign(spec: CampaignSpec, out, workers: int = 1, scheduler: str | Non
            "scheduler": scheduler, "status": "running", "started": started,
            "timing": dict((prior or {}).get("timing") or {})}
     doc["timing"]["validate_s"] = validate_s
-    _write_json(out / CAMPAIGN_FILE, doc)
-    todo = [b for b in batches if not part_path(out, b.id).exists()]
     done_runs = sum(len(b.rows) for b in batches) - sum(len(b.rows) for b in todo)
-    if progress:
-        stream.write(f"  {len(batches)} batches of up to {spec.batch_size} runs"
-                     + (f", {len(batches) - len(todo)} already done" if prior else "")
-                     + f"; executor {doc['executor']}"
-                     + (f" ({workers} workers)" if doc["executor"] != "serial" else "") + "\n")
-    bar = _Progress(len(rows), done_runs, stream, progress)
-    t_run = time.perf_counter()
+    # the executor first: a scheduler that cannot be reached (CampaignError) leaves no
+    # directory and no campaign.json behind (and an earlier campaign.json as it was)
+    submit, completed, close = (_executor_submit(executor, workers, scheduler,
+                                                 connect_timeout) if todo
+                                else (None, None, lambda: None))
     batch_walls, pids = [], set()
-    if todo:
-        submit, completed, close = _executor_submit(executor, workers, scheduler,
-                                                    connect_timeout)
+    wrote_doc = False
+    try:
         try:
+            (out / PARTS_DIR).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out: cannot create {out / PARTS_DIR}: {exc.strerror}"
+                              ) from None
+        _write_json(out / CAMPAIGN_FILE, doc)
+        wrote_doc = True
+        if progress:
+            stream.write(f"  {len(batches)} batches of up to {spec.batch_size} runs"
+                         + (f", {len(batches) - len(todo)} already done" if prior else "")
+                         + f"; executor {doc['executor']}"
+                         + (f" ({workers} workers)" if doc["executor"] != "serial" else "")
+                         + "\n")
+        bar = _Progress(len(rows), done_runs, stream, progress)
+        t_run = time.perf_counter()
+        if todo:
             futs = []
             by_id = {b.id: b for b in todo}
             for b in todo:
-                dicts = [spec.scenario_dict(rows[i]) for i in b.rows]
-                futs.append(submit(run_batch_task, b.id, b.rows, dicts, spec.band,
+                items = (b.scenarios if b.scenarios is not None
+                         else [spec.scenario_dict(rows[i]) for i in b.rows])
+                b.scenarios = None                    # the engine's copy is the only one
+                futs.append(submit(run_batch_task, b.id, b.rows, items, spec.band,
                                    key=f"{spec.name}-{doc['digest']}-batch-{b.id}"))
             finished = len(batches) - len(todo)
             for fut in completed(futs):
@@ -330,17 +372,20 @@ def run_campaign(spec: CampaignSpec, out, workers: int = 1, scheduler: str | Non
                 bar.update(len(b.rows), finished, len(batches))
                 if on_batch is not None:
                     on_batch(bid)
-        except CampaignWriteError:
+        run_s = time.perf_counter() - t_run
+        table = combine_parts(out, [b.id for b in batches])
+    except BaseException as exc:
+        if wrote_doc:
             doc["status"] = "failed"
+            doc["error"] = (f"{type(exc).__name__}: {exc}" if not isinstance(
+                exc, KeyboardInterrupt) else "interrupted")
             try:
                 _write_json(out / CAMPAIGN_FILE, doc)
             except CampaignWriteError:
                 pass
-            raise
-        finally:
-            close()
-    run_s = time.perf_counter() - t_run
-    table = combine_parts(out, [b.id for b in batches])
+        raise
+    finally:
+        close()
     doc["status"] = "complete"
     doc["finished"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     ran = sum(len(b.rows) for b in todo)

@@ -159,15 +159,16 @@ def register(sub, add_command) -> None:
     r.add_argument("spec", help="campaign spec YAML (docs/campaigns.md; config/campaign_*.yaml)")
     r.add_argument("--out", required=True, metavar="DIR",
                    help="results directory: results.parquet, campaign.json, parts/, report.html")
-    r.add_argument("--workers", type=int, default=1, metavar="N",
-                   help="local worker processes (default 1: this process)")
+    r.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes (default: one per local core, at most one per "
+                        "batch; 1: the campaign's own process)")
     r.add_argument("--scheduler", metavar="ADDR",
                    help="run on a dask cluster: the scheduler's address, tcp://HOST:PORT")
     r.add_argument("--resume", action="store_true",
                    help="finish a campaign in DIR: run only the batches not written yet")
     r.add_argument("--executor", choices=("serial", "dask", "pool"),
-                   help="local execution (default: serial for 1 worker, dask LocalCluster for "
-                        "more; pool = concurrent.futures.ProcessPoolExecutor)")
+                   help="local execution (default: dask LocalCluster for 2 or more workers, "
+                        "serial for 1; pool = concurrent.futures.ProcessPoolExecutor)")
     r.add_argument("--batch-size", type=int, metavar="B",
                    help="runs per batch (default: the spec's batch_size, 256 unless set)")
     r.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",

@@ -1,7 +1,8 @@
-"""Fault campaigns (docs/campaigns.md): the spec and its refusals, the batch engine against
-``simulate`` row by row, the results directory (parquet parts, resume, a full disk, an
-unreachable scheduler, a failing batch, the default workers), the summary, the boundary, maps and
-the CLI.
+"""Fault campaigns (docs/campaigns.md): the spec and its refusals (each axis value through the
+scenario's rules, zip groups), the batch engine against ``simulate`` row by row (string, null and
+boolean axes), the results directory (parquet parts, resume, a full disk, an unreachable
+scheduler, a failing batch, the default workers), the summary, the boundary (only cells that
+ran, tracking not judged apart), maps and the CLI.
 
 The engine's rows are compared with ``row_from_simulation(simulate(scenario))``, which computes
 every number through the analysis layer (summarize, fault_report): metrics to 1e-6 relative on
@@ -18,13 +19,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from hyst_adaptive.campaign import results as results_mod
 from hyst_adaptive.campaign.engine import row_from_simulation, run_batch, structure_key
 from hyst_adaptive.campaign.results import (boundary, campaign_summary, column,
                                             format_campaign_summary, plot_map, read_results)
 from hyst_adaptive.campaign.runner import plan_batches, run_campaign
-from hyst_adaptive.campaign.spec import CampaignSpec, load_campaign, parse_path
+from hyst_adaptive.campaign.spec import CampaignSpec, format_values, load_campaign, parse_path
 from hyst_adaptive.cli.app import main
 from hyst_adaptive.core.config import ConfigError, Scenario, load_scenario
 from hyst_adaptive.core.simulator import simulate
@@ -118,6 +120,47 @@ def test_grid_random_product_zip_rows():
                     {"path": "faults[0].time", "values": [3.0]}], combine="zip")
 
 
+def test_zip_groups_inside_a_product():
+    axes = [{"path": "controller.sign.epsilon", "name": "eps", "values": [0.1, 0.2]},
+            {"path": "faults[0].stuck", "name": "u", "values": [1.0, 2.0, 3.0]},
+            {"path": "faults[0].time", "name": "t", "values": [0.5, 1.0, 1.5]}]
+    sp = _spec(axes=axes, zip=[["u", "t"]])
+    assert sp.row_count() == 6
+    assert sp.rows() == [{"eps": e, "u": u, "t": t} for e in (0.1, 0.2)
+                         for u, t in ((1.0, 0.5), (2.0, 1.0), (3.0, 1.5))]
+    # the group enters where its first axis is listed (first = slowest)
+    sp = _spec(axes=[axes[1], axes[0], axes[2]], zip=[["t", "u"]])
+    assert [(r["u"], r["t"], r["eps"]) for r in sp.rows()] == [
+        (u, t, e) for u, t in ((1.0, 0.5), (2.0, 1.0), (3.0, 1.5)) for e in (0.1, 0.2)]
+    assert sp.to_dict()["zip"] == [["t", "u"]]
+    again = CampaignSpec.from_dict({**sp.to_dict(), "scenario": sp.scenario})
+    assert again.rows() == sp.rows() and again.digest() == sp.digest()
+    # with random draws: every (group entry, eps) cell gets the same draws
+    sp = _spec(axes=axes + [{"path": "plant.theta[0]", "name": "th",
+                             "random": {"low": 1, "high": 3}}], zip=[["u", "t"]], samples=2)
+    rows = sp.rows()
+    assert sp.row_count() == len(rows) == 12
+    assert [r["th"] for r in rows[:2]] * 6 == [r["th"] for r in rows]
+    # the spec without zip groups is written (and hashed) as before
+    assert "zip" not in _spec().to_dict()
+    assert _spec(zip=[]).digest() == _spec().digest()
+
+
+def test_string_bool_and_null_axis_values():
+    sp = _spec(axes=[{"path": "controller.sign.mode", "name": "mode", "values": ["tanh", "sat"]},
+                     {"path": "controller.robust.kappa_max", "name": "kmax",
+                      "values": [None, 3]},
+                     {"path": "controller.delay.widen_layer", "name": "widen",
+                      "values": [True, False]}])
+    assert [a.kind for a in sp.axes] == ["string", "number", "bool"]
+    rows = sp.rows()
+    assert rows[0] == {"mode": "tanh", "kmax": None, "widen": True}
+    assert format_values(rows[5]) == "mode = sat, kmax = null, widen = false"
+    sc = sp.row_scenario(rows[6], 6)
+    assert (sc.controller.sign.mode, sc.controller.robust.kappa_max,
+            sc.controller.delay.widen_layer) == ("sat", 3.0, True)
+
+
 @pytest.mark.parametrize("changes, match", [
     ({"axes": []}, "axes: a campaign needs at least one axis"),
     ({"combine": "cross"}, "combine: must be one of product, zip"),
@@ -126,29 +169,77 @@ def test_grid_random_product_zip_rows():
     ({"frobnicate": 1}, "campaign: unknown field"),
     ({"axes": [{"path": "plant.theta[0]", "random": {"low": 2, "high": 1}}], "samples": 2},
      r"axes\[0\].random: low = 2 must be below high = 1"),
+    # each value through the scenario's own rules for that field
     ({"axes": [{"path": "plant.theta[0]", "values": ["a"]}]},
-     r"axes\[0\].values\[0\]: must be a number"),
+     r"axes\[0\] \(plant.theta\[0\]\): value 'a' \(values\[0\]\): plant.theta\[0\]: must be a "
+     r"number, got 'a'"),
+    ({"axes": [{"path": "controller.sign.mode", "name": "mode", "values": ["tanh", "tanhh"]}]},
+     r"axes\[0\] \(mode\): value 'tanhh' \(values\[1\]\): controller.sign.mode: must be one "
+     r"of sign, tanh, sat, got 'tanhh'"),
+    ({"axes": [{"path": "controller.robust.dead_zone_on", "values": [True]}]},
+     r"value true \(values\[0\]\): controller.robust.dead_zone_on: must be one of z_n, norm, "
+     r"per_law, got True"),
+    ({"axes": [{"path": "controller.delay.predictor", "values": [False, 1]}]},
+     r"value 1 \(values\[1\]\): controller.delay.predictor: must be true or false, got 1"),
+    ({"axes": [{"path": "faults[0].stuck", "values": [[1.0]]}]},
+     r"axes\[0\].values\[0\]: an axis value must be a scalar"),
     ({"set": {"simulation.durtion": 3}}, "set.simulation.durtion.*no field 'durtion'"),
+    # zip groups
+    ({"zip": [["u_stuck", "nope"]]},
+     r"zip\[0\]: 'nope' is not an axis name \(axes: u_stuck, t_f\)"),
+    ({"zip": [["u_stuck"]]}, r"zip\[0\]: a zip group ties two or more axes"),
+    ({"zip": "u_stuck"}, "zip: must be a list of groups"),
+    ({"zip": [["u_stuck", "t_f"], ["t_f", "u_stuck"]]},
+     r"zip\[1\]: axis t_f is also in zip\[0\]"),
+    ({"zip": [["u_stuck", "t_f"]], "combine": "zip"}, "zip: combine: zip already ties every axis"),
+    ({"axes": [{"path": "faults[0].stuck", "name": "u", "values": [1.0, 2.0]},
+               {"path": "faults[0].time", "name": "t", "values": [1.0, 2.0, 3.0]}],
+      "zip": [["u", "t"]]}, r"zip\[0\]: the axes of a zip group need one length, got u 2, t 3"),
+    ({"axes": [{"path": "faults[0].stuck", "name": "u", "values": [1.0, 2.0]},
+               {"path": "plant.theta[0]", "name": "th", "random": {"low": 1, "high": 2}}],
+      "samples": 2, "zip": [["u", "th"]]}, r"zip\[0\]: th is a random axis"),
 ])
 def test_bad_spec_fields_are_named(changes, match):
     with pytest.raises(ConfigError, match=match):
         _spec(**changes)
 
 
-def test_a_row_the_scenario_rules_refuse_names_row_axis_and_field():
-    # rho = 1.5 is outside [0, 1] (eq. 4)
-    sp = _spec("third_order.yaml", axes=[{"path": "faults[1].rho", "name": "rho_1",
-                                          "values": [0.5, 1.5]}])
-    with pytest.raises(ConfigError, match=r"row 1 \(rho_1 = 1.5\): faults\[1\]: .*rho = 1.5 "
-                                          r"is outside \[0, 1\]"):
+#: two partial failures: each may be total alone (rho = 0), not both (Assumption 1)
+TWO_PARTIAL = {"faults": [{"actuator": 2, "time": 2.0, "rho": 0.5},
+                          {"actuator": 1, "time": 3.0, "rho": 0.5}]}
+BOTH_TOTAL = [{"path": "faults[0].rho", "name": "rho_a2", "values": [0.5, 0.0]},
+              {"path": "faults[1].rho", "name": "rho_a1", "values": [0.5, 0.0]}]
+
+
+def test_a_value_or_row_the_scenario_rules_refuse_is_named():
+    # rho = 1.5 is outside [0, 1] (eq. 4): the value itself, named with its axis at load
+    with pytest.raises(ConfigError, match=r"axes\[0\] \(rho_1\): value 1.5 \(values\[1\]\): "
+                                          r"faults\[1\]: .*rho = 1.5 is outside \[0, 1\]"):
+        _spec("third_order.yaml", axes=[{"path": "faults[1].rho", "name": "rho_1",
+                                         "values": [0.5, 1.5]}])
+    # a total loss of actuator 1 while actuator 2 is stuck: refused whatever the other axes
+    with pytest.raises(ConfigError, match=r"axes\[0\] \(rho_a1\): value 0 \(values\[1\]\): "
+                                          r"faults: 2 of 2 actuators fail totally"):
+        _spec(axes=[{"path": "faults[1].rho", "name": "rho_a1", "values": [0.5, 0.0]}],
+              set={"faults": [{"actuator": 2, "time": 2.0, "stuck": 4.5},
+                              {"actuator": 1, "time": 3.0, "rho": 0.5}]})
+    # every value is fine alone, one combination is not (every actuator stuck, Assumption 1):
+    # the row, its axis values and the field
+    sp = _spec(axes=BOTH_TOTAL, set=TWO_PARTIAL)
+    with pytest.raises(ConfigError, match=r"row 3 \(rho_a2 = 0, rho_a1 = 0\): faults: 2 of 2 "
+                                          r"actuators fail totally"):
         plan_batches(sp)
-    # every actuator stuck (Assumption 1: at most m - 1)
-    sp = _spec(axes=[{"path": "faults[1].rho", "name": "rho_a1", "values": [0.5, 0.0]}],
-               set={"faults": [{"actuator": 2, "time": 2.0, "stuck": 4.5},
+
+
+def test_a_value_refused_only_with_the_base_values_is_checked_in_its_row():
+    # on the base scenario (actuator 2 lost totally) rho_a1 = 0 would lose both; every row
+    # of the campaign gives actuator 2 rho = 0.5 first
+    sp = _spec(axes=[{"path": "faults[0].rho", "name": "rho_a2", "values": [0.5]},
+                     {"path": "faults[1].rho", "name": "rho_a1", "values": [0.0, 0.5]}],
+               set={"faults": [{"actuator": 2, "time": 2.0, "rho": 0.0},
                                {"actuator": 1, "time": 3.0, "rho": 0.5}]})
-    with pytest.raises(ConfigError, match=r"row 1 \(rho_a1 = 0\): faults: 2 of 2 actuators fail "
-                                          r"totally"):
-        plan_batches(sp)
+    rows, batches = plan_batches(sp)
+    assert rows == [{"rho_a2": 0.5, "rho_a1": 0.0}, {"rho_a2": 0.5, "rho_a1": 0.5}]
 
 
 def test_cli_refuses_a_bad_spec_before_anything_runs(tmp_path, capsys):
@@ -158,8 +249,14 @@ def test_cli_refuses_a_bad_spec_before_anything_runs(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["campaign", str(spec), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "row 1 (faults[1].rho = 1.5)" in err and "rho = 1.5 is outside [0, 1]" in err
-    assert not out.exists()                        # refused before anything is written
+    assert "axes[0] (faults[1].rho): value 1.5" in err and "rho = 1.5 is outside [0, 1]" in err
+    assert not out.exists()
+    # a row refused while the campaign validates its rows: nothing left behind either
+    spec.write_text(yaml.safe_dump({"scenario": str(CONFIG / "paper_stuck.yaml"),
+                                    "axes": BOTH_TOTAL, "set": TWO_PARTIAL}))
+    assert main(["campaign", str(spec), "--out", str(out), "--quiet", "--workers", "1"]) == 2
+    assert "row 3 (rho_a2 = 0, rho_a1 = 0): faults: 2 of 2" in capsys.readouterr().err
+    assert not out.exists()
     spec.write_text(f"scenario: {CONFIG / 'third_order.yaml'}\naxes:\n"
                     "  - {path: 'plant.thta[0]', values: [0.5]}\n")
     assert main(["campaign", str(spec), "--out", str(out), "--quiet"]) == 2
@@ -222,6 +319,15 @@ def _variant_scenarios():
     d["controller"]["sign"]["epsilon"] = 0.0005
     d["controller"]["K"] = [150.0]
     out.append(("paper_stuck_unstable", d))
+    # string, null and boolean axes: the sign realisation, a robust option on or off, a flag
+    # the lockstep loop does not read; each (mode, kappa_max on) is a structure of its own
+    sp = CampaignSpec.from_dict({
+        "scenario": str(CONFIG / "paper_stuck.yaml"), "set": {"simulation.duration": 4.0},
+        "axes": [{"path": "controller.sign.mode", "name": "mode", "values": ["sat", "sign"]},
+                 {"path": "controller.robust.kappa_max", "name": "kmax", "values": [None, 2.0]},
+                 {"path": "controller.delay.predictor", "name": "pred", "values": [True]}]})
+    for r in sp.rows():
+        out.append((f"paper_stuck_{r['mode']}_kmax_{r['kmax']}", sp.scenario_dict(r)))
     # links: the per-run fallback through simulate
     d = load_scenario(CONFIG / "paper_stuck_links.yaml").to_dict()
     d["simulation"]["duration"] = 4.0
@@ -259,6 +365,12 @@ def test_variants_cover_verdicts_and_options(engine_rows):
     assert any(r["frozen_share_theta"] > 0 for r in rows)
     keys = {structure_key(sc) for sc in scs}
     assert len(keys) >= 6
+    # a structural field swept by an axis: every value its own structure (run apart)
+    swept = [structure_key(sc) for (name, _d), sc in zip(VARIANTS, scs)
+             if "_kmax_" in name]
+    assert len(swept) == len(set(swept)) == 4
+    assert not set(swept) & {structure_key(sc) for (name, _d), sc in zip(VARIANTS, scs)
+                             if name == "paper_stuck"}
 
 
 def test_fault_after_the_end_and_no_fault():
@@ -274,6 +386,38 @@ def test_fault_after_the_end_and_no_fault():
     for sc, r in zip(scs, rows):
         assert_rows_equal(r, row_from_simulation(simulate(sc)))
     assert math.isnan(rows[1]["fault1_t"]) and rows[1]["fault0_t"] == pytest.approx(0.001)
+
+
+def _table_row(t, i: int, want: dict) -> dict:
+    """Row i of a results table as a dict (null numbers as NaN, as the engine gives them)."""
+    got = dict(zip(t.schema.names, [c[i].as_py() for c in t.columns]))
+    return {k: (float("nan") if v is None and isinstance(want.get(k), float) else v)
+            for k, v in got.items()}
+
+
+def test_string_bool_and_null_axes_run_in_their_own_structures(tmp_path):
+    import pyarrow as pa
+    sp = _spec(axes=[{"path": "controller.sign.mode", "name": "mode", "values": ["tanh", "sat"]},
+                     {"path": "controller.robust.kappa_max", "name": "kmax",
+                      "values": [None, 3.0]},
+                     {"path": "controller.delay.widen_layer", "name": "widen",
+                      "values": [True, False]}],
+               set={"simulation.duration": 2.0})
+    rows, batches = plan_batches(sp)
+    # the mode and kappa_max on or off are structure (compiled, gated): four groups; the flag
+    # (read only with a loop delay) is not
+    assert [b.rows for b in batches] == [[0, 1], [2, 3], [4, 5], [6, 7]]
+    assert len({b.key for b in batches}) == 4
+    t = run_campaign(sp, tmp_path / "c", workers=1, progress=False)["table"]
+    assert t.schema.field("mode").type == pa.string()
+    assert t.schema.field("kmax").type == pa.float64()
+    assert t.schema.field("widen").type == pa.bool_()
+    assert t.column("mode").to_pylist() == ["tanh"] * 4 + ["sat"] * 4
+    assert t.column("kmax").to_pylist()[:4] == [None, None, 3.0, 3.0]
+    assert t.column("widen").to_pylist()[:2] == [True, False]
+    for i, values in enumerate(rows):
+        want = row_from_simulation(simulate(sp.row_scenario(values, i)))
+        assert_rows_equal(_table_row(t, i, want), want, f"row {i}: ")
 
 
 # ----------------------------------------------------------------------------- results directory
@@ -294,11 +438,7 @@ def test_campaign_directory_parquet_summary_and_resume(tmp_path):
     rows = sp.rows()
     for i in (0, 3):
         want = row_from_simulation(simulate(sp.row_scenario(rows[i], i)))
-        got = {k: (v if not isinstance(v, float) or not math.isnan(v) else float("nan"))
-               for k, v in zip(t.schema.names, [c[i].as_py() for c in t.columns])}
-        got = {k: (float("nan") if v is None and isinstance(want.get(k), float) else v)
-               for k, v in got.items()}
-        assert_rows_equal(got, want, f"row {i}: ")
+        assert_rows_equal(_table_row(t, i, want), want, f"row {i}: ")
     s = campaign_summary(t, stored)
     text = format_campaign_summary(s, stored)
     assert f"bounded        : {s['bounded']}/4" in text and "boundary" in text
@@ -447,6 +587,96 @@ def test_boundary_and_map(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ConfigError, match="--metric: no column 'nope'"):
         plot_map(table, "t", "u", "nope", tmp_path / "m2.png")
+
+
+def _verdict_table(cells):
+    """A results table with the verdict columns of ``cells``: (axis values, tracks, bounded)."""
+    import pyarrow as pa
+    names = list(cells[0][0])
+    cols = {"row": list(range(len(cells)))}
+    for nm in names:
+        cols[nm] = [c[0][nm] for c in cells]
+    cols.update({"tracks": pa.array([c[1] for c in cells], pa.bool_()),
+                 "bounded": [c[2] for c in cells], "diverged_at": [math.nan] * len(cells),
+                 "max_abs_z1_last25": [0.01 * (k + 1) for k in range(len(cells))],
+                 "engine": ["batch"] * len(cells)})
+    return pa.table(cols), {"name": "t", "axes": names}
+
+
+def test_summary_and_boundary_count_tracking_not_judged_apart():
+    # u tracks for 1, not for 2, and is not judged for 3 (e.g. a link fault lasting to the end)
+    table, doc = _verdict_table([({"u": 1.0, "t": 1.0}, True, True),
+                                 ({"u": 1.0, "t": 2.0}, True, True),
+                                 ({"u": 2.0, "t": 1.0}, False, True),
+                                 ({"u": 2.0, "t": 2.0}, True, True),
+                                 ({"u": 3.0, "t": 1.0}, None, True),
+                                 ({"u": 3.0, "t": 2.0}, True, True)])
+    s = campaign_summary(table, doc)
+    assert (s["tracks"], s["not_tracking"], s["tracking_not_judged"]) == (4, 1, 1)
+    b = {r["value"]: r for r in s["boundary"]["rows"]}
+    assert (b[2.0]["tracks_count"], b[2.0]["not_tracking"], b[2.0]["not_judged"]) == (1, 1, 0)
+    assert (b[3.0]["tracks_count"], b[3.0]["not_tracking"], b[3.0]["not_judged"]) == (1, 0, 1)
+    text = format_campaign_summary(s, doc)
+    assert "tracks         : 4/6  (not tracking 1, not judged 1" in text
+    assert "u =        3: [2, 2]  (1/2 track, 1 not judged)" in text
+    assert "u =        2: [2, 2]  (1/2 track)" in text
+
+
+def test_boundary_only_over_the_cells_that_ran():
+    # a zip campaign: u and t tied, one cell per u; the boundary is over u alone
+    table, doc = _verdict_table([({"u": 1.0, "t": 0.5}, True, True),
+                                 ({"u": 2.0, "t": 1.0}, False, True),
+                                 ({"u": 3.0, "t": 1.5}, None, True)])
+    s = campaign_summary(table, doc)
+    b = s["boundary"]
+    assert "rows" not in b and b["axis"] == "u"
+    assert (b["tracks_from"], b["tracks_to"], b["tracks_count"], b["of"], b["not_judged"]) == (
+        1.0, 1.0, 1, 3, 1)
+    text = format_campaign_summary(s, doc)
+    assert "boundary       : tracks for u in [1, 1] (1/3 values track, 1 not judged)" in text
+    assert "0/3" not in text                      # no grid of cells that did not run
+    # a zip group crossed with eps: the boundary of u over eps, t (tied to u) skipped
+    table, doc = _verdict_table([({"u": u, "t": t, "eps": e}, u < 3 or e == 0.1, True)
+                                 for u, t in ((1.0, 0.5), (2.0, 1.0), (3.0, 1.5))
+                                 for e in (0.1, 0.2)])
+    b = campaign_summary(table, doc)["boundary"]
+    assert (b["axis"], b["over"]) == ("u", "eps")
+    assert [(r["value"], r["tracks_count"], r["of"]) for r in b["rows"]] == [
+        (1.0, 2, 2), (2.0, 2, 2), (3.0, 1, 2)]
+    # a partial grid: a cell that did not run is not counted
+    table, _doc = _verdict_table([({"u": u, "t": t}, True, True) for u in (1.0, 2.0)
+                                  for t in (1.0, 2.0, 3.0) if (u, t) != (2.0, 3.0)])
+    assert [(r["value"], r["tracks_count"], r["of"], r["tracks_to"])
+            for r in boundary(table, "u", "t")] == [(1.0, 3, 3, 3.0), (2.0, 2, 2, 2.0)]
+
+
+def test_map_marks_tracking_not_judged_apart(tmp_path, monkeypatch):
+    import matplotlib.figure
+    table, _doc = _verdict_table([({"u": 1.0, "mode": "tanh"}, True, True),
+                                  ({"u": 1.0, "mode": "sat"}, False, False),
+                                  ({"u": 2.0, "mode": "tanh"}, False, True),
+                                  ({"u": 2.0, "mode": "sat"}, None, True),
+                                  ({"u": 3.0, "mode": "sat"}, True, True)])
+    xs, ys, _m, cells = results_mod._cells(table, "mode", "u", "max_abs_z1_last25")
+    assert xs == ["sat", "tanh"] and ys == [1.0, 2.0, 3.0]
+    assert cells.tolist() == [
+        [results_mod.CELL_NOT_BOUNDED, results_mod.CELL_TRACKS],
+        [results_mod.CELL_NOT_JUDGED, results_mod.CELL_NOT_TRACKING],
+        [results_mod.CELL_TRACKS, results_mod.CELL_EMPTY]]
+    seen = {}
+    real = matplotlib.figure.Figure.savefig
+
+    def spy(fig, *a, **kw):
+        ax = fig.axes[0]
+        seen["legend"] = [t.get_text() for t in ax.get_legend().get_texts()]
+        seen["xticks"] = [t.get_text() for t in ax.get_xticklabels()]
+        return real(fig, *a, **kw)
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    png = plot_map(table, "mode", "u", "max_abs_z1_last25", tmp_path / "m.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert seen["legend"] == ["not bounded", "bounded, not tracking",
+                              "bounded, tracking not judged"]
+    assert seen["xticks"] == ["sat", "tanh"]
 
 
 def test_cli_run_map_report_summary_rerun(tmp_path, capsys):

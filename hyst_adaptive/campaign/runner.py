@@ -162,12 +162,13 @@ def load_campaign_file(out: Path) -> dict:
     return doc
 
 
-def write_part(out: Path, batch_id: int, axis_names: list, axis_rows: list, rows: list) -> Path:
+def write_part(out: Path, batch_id: int, axis_names: list, axis_rows: list, rows: list,
+               axis_kinds: dict | None = None) -> Path:
     """One batch's rows as a parquet part file, atomically (temporary name, then rename)."""
     import pyarrow.parquet as pq
     path = part_path(out, batch_id)
     tmp = path.with_name("." + path.name + ".tmp")
-    table = rows_table(axis_names, axis_rows, rows)
+    table = rows_table(axis_names, axis_rows, rows, axis_kinds)
     try:
         pq.write_table(table, tmp)
         os.replace(tmp, path)
@@ -315,6 +316,7 @@ def run_campaign(spec: CampaignSpec, out, workers: int | None = None,
     if executor is None:
         executor = "serial" if workers == 1 and scheduler is None else "dask"
     axis_names = [a.name for a in spec.axes]
+    axis_kinds = {a.name: a.kind for a in spec.axes}
     doc = {"format": FORMAT_VERSION, "name": spec.name, "digest": spec.digest(),
            "spec": spec.to_dict(), "rows": len(rows), "batch_size": spec.batch_size,
            "batches": [{"id": b.id, "rows": b.rows} for b in batches],
@@ -365,7 +367,7 @@ def run_campaign(spec: CampaignSpec, out, workers: int | None = None,
                 except Exception as exc:      # a batch failed in a worker (its traceback)
                     raise CampaignError(f"a batch failed: {type(exc).__name__}: {exc}") from exc
                 b = by_id[bid]
-                write_part(out, bid, axis_names, [rows[i] for i in b.rows], brows)
+                write_part(out, bid, axis_names, [rows[i] for i in b.rows], brows, axis_kinds)
                 batch_walls.append(wall)
                 pids.add(pid)
                 finished += 1

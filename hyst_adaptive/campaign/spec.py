@@ -1,12 +1,15 @@
 """The campaign spec: a base scenario, the axes swept over it, how they combine (docs/campaigns.md).
 
 An axis is a path into the scenario's resolved dict (``Scenario.to_dict``), such as
-``faults[1].stuck``, ``plant.theta[0]``, ``controller.robust.dead_zone`` or
-``communication.faults[0].delay``, with either grid values (a list, or ``grid: {start, stop,
-num}``) or a random distribution (``random: {low, high}``, optionally ``log: true``). Grid axes
-combine by ``product`` (default) or ``zip``; random axes are drawn ``samples`` times (seeded) and
-enter as one joint axis. Every row is a scenario: each is validated by ``Scenario.from_dict``
-before anything runs, and a refusal names the row, its axis values and the scenario field.
+``faults[1].stuck``, ``plant.theta[0]``, ``controller.robust.dead_zone``,
+``controller.sign.mode`` or ``communication.faults[0].delay``, with either grid values (a list
+of scalars: numbers, strings, true/false or null, or ``grid: {start, stop, num}``) or a random
+distribution (``random: {low, high}``, optionally ``log: true``). Grid axes combine by
+``product`` (default; ``zip`` groups tie some of them together inside the product) or ``zip``
+(all of them side by side); random axes are drawn ``samples`` times (seeded) and enter as one
+joint axis. Each grid value is checked by the scenario's own rules (``Scenario.from_dict``) when
+the spec is loaded, and every row is a scenario validated the same way before anything runs; a
+refusal names the axis and value, or the row, its axis values and the scenario field.
 """
 from __future__ import annotations
 
@@ -24,14 +27,17 @@ import numpy as np
 from hyst_adaptive.core.config import ConfigError, Scenario, check_keys, load_scenario, yaml_load
 
 __all__ = ["Axis", "CampaignSpec", "load_campaign", "parse_path", "get_path", "set_path",
-           "MAX_ROWS", "DEFAULT_BATCH_SIZE", "COMBINE_MODES"]
+           "format_values", "show_value", "MAX_ROWS", "DEFAULT_BATCH_SIZE", "COMBINE_MODES",
+           "AXIS_KINDS"]
 
 #: a campaign larger than this is refused (the spec, its rows and the summary live in memory)
 MAX_ROWS = 1_000_000
 #: runs per batch (the unit of work and of resume); measured in docs/results.md
 DEFAULT_BATCH_SIZE = 256
 COMBINE_MODES = ("product", "zip")
-SPEC_FIELDS = {"name", "description", "scenario", "axes", "combine", "samples", "seed",
+#: what an axis's column holds (results.rows_table): numbers (null allowed), true/false, text
+AXIS_KINDS = ("number", "bool", "string")
+SPEC_FIELDS = {"name", "description", "scenario", "axes", "combine", "zip", "samples", "seed",
                "batch_size", "set", "band"}
 AXIS_FIELDS = {"path", "name", "values", "grid", "random"}
 
@@ -117,7 +123,7 @@ def set_path(d: dict, tokens, value, path: str = "", where: str = "path",
     old = holder[tokens[-1]]
     if isinstance(old, (dict, list)) and not whole:
         raise ConfigError(f"{where}: path {path!r} is a whole {type(old).__name__}; an axis sets "
-                          f"one number (e.g. {path}[0] or {path}.<field>)")
+                          f"one scalar field (e.g. {path}[0] or {path}.<field>)")
     holder[tokens[-1]] = value
 
 
@@ -128,6 +134,42 @@ def _num(v, where: str) -> float:
     if not math.isfinite(v):
         raise ConfigError(f"{where}: {v!r} is not finite")
     return v
+
+
+def _scalar(v, where: str):
+    """An axis value: a number (ints stay ints: an actuator index), a string, true/false or
+    null. Which of them a field takes is the scenario's rule (checked per value, see
+    CampaignSpec); a list or a mapping is never one field's value."""
+    if v is None or isinstance(v, (bool, str, int)):
+        return v
+    if isinstance(v, float):
+        return _num(v, where)
+    raise ConfigError(f"{where}: an axis value must be a scalar (a number, a string, true/false "
+                      f"or null), got {v!r}")
+
+
+def show_value(v, quote: bool = False) -> str:
+    """An axis value as the messages and the summary show it (YAML spelling; ``quote``: a
+    string in quotes, told apart from a number)."""
+    if isinstance(v, str) and quote:
+        return repr(v)
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def format_values(values: dict) -> str:
+    """``u_stuck = -8, mode = sat``: one row's axis values."""
+    return ", ".join(f"{k} = {show_value(v)}" for k, v in values.items())
+
+
+def _value_key(v):
+    """A hashable key telling axis values apart (1 and 1.0 are one value, True is not 1)."""
+    return (type(v).__name__ if isinstance(v, (bool, str)) or v is None else "number", v)
 
 
 @dataclass
@@ -151,9 +193,9 @@ class Axis:
                               f"({{start, stop, num}}) or 'random' ({{low, high}})")
         if self.values is not None:
             if not isinstance(self.values, list) or not self.values:
-                raise ConfigError(f"{w}.values: must be a non-empty list of numbers")
-            self.values = [_num(v, f"{w}.values[{k}]") if not isinstance(v, int) or
-                           isinstance(v, bool) else v for k, v in enumerate(self.values)]
+                raise ConfigError(f"{w}.values: must be a non-empty list of scalars (numbers, "
+                                  f"strings, true/false or null)")
+            self.values = [_scalar(v, f"{w}.values[{k}]") for k, v in enumerate(self.values)]
         else:
             r = self.random
             if not isinstance(r, dict):
@@ -195,6 +237,20 @@ class Axis:
         return cls(path=d["path"], name=d.get("name", ""), values=values,
                    random=d.get("random"), index=index)
 
+    @property
+    def kind(self) -> str:
+        """What its column holds (AXIS_KINDS): ``number`` (random axes, numbers with or without
+        null), ``bool`` (true/false, null allowed), ``string`` otherwise (text, or a mix such as
+        an expression field given as 0.1 and 'sin(t)')."""
+        if self.values is None:
+            return "number"
+        given = [v for v in self.values if v is not None]
+        if given and all(isinstance(v, bool) for v in given):
+            return "bool"
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in given):
+            return "number"
+        return "string"
+
     def to_dict(self) -> dict:
         out = {"path": self.path, "name": self.name}
         if self.values is not None:
@@ -210,7 +266,8 @@ class CampaignSpec:
 
     ``rows()`` lists the axis values of every run; ``scenario_dict(values)`` the scenario of one
     row; ``validate()`` builds every row's Scenario (ConfigError naming the row, its axis values
-    and the field on the first refusal)."""
+    and the field on the first refusal). ``zip_groups`` (the spec's ``zip``) lists groups of
+    grid axes, by name, tied together inside a ``product``."""
 
     scenario: dict
     axes: list
@@ -224,6 +281,7 @@ class CampaignSpec:
     band: float = 0.02
     #: where the base scenario came from (for campaign.json; the resolved dict is what runs)
     scenario_source: str = ""
+    zip_groups: list = field(default_factory=list)
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -272,8 +330,25 @@ class CampaignSpec:
             get_path(base, a.tokens, a.path, f"axes[{a.index}] ({a.name})")
             set_path(copy.deepcopy(base), a.tokens, 0.0, a.path, f"axes[{a.index}] ({a.name})")
         self._base = base
+        self._factors = self._make_factors()
+        count = self.row_count()
+        if count > MAX_ROWS:
+            raise ConfigError(f"axes: the campaign has {count:,} rows, more than {MAX_ROWS:,}")
+        self._check_values()
+
+    def _make_factors(self) -> list:
+        """The axes as crossed factors, in row order (the first varies slowest): each factor is
+        a list of grid axes taken side by side, and ``None`` stands for the random draws."""
         grid = [a for a in self.axes if a.values is not None]
-        if self.combine == "zip" and grid:
+        rnd = [a for a in self.axes if a.random is not None]
+        groups = self.zip_groups
+        if not isinstance(groups, list) or not all(isinstance(g, list) for g in groups):
+            raise ConfigError("zip: must be a list of groups, each a list of axis names "
+                              "(e.g. zip: [[u_stuck, t_f]])")
+        if groups and self.combine == "zip":
+            raise ConfigError("zip: combine: zip already ties every axis together; zip groups "
+                              "tie some axes inside combine: product")
+        if self.combine == "zip":
             lens = {len(a.values) for a in grid}
             if rnd:
                 lens.add(self.samples)
@@ -281,18 +356,92 @@ class CampaignSpec:
                 raise ConfigError(f"combine: zip needs axes of one length, got "
                                   + ", ".join(f"{a.name} {len(a.values)}" for a in grid)
                                   + (f", samples {self.samples}" if rnd else ""))
-        count = self.row_count()
-        if count > MAX_ROWS:
-            raise ConfigError(f"axes: the campaign has {count:,} rows, more than {MAX_ROWS:,}")
+            return [grid + ([None] if rnd else [])]
+        by_name = {a.name: a for a in self.axes}
+        member: dict[str, int] = {}
+        for k, g in enumerate(groups):
+            w = f"zip[{k}]"
+            if len(g) < 2:
+                raise ConfigError(f"{w}: a zip group ties two or more axes, got {g!r}")
+            for nm in g:
+                if not isinstance(nm, str) or nm not in by_name:
+                    raise ConfigError(f"{w}: {nm!r} is not an axis name (axes: "
+                                      f"{', '.join(by_name)})")
+                if by_name[nm].random is not None:
+                    raise ConfigError(f"{w}: {nm} is a random axis; the random axes are drawn "
+                                      f"together already (samples), a zip group ties grid axes")
+                if nm in member:
+                    where = "twice" if member[nm] == k else f"also in zip[{member[nm]}]"
+                    raise ConfigError(f"{w}: axis {nm} is {where}; an axis is in one group")
+                member[nm] = k
+            lens = {len(by_name[nm].values) for nm in g}
+            if len(lens) > 1:
+                raise ConfigError(f"{w}: the axes of a zip group need one length, got "
+                                  + ", ".join(f"{nm} {len(by_name[nm].values)}" for nm in g))
+        factors, seen = [], set()
+        for a in grid:                      # a group enters where its first axis is listed
+            if a.name in member:
+                k = member[a.name]
+                if k not in seen:
+                    seen.add(k)
+                    factors.append([by_name[nm] for nm in groups[k]])
+            else:
+                factors.append([a])
+        if rnd:
+            factors.append([None])
+        return factors
+
+    def _factor_len(self, f: list) -> int:
+        a = next((x for x in f if x is not None), None)
+        return len(a.values) if a is not None else self.samples
+
+    def _check_values(self) -> None:
+        """Each grid value (a zip group's values together) set on the base scenario and checked
+        by the scenario's rules, so that a value the field cannot take (a sign mode that does not
+        exist, a string where a number goes, rho = 1.5) is named with its axis before any row is
+        built. A value refused there only because of the base's other fields (which other axes
+        change) is checked again in the first row that holds it; every row is validated in full
+        later (plan_batches)."""
+        seen = set()
+        rows = None
+        for f in self._factors:
+            axes = [a for a in f if a is not None]
+            if not axes:
+                continue
+            for j in range(len(axes[0].values)):
+                vals = {a.name: a.values[j] for a in axes}
+                key = tuple(_value_key(v) for v in vals.values())
+                if (tuple(vals), key) in seen:
+                    continue
+                seen.add((tuple(vals), key))
+                d = copy.deepcopy(self._base)
+                for a in axes:
+                    set_path(d, a.tokens, vals[a.name], a.path, f"axes[{a.index}] ({a.name})")
+                try:
+                    Scenario.from_dict(d)
+                    continue
+                except ConfigError as exc:
+                    first_error = exc
+                if rows is None:
+                    rows = self.rows()
+                row = next(r for r in rows if all(_value_key(r[nm]) == _value_key(v)
+                                                  for nm, v in vals.items()))
+                try:
+                    Scenario.from_dict(self.scenario_dict(row))
+                    continue
+                except ConfigError:
+                    pass
+                if len(axes) == 1:
+                    a = axes[0]
+                    at = (f"axes[{a.index}] ({a.name}): value {show_value(vals[a.name], True)} "
+                          f"(values[{j}])")
+                else:
+                    at = f"zipped axes ({', '.join(vals)}): entry {j} ({format_values(vals)})"
+                raise ConfigError(f"{at}: {first_error}") from None
 
     # ------------------------------------------------------------------ rows
     def row_count(self) -> int:
-        grid = [a for a in self.axes if a.values is not None]
-        rnd = any(a.random is not None for a in self.axes)
-        if self.combine == "zip":
-            return len(grid[0].values) if grid else self.samples
-        n = math.prod(len(a.values) for a in grid) if grid else 1
-        return n * (self.samples if rnd else 1)
+        return math.prod(self._factor_len(f) for f in self._factors)
 
     def _random_draws(self) -> dict:
         rng = np.random.default_rng(self.seed)
@@ -308,27 +457,27 @@ class CampaignSpec:
         return out
 
     def rows(self) -> list[dict]:
-        """The axis values of every run, in row order (the first axis varies slowest)."""
-        grid = [a for a in self.axes if a.values is not None]
+        """The axis values of every run, in row order (the first factor varies slowest; a zip
+        group is one factor, where its first axis is listed; the random draws come last)."""
         draws = self._random_draws()
-        rnd_names = list(draws)
-        rnd_rows = [{nm: float(draws[nm][j]) for nm in rnd_names}
-                    for j in range(self.samples)] if rnd_names else [{}]
-        rows = []
-        if self.combine == "zip":
-            n = self.row_count()
-            for j in range(n):
-                r = {a.name: a.values[j] for a in grid}
-                if rnd_names:
-                    r.update(rnd_rows[j])
-                rows.append(r)
-        else:
-            for combo in itertools.product(*[a.values for a in grid]):
-                base = {a.name: v for a, v in zip(grid, combo)}
-                for rr in rnd_rows:
-                    rows.append({**base, **rr})
+        entries = []
+        for f in self._factors:
+            n = self._factor_len(f)
+            cols = []
+            for a in f:
+                if a is None:
+                    cols += [(nm, [float(v) for v in draws[nm]]) for nm in draws]
+                else:
+                    cols.append((a.name, a.values))
+            entries.append([{nm: vals[j] for nm, vals in cols} for j in range(n)])
         order = [a.name for a in self.axes]
-        return [{nm: r[nm] for nm in order} for r in rows]
+        rows = []
+        for combo in itertools.product(*entries):
+            r = {}
+            for part in combo:
+                r.update(part)
+            rows.append({nm: r[nm] for nm in order})
+        return rows
 
     def scenario_dict(self, values: dict) -> dict:
         d = copy.deepcopy(self._base)
@@ -341,8 +490,7 @@ class CampaignSpec:
         try:
             return Scenario.from_dict(self.scenario_dict(values))
         except ConfigError as exc:
-            shown = ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}"
-                              for k, v in values.items())
+            shown = format_values(values)
             at = f"row {row} ({shown})" if row is not None else f"({shown})"
             raise ConfigError(f"{at}: {exc}") from None
 
@@ -361,6 +509,7 @@ class CampaignSpec:
         return {"name": self.name, "description": self.description,
                 "scenario": self.scenario, "scenario_source": self.scenario_source,
                 "axes": [a.to_dict() for a in self.axes], "combine": self.combine,
+                **({"zip": [list(g) for g in self.zip_groups]} if self.zip_groups else {}),
                 "samples": self.samples, "seed": self.seed, "batch_size": self.batch_size,
                 "set": dict(self.set), "band": self.band}
 
@@ -407,7 +556,7 @@ class CampaignSpec:
         if "name" not in kw:
             kw["name"] = sc.name + "_campaign"
         return cls(scenario=sc.to_dict(), axes=d["axes"], set=d.get("set") or {},
-                   scenario_source=source, **kw)
+                   scenario_source=source, zip_groups=d.get("zip") or [], **kw)
 
 
 def load_campaign(path) -> CampaignSpec:

@@ -112,7 +112,7 @@ def cmd_rerun(args) -> int:
     from hyst_adaptive.analysis.run import RunData
     from hyst_adaptive.analysis.summary import format_summary, summarize
     from hyst_adaptive.campaign.runner import load_campaign_file
-    from hyst_adaptive.campaign.spec import CampaignSpec
+    from hyst_adaptive.campaign.spec import CampaignSpec, format_values
     from hyst_adaptive.core.config import ConfigError
     from hyst_adaptive.core.simulator import simulate
     from hyst_adaptive.record import check_output, write_simulation
@@ -126,8 +126,7 @@ def cmd_rerun(args) -> int:
     sc = spec.row_scenario(values, args.row)
     out = Path(args.out)
     check_output(out, option="--out")
-    shown = ", ".join(f"{k} = {v:g}" for k, v in values.items())
-    print(f"campaign {spec.name} row {args.row}: {shown}", file=sys.stderr)
+    print(f"campaign {spec.name} row {args.row}: {format_values(values)}", file=sys.stderr)
     scenario_file = out.with_suffix(".yaml")
     try:
         scenario_file.write_text(yaml.safe_dump(sc.to_dict(), sort_keys=False))

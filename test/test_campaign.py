@@ -1,8 +1,8 @@
 """Fault campaigns (docs/campaigns.md): the spec and its refusals (each axis value through the
 scenario's rules, zip groups), the batch engine against ``simulate`` row by row (string, null and
-boolean axes), the results directory (parquet parts, resume, a full disk, an unreachable
-scheduler, a failing batch, the default workers), the summary, the boundary (only cells that
-ran, tracking not judged apart), maps and the CLI.
+boolean axes; diverging and bounded runs in one group), the results directory (parquet parts,
+resume, a full disk, an unreachable scheduler, a failing batch, the default workers), the
+summary, the boundary (only cells that ran, tracking not judged apart), maps and the CLI.
 
 The engine's rows are compared with ``row_from_simulation(simulate(scenario))``, which computes
 every number through the analysis layer (summarize, fault_report): metrics to 1e-6 relative on
@@ -386,6 +386,41 @@ def test_fault_after_the_end_and_no_fault():
     for sc, r in zip(scs, rows):
         assert_rows_equal(r, row_from_simulation(simulate(sc)))
     assert math.isnan(rows[1]["fault1_t"]) and rows[1]["fault0_t"] == pytest.approx(0.001)
+
+
+def _same_row(a: dict, b: dict) -> bool:
+    """Bit for bit (NaN equal to NaN), the batch's wall time aside."""
+    return a.keys() == b.keys() and all(
+        a[k] == b[k] or (isinstance(a[k], float) and math.isnan(a[k]) and math.isnan(b[k]))
+        for k in a if k != "batch_wall_s")
+
+
+def test_diverging_and_bounded_runs_in_one_group():
+    """One structure (K = 150 at dt = 5 ms): the narrow boundary layers diverge (at two
+    different samples), the wide ones stay bounded. A run that diverges is dropped from the
+    arrays and changes nothing for the others: a bounded run's row is the row it gets alone, bit
+    for bit; a diverging run stops where simulate does."""
+    base = load_scenario(CONFIG / "paper_stuck.yaml").to_dict()
+    scs = []
+    for eps, stuck in ((0.0005, 4.5), (0.2, 4.5), (0.01, -3.0), (0.5, -3.0), (0.002, 2.0),
+                       (0.3, 2.0)):
+        d = copy.deepcopy(base)
+        d["simulation"].update(dt=0.005, duration=10.0)
+        d["controller"]["K"] = [150.0]
+        d["controller"]["sign"]["epsilon"] = eps
+        d["faults"][0]["stuck"] = stuck
+        scs.append(Scenario.from_dict(d))
+    assert len({structure_key(sc) for sc in scs}) == 1
+    rows = run_batch(scs)
+    assert [r["bounded"] for r in rows] == [False, True, False, True, False, True]
+    assert len({r["diverged_at"] for r in rows if not r["bounded"]}) == 2
+    for k, (sc, r) in enumerate(zip(scs, rows)):
+        want = row_from_simulation(simulate(sc))
+        if r["bounded"]:
+            assert _same_row(r, run_batch([sc])[0]), f"run {k}"
+        else:
+            assert r["diverged_at"] == want["diverged_at"], f"run {k}"
+        assert_rows_equal(r, want, f"run {k}: ")
 
 
 def _table_row(t, i: int, want: dict) -> dict:

@@ -558,7 +558,9 @@ def test_unreachable_scheduler_leaves_nothing_so_a_plain_retry_runs(tmp_path, mo
 
 def test_a_failing_batch_marks_the_campaign_failed(tmp_path, monkeypatch):
     from hyst_adaptive.campaign import runner
-    sp = _spec(batch_size=2, set={"simulation.duration": 1.0})
+    # two structures (sign modes): two engine calls, the second fails
+    sp = _spec(axes=[{"path": "controller.sign.mode", "name": "mode", "values": ["tanh", "sat"]}],
+               set={"simulation.duration": 1.0})
     out = tmp_path / "c"
     real = runner.run_batch
     calls = []
@@ -579,6 +581,29 @@ def test_a_failing_batch_marks_the_campaign_failed(tmp_path, monkeypatch):
     doc = run_campaign(sp, out, workers=1, resume=True, progress=False)
     assert doc["status"] == "complete" and "error" not in json.loads(
         (out / "campaign.json").read_text())
+
+
+def test_this_process_runs_consecutive_batches_of_one_structure_together(tmp_path):
+    from hyst_adaptive.campaign import runner
+    sp = _spec(axes=[{"path": "controller.sign.mode", "name": "mode",
+                      "values": ["tanh", "tanh", "sat", "tanh"]},
+                     {"path": "faults[0].stuck", "name": "u", "values": [-6.0, 4.5]}],
+               batch_size=1, set={"simulation.duration": 1.0})
+    rows, batches = plan_batches(sp)
+    units = runner.serial_units(batches)
+    assert [[b.id for b in u] for u in units] == [[0, 1, 2, 3], [4, 5], [6, 7]]
+    assert [[b.id for b in u] for u in runner.serial_units(batches, max_rows=3)] == [
+        [0, 1, 2], [3], [4, 5], [6, 7]]
+    # each batch's rows as when it runs alone, bit for bit; each still its own part
+    ran = []
+    t = run_campaign(sp, tmp_path / "c", workers=1, progress=False, on_batch=ran.append)["table"]
+    assert ran == list(range(8))
+    for b in batches:
+        _bid, alone, _wall, _pid = runner.run_batch_task(
+            b.id, b.rows, [sp.scenario_dict(rows[i]) for i in b.rows], sp.band)
+        for r in alone:
+            got = _table_row(t, r["row"], r)
+            assert _same_row({k: got[k] for k in r}, r), f"row {r['row']}"
 
 
 def test_default_workers_are_the_local_cores(tmp_path, monkeypatch):

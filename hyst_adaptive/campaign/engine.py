@@ -17,17 +17,21 @@ recovery band, the tracking window's maximum (``analysis.verdict.tracking_window
 ``tracking_rule``: same window start and same rule), and for the bounded verdict
 (``analysis.verdict.bounded_verdict``) the maximum |.| of every signal over the whole run and over
 the two parts of the growth rule (the first three quarters and the last quarter of the part after
-the last fault). A run that diverges (a state, command or estimate at or beyond the limit, or not
-finite) is finalised at that sample and dropped from the arrays, so it neither slows the others nor
-produces warnings for them.
+the last fault; one running maximum, restarted where each part begins). A run that diverges (a
+state, command or estimate at or beyond the limit, or not finite) is finalised at that sample and
+dropped from the arrays, so it neither slows the others nor produces warnings for them. A run's
+row does not depend on the runs beside it (every operation is elementwise over the runs), so
+batches can be cut and joined freely.
 
 Where the engine differs from ``simulate`` (docs/campaigns.md, "Engine"): numpy's elementary
 functions may differ from ``math``'s in the last bit, and sums are taken in another order, so the
-numbers agree to rounding (tested to 1e-6 relative on bounded runs), not bit for bit; a plant step
-that overflows is taken as divergence at that sample (``simulate`` stops there on the exception
-``math`` raises); for a diverged run the last-quarter metrics are not computed (NaN). Rows with
-communication faults (a link model with random losses per message) are run by ``simulate`` itself
-(``run_reference``), one by one.
+numbers agree to rounding (tested to 1e-6 relative on bounded runs), not bit for bit; a bounded
+run that chatters, whose trajectory hangs on the last bit, agreed in its verdicts in every such
+row measured but not in its numbers (``simulate`` itself moves them as much when x0 moves by
+1e-15). A plant step that overflows is taken as divergence at that sample (``simulate`` stops
+there on the exception ``math`` raises); for a diverged run the last-quarter metrics are not
+computed (NaN). Rows with communication faults (a link model with random losses per message) are
+run by ``simulate`` itself (``run_reference``), one by one.
 """
 from __future__ import annotations
 
@@ -125,14 +129,22 @@ def _compiled(sc: Scenario, key: str) -> _Compiled:
     return c
 
 
-def _rows(values, R):
-    """Outputs of a lambdified function as (R,) float arrays (constants broadcast)."""
+def _rows(values, R, const=None):
+    """Outputs of a lambdified function as (R,) float arrays (constants broadcast).
+
+    ``const``: a dict keeping the array of each constant output (by position) from one sample
+    to the next; the arrays are only read (every use makes a new array)."""
     out = []
-    for v in values:
+    for i, v in enumerate(values):
         if isinstance(v, np.ndarray) and v.shape == (R,):
             out.append(v)
         elif isinstance(v, (int, float)):
-            out.append(np.full(R, float(v)))          # (np.broadcast_to costs 10x more)
+            hit = const.get(i) if const is not None else None
+            if hit is None or hit[0] != v or hit[1].shape[0] != R:
+                hit = (v, np.full(R, float(v)))       # (np.broadcast_to costs 10x more)
+                if const is not None:
+                    const[i] = hit
+            out.append(hit[1])
         else:
             out.append(np.broadcast_to(np.asarray(v, dtype=float), (R,)).copy())
     return out
@@ -228,7 +240,6 @@ class _State:
         if self.R:
             self.t_start_min = float(self.t_start.min()) - _WINDOW_EPS
             self.w0_min = float(self.w0.min())
-            self.tlf_min = float(self.tlf.min())
 
 
 def _col(values, R):
@@ -291,8 +302,12 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
     Gk = np.array([sc.controller.Gamma_kappa for sc in scs], dtype=float)     # (R, q, q)
     s.Gk = np.transpose(Gk, (1, 2, 0)).copy()                                 # (q, q, R)
     gk_diag = bool(np.all(Gk * (1 - np.eye(m + 1))[None] == 0.0))
+    if gk_diag:
+        s.Gk_d = np.array([s.Gk[i, i] for i in range(m + 1)])                # (q, R)
     rbs = [sc.controller.robust for sc in scs]
     s.dz = _col([r.dead_zone for r in rbs], R0)
+    s.dz_on = s.dz != 0
+    any_dz = bool(s.dz_on.any())
     s.w = np.array([r.dead_zone_weights if r.dead_zone_weights is not None else [1.0] * n
                     for r in rbs], dtype=float).T.copy()
     s.sigma = _col([r.sigma for r in rbs], R0)
@@ -317,6 +332,11 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
     s.h_alpha = np.array([[a.alpha for a in aa] for aa in acts], dtype=float).T.copy()
     s.h_c = np.array([[a.c for a in aa] for aa in acts], dtype=float).T.copy()
     s.h_B1 = np.array([[a.B1 for a in aa] for aa in acts], dtype=float).T.copy()
+    # sgn * (B1 - c) / alpha with sgn = +-1 is sgn * ((B1 - c) / alpha) exactly
+    s.h_wmag = (s.h_B1 - s.h_c) / s.h_alpha
+    s.h_nalpha = -s.h_alpha
+    s.dt_eta = dt * s.eta_d
+    s.dt_Gb = dt * s.Gamma_b
     s.h_uc = np.array([[a.uc0 for a in aa] for aa in acts], dtype=float).T.copy()
     s.h_v = np.array([[a.v0 for a in aa] for aa in acts], dtype=float).T.copy()
     s.rho = np.ones((m, R0))
@@ -333,7 +353,9 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             s.a_k[f.actuator - 1, r] = k
             s.a_rho[f.actuator - 1, r] = f.rho
             s.a_us[f.actuator - 1, r] = f.u_stuck
+    due_ks = {int(k) for k in s.a_k.ravel() if k <= N}      # samples at which a fault is due
     t_N = step_time(N, dt)
+    tk = np.array([step_time(k, dt) for k in range(N + 1)])
     # per-fault windows (fault_windows over the faults that take effect by t_N, by time)
     s.w0 = np.full((max(F, 1), R0), np.inf)
     s.w1 = np.full((max(F, 1), R0), -np.inf)
@@ -348,10 +370,15 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             s.kend[j, r] = N if nxt is None else int(s.fk[nxt, r])
             s.w1[j, r] = step_time(int(s.kend[j, r]), dt)
         tlf[r] = max([step_time(int(s.fk[j, r]), dt) for j in act], default=0.0)
-    s.tlf = tlf
-    # growth rule: the part after the last fault, its last quarter (metrics.growth_check)
+    # growth rule: the part after the last fault (from sample e0: the first t_k >= t_lf) and its
+    # last quarter (from sample l0: the first t_k >= g_thr; metrics.growth_check). Its maxima
+    # are kept in one running maximum, restarted where each part begins (e0, l0): cheaper than
+    # two masked maxima per sample (numpy's where= over a broadcast mask costs 20x more)
     t0g = np.maximum(tlf, 0.0)
-    s.g_thr = t_N - 0.25 * (t_N - t0g)
+    g_thr = t_N - 0.25 * (t_N - t0g)
+    s.e0 = np.searchsorted(tk, tlf, side="left").astype(np.int64)
+    s.l0 = np.maximum(s.e0, np.searchsorted(tk, g_thr, side="left"))
+    part_ks = {int(k) for k in np.concatenate([s.e0, s.l0])}
     # tracking window (tracking_window_start: settle after the last fault)
     s.tol = _col([sc.tracking.tolerance for sc in scs], R0)
     s.t_start = np.array([tracking_window_start(
@@ -362,10 +389,8 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
     q = p + m + 3
     S_sig = 2 * n + 3 * m + q
     s.acc_all = np.zeros(R0)
-    s.acc_early = np.zeros((S_sig, R0))
-    s.acc_last = np.zeros((S_sig, R0))
-    s.n_early = np.zeros(R0, dtype=np.int64)
-    s.n_last = np.zeros(R0, dtype=np.int64)
+    s.acc_run = np.zeros((S_sig, R0))             # since e0 (before l0), since l0 (from l0)
+    s.acc_early = np.zeros((S_sig, R0))           # over [e0, l0), filled at l0
     s.trap = np.zeros(R0)
     s.trap25 = np.zeros(R0)
     s.max_z1 = np.zeros(R0)
@@ -379,9 +404,11 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
     s.f_max = np.full((max(F, 1), R0), -np.inf)
     s.f_n = np.zeros((max(F, 1), R0), dtype=np.int64)
     s.f_lastout = np.full((max(F, 1), R0), -1, dtype=np.int64)
-    s.cnt = np.zeros((8, R0), dtype=np.int64)     # frozen theta, kappa, D, b; projected same
+    # frozen theta, frozen kappa (= D = b: one gate), projected theta, kappa, D, b
+    s.cnt = np.zeros((6, R0), dtype=np.int64)
     k25 = next(k for k in range(N + 1) if step_time(k, dt) >= t_N - 0.25 * (t_N - 0.0))
     rows: list = [None] * R0
+    const_law, const_plant = {}, {}
     ref = comp.ref
     design_f, plant_f = comp.design_f, comp.plant_f
     h = dt / substeps
@@ -405,7 +432,7 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             r_ref = ref(t)
             th_pre, ka_pre, D_pre, b_pre = s.theta, s.kappa, s.D, s.b
             # ---- the law: (7), (23), (27)
-            out = _rows(design_f(*s.x, *s.theta, *r_ref), R)
+            out = _rows(design_f(*s.x, *s.theta, *r_ref), R, const_law)
             z = out[:n]
             alpha_s = out[n]
             tau = out[n + 1:q_idx]
@@ -426,25 +453,28 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             uc = [k_omega / bi for bi in beta_i]                             # eq. (27)
             # ---- the update laws (28) with the robust options (controller.update)
             azn = np.abs(zn)
-            if zn_only:
-                f_th = f_zn = (s.dz != 0) & (azn <= s.dz)
+            if not any_dz:                    # no dead zone in any run: nothing is frozen
+                f_th = f_zn = None
+            elif zn_only:
+                f_th = f_zn = s.dz_on & (azn <= s.dz)
             else:
                 acc = s.w[0] * z[0] * z[0]
                 for i in range(1, n):
                     acc = acc + s.w[i] * z[i] * z[i]
-                f_th = (s.dz != 0) & (np.sqrt(acc) <= s.dz)
-                f_zn = f_th if norm_mode else ((s.dz != 0) & (azn <= s.dz))
-            upd = ~f_zn
+                f_th = s.dz_on & (np.sqrt(acc) <= s.dz)
+                f_zn = f_th if norm_mode else (s.dz_on & (azn <= s.dz))
+            upd = None if f_zn is None else ~f_zn
             if on_Dr:
                 sD = _switching_sigma(s.D, s.D_rad, s.sigma0)
                 D_new = np.where(sD != 0, s.D + dt * s.eta_d * (azn - sD * s.D),
-                                 s.D + dt * s.eta_d * azn)
+                                 s.D + s.dt_eta * azn)
             else:
-                D_new = s.D + dt * s.eta_d * azn
-            p_D = np.zeros(R, dtype=bool)
-            if on_Dmax:
-                p_D = ~((0.0 <= D_new) & (D_new <= s.Dmax))
-                D_new = np.where(p_D, np.minimum(s.Dmax, np.maximum(0.0, D_new)), D_new)
+                D_new = s.D + s.dt_eta * azn
+            p_D = None
+            if on_Dmax:                       # clipped onto [0, D_max] (NaN counts as clipped)
+                clipped = np.minimum(s.Dmax, np.maximum(0.0, D_new))
+                p_D = clipped != D_new
+                D_new = clipped
             sig = s.sigma
             if on_kr:
                 kn = s.kappa[0] * s.kappa[0]
@@ -456,20 +486,20 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
                 drive = [np.where(leak, w * zn + sig * kj, w * zn)
                          for w, kj in zip(omega, s.kappa)]
             else:                             # no leakage in any run: (28) as printed
-                drive = [w * zn for w in omega]
-            ka_new = np.empty_like(s.kappa)
-            for i in range(m + 1):
-                if gk_diag:
-                    acc = s.Gk[i, i] * drive[i]
-                else:
+                drive = np.array(omega) * zn
+            if gk_diag:                       # all rows at once (the same operations)
+                ka_new = s.kappa - dt * (s.Gk_d * np.asarray(drive))
+            else:
+                ka_new = np.empty_like(s.kappa)
+                for i in range(m + 1):
                     acc = s.Gk[i, 0] * drive[0]
                     for j in range(1, m + 1):
                         acc = acc + s.Gk[i, j] * drive[j]
-                ka_new[i] = s.kappa[i] - dt * acc
-            p_k = np.zeros(R, dtype=bool)
+                    ka_new[i] = s.kappa[i] - dt * acc
+            p_k = None
             if on_kb:
                 clipped = np.minimum(np.maximum(ka_new, s.k_lo), s.k_hi)     # lo < hi
-                p_k = np.any(clipped != ka_new, axis=0)
+                p_k = (clipped != ka_new).any(axis=0)
                 ka_new = clipped
             if on_kmax:
                 kn = ka_new[0] * ka_new[0]
@@ -478,7 +508,7 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
                 norm = np.sqrt(kn)
                 over = norm > s.kmax
                 ka_new = np.where(over, ka_new * s.kmax / norm, ka_new)
-                p_k = p_k | over
+                p_k = over if p_k is None else p_k | over
             th_new = np.empty_like(s.theta)
             if on_thr:
                 tn = s.theta[0] * s.theta[0]
@@ -494,36 +524,51 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             else:
                 for i in range(p):
                     th_new[i] = s.theta[i] + dt * tau[i]
-            p_th = np.zeros(R, dtype=bool)
+            p_th = None
             if on_thb:
                 clipped = np.minimum(np.maximum(th_new, s.th_lo), s.th_hi)
-                p_th = np.any(clipped != th_new, axis=0)
+                p_th = (clipped != th_new).any(axis=0)
                 th_new = clipped
-            b_new = s.b + dt * s.Gamma_b * azn * beta
-            p_b = ~((s.b_lo <= b_new) & (b_new <= s.b_hi))
-            b_new = np.minimum(s.b_hi, np.maximum(s.b_lo, b_new))
-            s.D = np.where(upd, D_new, s.D)
-            s.kappa = np.where(upd, ka_new, s.kappa)
-            s.b = np.where(upd, b_new, s.b)
-            s.theta = np.where(f_th, s.theta, th_new)
-            s.cnt += np.array([f_th, f_zn, f_zn, f_zn, p_th & ~f_th, p_k & upd, p_D & upd,
-                               p_b & upd])
+            b_new = s.b + s.dt_Gb * azn * beta
+            clipped = np.minimum(s.b_hi, np.maximum(s.b_lo, b_new))
+            p_b = clipped != b_new
+            b_new = clipped
+            # the gates and the counts of frozen and projected samples (options off: none)
+            if upd is None:
+                s.D, s.kappa, s.b, s.theta = D_new, ka_new, b_new, th_new
+                counts = [None, None, p_th, p_k, p_D, p_b]
+            else:
+                s.D = np.where(upd, D_new, s.D)
+                s.kappa = np.where(upd, ka_new, s.kappa)
+                s.b = np.where(upd, b_new, s.b)
+                s.theta = np.where(f_th, s.theta, th_new)
+                counts = [f_th, f_zn, None if p_th is None else p_th & ~f_th,
+                          None if p_k is None else p_k & upd,
+                          None if p_D is None else p_D & upd, p_b & upd]
+            for j, c in enumerate(counts):
+                if c is not None:
+                    s.cnt[j] += c
             # ---- faults due at t_k (first t_k >= t_f), hysteresis (2), failure map (4)
-            due = s.a_k == k
-            if due.any():
+            if k in due_ks:
+                due = s.a_k == k
                 s.rho = np.where(due, s.a_rho, s.rho)
                 s.ustk = np.where(due, s.a_us, s.ustk)
             ucs = np.array(uc)
             du = ucs - s.h_uc
             sgn = np.where(du > 0, 1.0, -1.0)
-            w_inf = sgn * (s.h_B1 - s.h_c) / s.h_alpha
+            w_inf = sgn * s.h_wmag
             w0 = s.h_v - s.h_c * s.h_uc
             v_new = np.where(du == 0.0, s.h_v, s.h_c * ucs + w_inf
-                             + (w0 - w_inf) * np.exp(-s.h_alpha * np.abs(du)))
+                             + (w0 - w_inf) * np.exp(s.h_nalpha * np.abs(du)))
             fin = np.isfinite(ucs)
-            s.h_v = np.where(fin, v_new, s.h_v)
-            s.h_uc = np.where(fin, ucs, s.h_uc)
-            v_out = np.where(fin, v_new, np.nan)
+            if fin.all():
+                s.h_v = v_new
+                s.h_uc = ucs
+                v_out = v_new
+            else:                             # a command that is not finite is not applied
+                s.h_v = np.where(fin, v_new, s.h_v)
+                s.h_uc = np.where(fin, ucs, s.h_uc)
+                v_out = np.where(fin, v_new, np.nan)
             u_out = s.rho * v_out + s.ustk                                   # eq. (4)
             # ---- online metrics of sample k
             z1 = z[0]
@@ -531,11 +576,12 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             z1sq = z1 * z1
             if k > 0:
                 dk = t - t_prev
-                s.trap = s.trap + dk * (z1sq + s.z1sq_prev) / 2.0
+                d_trap = dk * (z1sq + s.z1sq_prev) / 2.0
+                s.trap = s.trap + d_trap
                 dtv = np.abs(ucs - s.uc_prev)
                 s.tv = s.tv + dtv
                 if k - 1 >= k25:
-                    s.trap25 = s.trap25 + dk * (z1sq + s.z1sq_prev) / 2.0
+                    s.trap25 = s.trap25 + d_trap
                     s.tv25 = s.tv25 + dtv
             s.max_z1 = np.maximum(s.max_z1, az1)
             if k >= k25:
@@ -556,17 +602,16 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             buf = np.abs(np.concatenate([s.x, z, ucs, u_out, v_out, th_pre, ka_pre,
                                          D_pre[None], b_pre[None]]))
             s.acc_all = np.maximum(s.acc_all, buf.max(axis=0))
-            if t >= s.tlf_min:
-                seg = t >= s.tlf
-                last = seg & (t >= s.g_thr)
-                early = seg & ~last
-                np.maximum(s.acc_early, buf, out=s.acc_early, where=early[None, :])
-                np.maximum(s.acc_last, buf, out=s.acc_last, where=last[None, :])
-                s.n_early += early
-                s.n_last += last
+            if k in part_ks:                  # a part of the growth rule begins for some runs
+                at_l0 = s.l0 == k
+                early = at_l0 & (s.e0 < k)
+                s.acc_early[:, early] = s.acc_run[:, early]
+                restart = at_l0 | ((s.e0 == k) & (s.e0 < s.l0))
+                s.acc_run[:, restart] = 0.0
+            np.maximum(s.acc_run, buf, out=s.acc_run)
             # ---- divergence (simulator._bounded: x_k, u_c and the updated estimates)
-            ok = np.all(np.abs(np.concatenate([s.x, ucs, s.theta, s.kappa, s.D[None],
-                                               s.b[None]])) < BOUND_LIMIT, axis=0)
+            ok = (np.abs(np.concatenate([s.x, ucs, s.theta, s.kappa, s.D[None], s.b[None]]))
+                  < BOUND_LIMIT).all(axis=0)
             if k == N:
                 finish(ok, k, t, False)
                 finish(~ok, k, t, True)
@@ -577,17 +622,17 @@ def _run_group(scs: list, key: str, band: float) -> list[dict]:
             th_l, b_l = list(s.th_true), list(s.b_true)
             for sub in range(substeps):
                 ts = t + sub * h
-                k1 = _rows(plant_f(ts, *x, *u_l, *th_l, *b_l), R)
+                k1 = _rows(plant_f(ts, *x, *u_l, *th_l, *b_l), R, const_plant)
                 k2 = _rows(plant_f(ts + h / 2, *[x[i] + h / 2 * k1[i] for i in range(n)],
-                                   *u_l, *th_l, *b_l), R)
+                                   *u_l, *th_l, *b_l), R, const_plant)
                 k3 = _rows(plant_f(ts + h / 2, *[x[i] + h / 2 * k2[i] for i in range(n)],
-                                   *u_l, *th_l, *b_l), R)
+                                   *u_l, *th_l, *b_l), R, const_plant)
                 k4 = _rows(plant_f(ts + h, *[x[i] + h * k3[i] for i in range(n)],
-                                   *u_l, *th_l, *b_l), R)
+                                   *u_l, *th_l, *b_l), R, const_plant)
                 x = [x[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]) for i in range(n)]
             x_new = np.array(x)
             # a plant step that overflows: simulate stops at t_k on math's exception
-            ok &= np.all(np.isfinite(x_new), axis=0)
+            ok &= np.isfinite(x_new).all(axis=0)
             s.x = x_new
             t_prev = t
             if not ok.all():
@@ -609,9 +654,12 @@ def _row(s: _State, r: int, k: int, t: float, diverged: bool, N, dt, t_N, k25, F
     complete = (not diverged) and t >= duration - 1e-9
     finite_below = bool(s.acc_all[r] < BOUND_LIMIT)
     growing = []
-    checked = s.n_early[r] >= 20 and s.n_last[r] >= 20
+    e0, l0 = int(s.e0[r]), int(s.l0[r])
+    n_early = max(0, min(l0, k + 1) - e0)               # samples in [e0, l0) up to k
+    n_last = max(0, k + 1 - l0)                         # samples in [l0, k]
+    checked = n_early >= 20 and n_last >= 20
     if checked and not diverged:
-        hi_last, hi_early = s.acc_last[:, r], s.acc_early[:, r]
+        hi_last, hi_early = s.acc_run[:, r], s.acc_early[:, r]
         grow = hi_last > GROWTH_FACTOR * hi_early + GROWTH_FLOOR
         growing = [int(i) for i in np.nonzero(grow)[0]]
     bounded = finite_below and not diverged and not growing
@@ -667,8 +715,8 @@ def _row(s: _State, r: int, k: int, t: float, diverged: bool, N, dt, t_N, k25, F
         row["final_" + nm] = _f(v)
     samples = k + 1
     for j, law in enumerate(LAWS):
-        row[f"frozen_share_{law}"] = s.cnt[j, r] / samples
-        row[f"projected_share_{law}"] = s.cnt[4 + j, r] / samples
+        row[f"frozen_share_{law}"] = s.cnt[min(j, 1), r] / samples
+        row[f"projected_share_{law}"] = s.cnt[2 + j, r] / samples
     return row
 
 

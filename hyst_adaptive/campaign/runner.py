@@ -34,10 +34,14 @@ from hyst_adaptive.campaign.spec import CampaignSpec
 from hyst_adaptive.core.config import ConfigError, Scenario
 
 __all__ = ["CampaignError", "CampaignWriteError", "Batch", "plan_batches", "run_campaign",
-           "run_batch_task", "default_workers", "EXECUTORS", "CAMPAIGN_FILE", "PARTS_DIR",
+           "run_batch_task", "run_batches_task", "serial_units", "default_workers",
+           "EXECUTORS", "SERIAL_MERGE_ROWS", "CAMPAIGN_FILE", "PARTS_DIR",
            "RESULTS_FILE", "FORMAT_VERSION", "part_path", "load_campaign_file", "versions"]
 
 EXECUTORS = ("serial", "dask", "pool")
+#: the campaign's own process (serial) runs consecutive batches of one structure together, up to
+#: this many rows: the engine's per-sample cost is shared by more runs (docs/results.md)
+SERIAL_MERGE_ROWS = 1024
 #: connecting to a scheduler gives up after this long [s]
 CONNECT_TIMEOUT = 10.0
 
@@ -113,14 +117,42 @@ def plan_batches(spec: CampaignSpec, progress: Callable | None = None,
 def run_batch_task(batch_id: int, row_ids: list, scenarios: list, band: float):
     """The work of one batch: the rows' scenarios (dicts, rebuilt here in a worker; or the
     validated Scenario objects, in the campaign's own process) run by the engine."""
+    return run_batches_task([batch_id], [row_ids], scenarios, band)[0]
+
+
+def run_batches_task(batch_ids: list, row_ids: list, scenarios: list, band: float) -> list:
+    """Several batches of one structure run together by the engine (``scenarios``: all their
+    rows, in order; ``row_ids``: one list per batch); the result of each, as run_batch_task's.
+    A run's row does not depend on the runs beside it, so this only shares the per-sample cost
+    (docs/campaigns.md, "Execution")."""
     scs = [sc if isinstance(sc, Scenario) else Scenario.from_dict(sc) for sc in scenarios]
     t0 = time.perf_counter()
     rows = run_batch(scs, band)
     wall = time.perf_counter() - t0
-    for rid, r in zip(row_ids, rows):
-        r["row"] = rid
-        r["batch"] = batch_id
-    return batch_id, rows, wall, os.getpid()
+    out, a = [], 0
+    for bid, ids in zip(batch_ids, row_ids):
+        part = rows[a:a + len(ids)]
+        a += len(ids)
+        for rid, r in zip(ids, part):
+            r["row"] = rid
+            r["batch"] = bid
+        out.append((bid, part, wall, os.getpid()))
+    return out
+
+
+def serial_units(batches: list, max_rows: int = SERIAL_MERGE_ROWS) -> list:
+    """Consecutive batches of one structure grouped into units of at most ``max_rows`` rows (a
+    batch larger than that is a unit of its own): what the campaign's own process runs in one
+    engine call."""
+    units: list = []
+    for b in batches:
+        last = units[-1] if units else None
+        if (last is not None and last[-1].key == b.key
+                and sum(len(x.rows) for x in last) + len(b.rows) <= max_rows):
+            last.append(b)
+        else:
+            units.append([b])
+    return units
 
 
 # ----------------------------------------------------------------------------- files
@@ -352,28 +384,40 @@ def run_campaign(spec: CampaignSpec, out, workers: int | None = None,
         if todo:
             futs = []
             by_id = {b.id: b for b in todo}
-            for b in todo:
-                items = (b.scenarios if b.scenarios is not None
-                         else [spec.scenario_dict(rows[i]) for i in b.rows])
-                b.scenarios = None                    # the engine's copy is the only one
-                futs.append(submit(run_batch_task, b.id, b.rows, items, spec.band,
-                                   key=f"{spec.name}-{doc['digest']}-batch-{b.id}"))
+            # a worker takes one batch (the unit of retries); this process takes consecutive
+            # batches of one structure together, each still written as its own part
+            units = serial_units(todo) if executor == "serial" else [[b] for b in todo]
+            for unit in units:
+                items = []
+                for b in unit:
+                    items += (b.scenarios if b.scenarios is not None
+                              else [spec.scenario_dict(rows[i]) for i in b.rows])
+                    b.scenarios = None                # the engine's copy is the only one
+                if len(unit) == 1:
+                    b = unit[0]
+                    futs.append(submit(run_batch_task, b.id, b.rows, items, spec.band,
+                                       key=f"{spec.name}-{doc['digest']}-batch-{b.id}"))
+                else:
+                    futs.append(submit(run_batches_task, [b.id for b in unit],
+                                       [b.rows for b in unit], items, spec.band))
             finished = len(batches) - len(todo)
             for fut in completed(futs):
                 try:
-                    bid, brows, wall, pid = fut.result()
+                    res = fut.result()
                 except CampaignError:
                     raise
                 except Exception as exc:      # a batch failed in a worker (its traceback)
                     raise CampaignError(f"a batch failed: {type(exc).__name__}: {exc}") from exc
-                b = by_id[bid]
-                write_part(out, bid, axis_names, [rows[i] for i in b.rows], brows, axis_kinds)
-                batch_walls.append(wall)
-                pids.add(pid)
-                finished += 1
-                bar.update(len(b.rows), finished, len(batches))
-                if on_batch is not None:
-                    on_batch(bid)
+                for bid, brows, wall, pid in (res if isinstance(res, list) else [res]):
+                    b = by_id[bid]
+                    write_part(out, bid, axis_names, [rows[i] for i in b.rows], brows,
+                               axis_kinds)
+                    batch_walls.append(wall)
+                    pids.add(pid)
+                    finished += 1
+                    bar.update(len(b.rows), finished, len(batches))
+                    if on_batch is not None:
+                        on_batch(bid)
         run_s = time.perf_counter() - t_run
         table = combine_parts(out, [b.id for b in batches])
     except BaseException as exc:

@@ -1,16 +1,27 @@
 """Campaign measurements (docs/results.md, "Fault campaigns"); not a test, no assertions.
 
-  throughput  the batch engine's runs/s against simulate run by run in this process
-              (paper_stuck, 20 s runs, one batch of 256: the default batch size; target >= 20x)
-  throughput1024  the same with one batch of 1024 runs
+  throughput  the shipped campaign end to end against simulate run by run, in this process
+              (target >= 20x): every one of the 441 rows of config/campaign_paper.yaml (20 s
+              runs) through run_campaign --workers 1 (validation, batches, the engine with its
+              design compiled afresh, the parquet files), against building each row's scenario
+              and calling simulate on it, for all 441 rows; alternately, best of --repeats (2)
+  batch       one in-process engine batch of 256 rows of the paper grid (the default batch
+              size) against simulate on 3 of them (the per-batch number)
+  batch1024   the same with one batch of 1024 runs
   grid        wall time of the shipped 441-run paper grid (config/campaign_paper.yaml) with
               2 workers: dask LocalCluster against ProcessPoolExecutor, and 1 worker
               (target <= 60 s)
   rss         peak resident memory of a 10,000-run campaign in one process (target <= 1 GiB)
   equality    100 random rows of the two shipped campaigns, engine against simulate: the
               largest relative difference of any metric on bounded runs, verdict mismatches
+  chaotic     where equality ends: paper_stuck with K = 150 at dt = 5 ms and a boundary layer
+              eps = 0.05 (bounded but chattering) for the grid's 21 stuck values; engine against
+              simulate, and simulate against itself with x0 moved by 1e-15
 
-    PYTHONPATH=. .venv/bin/python bench/campaign.py [throughput grid rss equality]
+    PYTHONPATH=. .venv/bin/python bench/campaign.py [throughput batch ...] [--repeats N]
+
+Times are wall and this process's CPU time (every part is single-threaded but grid); on a
+shared machine the CPU time is what other jobs move least.
 """
 from __future__ import annotations
 
@@ -32,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 from hyst_adaptive.campaign.engine import row_from_simulation, run_batch  # noqa: E402
 from hyst_adaptive.campaign.runner import run_campaign  # noqa: E402
 from hyst_adaptive.campaign.spec import CampaignSpec, load_campaign  # noqa: E402
-from hyst_adaptive.core.config import load_scenario  # noqa: E402
+from hyst_adaptive.core.config import Scenario, load_scenario  # noqa: E402
 from hyst_adaptive.core.simulator import simulate  # noqa: E402
 
 CONFIG = ROOT / "config"
@@ -42,7 +53,7 @@ def load() -> str:
     return f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
 
 
-def throughput(batch: int = 256, reference_runs: int = 3, repeats: int = 3) -> dict:
+def batch(batch: int = 256, reference_runs: int = 3, repeats: int = 3) -> dict:
     """Best of ``repeats`` alternating measurements of each, in wall time and in this process's
     CPU time (both are single-threaded; CPU time is what other jobs on a shared machine move
     least)."""
@@ -69,10 +80,112 @@ def throughput(batch: int = 256, reference_runs: int = 3, repeats: int = 3) -> d
            "simulate_cpu_s_per_run": min(ref_c), "simulate_runs_per_s": 1 / ref,
            "ratio": (batch / eng) * ref, "ratio_cpu": (batch / min(eng_c)) * min(ref_c),
            "all_wall": {"engine": eng_w, "simulate": ref_w}, "load": load()}
-    print(f"throughput (best of {repeats}): engine {batch} runs in {eng:.1f} s = "
+    print(f"batch (best of {repeats}): engine {batch} runs in {eng:.1f} s = "
           f"{batch / eng:.2f} runs/s (CPU {min(eng_c):.1f} s); simulate {ref:.2f} s/run = "
           f"{1 / ref:.2f} runs/s (CPU {min(ref_c):.2f} s); ratio {out['ratio']:.1f}x wall, "
           f"{out['ratio_cpu']:.1f}x CPU ({out['load']})")
+    return out
+
+
+def _cpu_wall():
+    return time.perf_counter(), time.process_time()
+
+
+def throughput(repeats: int = 2) -> dict:
+    """The shipped paper campaign end to end, engine against the simulate loop, both over all
+    its rows in this process, alternately; best of ``repeats`` of each, wall and CPU."""
+    from hyst_adaptive.campaign import engine
+    spec = load_campaign(CONFIG / "campaign_paper.yaml")
+    rows = spec.rows()
+    eng_w, eng_c, ref_w, ref_c, rates = [], [], [], [], []
+    for rep in range(repeats):
+        engine._COMPILED.clear()                        # the design derived and compiled again
+        with tempfile.TemporaryDirectory() as tmp:
+            w0, c0 = _cpu_wall()
+            doc = run_campaign(spec, Path(tmp) / "c", workers=1, progress=False)
+            eng_w.append(time.perf_counter() - w0)
+            eng_c.append(time.process_time() - c0)
+        rates.append(doc["timing"]["runs_per_s"])
+        w0, c0 = _cpu_wall()
+        for i, values in enumerate(rows):
+            simulate(spec.row_scenario(values, i))
+        ref_w.append(time.perf_counter() - w0)
+        ref_c.append(time.process_time() - c0)
+        print(f"  repeat {rep + 1}: engine {eng_w[-1]:.1f} s wall, {eng_c[-1]:.1f} s CPU; "
+              f"simulate loop {ref_w[-1]:.1f} s wall, {ref_c[-1]:.1f} s CPU ({load()})",
+              flush=True)
+    n = len(rows)
+    ew, ec, rw, rc = min(eng_w), min(eng_c), min(ref_w), min(ref_c)
+    out = {"rows": n, "repeats": repeats, "engine_wall_s": ew, "engine_cpu_s": ec,
+           "simulate_wall_s": rw, "simulate_cpu_s": rc, "engine_runs_per_s": n / ew,
+           "simulate_runs_per_s": n / rw, "ratio_wall": rw / ew, "ratio_cpu": rc / ec,
+           "all": {"engine_wall": eng_w, "engine_cpu": eng_c, "simulate_wall": ref_w,
+                   "simulate_cpu": ref_c, "campaign_runs_per_s": rates}, "load": load()}
+    print(f"throughput, {n} rows end to end (best of {repeats}): engine {ew:.1f} s wall "
+          f"({n / ew:.1f} runs/s), {ec:.1f} s CPU; simulate loop {rw:.1f} s wall "
+          f"({n / rw:.2f} runs/s), {rc:.1f} s CPU; ratio {rw / ew:.1f}x wall, "
+          f"{rc / ec:.1f}x CPU ({out['load']})")
+    return out
+
+
+def _rel(a: dict, b: dict) -> dict:
+    """The relative difference of each number of two rows (0 where |a - b| <= 1e-12)."""
+    out = {}
+    for key, v in b.items():
+        if key == "batch_wall_s" or not isinstance(v, float) or not math.isfinite(v):
+            continue
+        d = abs(a[key] - v)
+        out[key] = d / max(abs(v), 1e-12) if d > 1e-12 else 0.0
+    return out
+
+
+#: the whole-run numbers of a row (the others are last-quarter, per-fault or share counts)
+WHOLE_RUN = ("rms_z1", "max_abs_z1", "tracking_max_abs_error", "tv_uc1_per_s", "tv_uc2_per_s")
+
+
+def chaotic(durations=(10.0, 20.0)) -> dict:
+    """Bounded rows whose numbers are not reproducible: K = 150 at dt = 5 ms with a boundary
+    layer eps = 0.05 on paper_stuck, for the 21 stuck values of the paper grid (fault at 2 s),
+    runs of 10 and 20 s; each row by the engine and by simulate, and by simulate again with
+    x0 + 1e-15. The largest relative difference over the bounded rows, of every number and of
+    the whole-run ones (WHOLE_RUN)."""
+    base = load_scenario(CONFIG / "paper_stuck.yaml").to_dict()
+    out = {"load": load()}
+    for duration in durations:
+        diffs = {"engine_vs_simulate": [], "simulate_vs_x0_moved": []}
+        mismatches, bounded = 0, 0
+        for u in np.linspace(-8.0, 8.0, 21):
+            d = json.loads(json.dumps(base))
+            d["simulation"].update(dt=0.005, duration=duration)
+            d["controller"]["K"] = [150.0]
+            d["controller"]["sign"]["epsilon"] = 0.05
+            d["faults"][0]["stuck"] = float(u)
+            sc = Scenario.from_dict(d)
+            d["plant"]["x0"] = [d["plant"]["x0"][0] + 1e-15]
+            moved = Scenario.from_dict(d)
+            got = run_batch([sc])[0]
+            want = row_from_simulation(simulate(sc))
+            again = row_from_simulation(simulate(moved))
+            mismatches += any(got[k] != want[k] for k in ("bounded", "tracks", "exit_status",
+                                                          "growing"))
+            if want["bounded"]:
+                bounded += 1
+                diffs["engine_vs_simulate"].append(_rel(got, want))
+                diffs["simulate_vs_x0_moved"].append(_rel(again, want))
+        res = {"rows": 21, "bounded": bounded, "verdict_mismatches": mismatches}
+        for what, ds in diffs.items():
+            every = max((max(dd.values()) for dd in ds), default=float("nan"))
+            whole = max((max(dd[k] for k in WHOLE_RUN) for dd in ds), default=float("nan"))
+            median = float(np.median([max(dd.values()) for dd in ds])) if ds else float("nan")
+            res[what] = {"max_any": every, "median_row_max_any": median, "max_whole_run": whole}
+        out[f"{duration:g}s"] = res
+        e, x = res["engine_vs_simulate"], res["simulate_vs_x0_moved"]
+        print(f"chaotic, {duration:g} s runs: {bounded} of 21 bounded, verdict mismatches "
+              f"engine/simulate {mismatches}; largest relative difference of any number "
+              f"(median of the rows' largest), of the whole-run numbers: engine vs simulate "
+              f"{e['max_any']:.1e} ({e['median_row_max_any']:.1e}), {e['max_whole_run']:.1e}; "
+              f"simulate vs simulate with x0 + 1e-15 {x['max_any']:.1e} "
+              f"({x['median_row_max_any']:.1e}), {x['max_whole_run']:.1e}", flush=True)
     return out
 
 
@@ -106,7 +219,7 @@ spec = CampaignSpec.from_dict({"name": "rss", "scenario": sys.argv[1] + "/config
     "set": {"simulation.duration": float(sys.argv[2])}})
 with tempfile.TemporaryDirectory() as tmp:
     t0 = time.perf_counter()
-    doc = run_campaign(spec, Path(tmp) / "c", progress=False)
+    doc = run_campaign(spec, Path(tmp) / "c", workers=1, progress=False)
     wall = time.perf_counter() - t0
 print(doc["table"].num_rows, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, wall)
 """
@@ -159,9 +272,19 @@ def equality(count: int = 100) -> dict:
 
 
 if __name__ == "__main__":
-    parts = sys.argv[1:] or ["throughput", "throughput1024", "grid", "rss", "equality"]
+    args = sys.argv[1:]
+    repeats = 2
+    if "--repeats" in args:
+        k = args.index("--repeats")
+        repeats = int(args[k + 1])
+        del args[k:k + 2]
+    parts = args or ["throughput", "batch", "batch1024", "grid", "rss", "equality", "chaotic"]
     results = {}
     for p in parts:
-        results[p] = (throughput(batch=1024, repeats=2) if p == "throughput1024"
-                      else globals()[p]())
+        if p == "throughput":
+            results[p] = throughput(repeats)
+        elif p == "batch1024":
+            results[p] = batch(batch=1024, repeats=2)
+        else:
+            results[p] = globals()[p]()
     print(json.dumps(results, indent=1, default=str))

@@ -617,6 +617,11 @@ def test_default_workers_are_the_local_cores(tmp_path, monkeypatch):
         return real("serial", 1, None, timeout)      # run here: the choice is what is tested
     monkeypatch.setattr(runner, "_executor_submit", spy)
     monkeypatch.setattr(runner, "default_workers", lambda: 3)
+    # a small campaign does not repay a worker's start-up: by default it runs here
+    doc = run_campaign(_spec(batch_size=1, set={"simulation.duration": 1.0}),
+                       tmp_path / "small", progress=False)
+    assert chosen[-1] == ("serial", 1) and doc["workers"] == 1
+    monkeypatch.setattr(runner, "SERIAL_MERGE_ROWS", 1)    # as if every run were a full group
     for k, (batch_size, want) in enumerate(((1, ("dask", 3)),       # 4 batches: 3 workers
                                             (2, ("dask", 2)),       # at most one per batch
                                             (4, ("serial", 1)))):   # one batch: this process

@@ -18,6 +18,7 @@ from __future__ import annotations
 import datetime as _dt
 import errno
 import json
+import math
 import os
 import platform
 import sys
@@ -303,8 +304,8 @@ def run_campaign(spec: CampaignSpec, out, workers: int | None = None,
                  on_batch: Callable | None = None) -> dict:
     """Run every row of ``spec`` into ``out``; returns the campaign.json document.
 
-    ``workers``: local worker processes, default one per local core (``default_workers``), at
-    most one per batch to run; with one, the campaign runs in this process (``serial``) unless
+    ``workers``: local worker processes, default one per local core (``default_workers``) but
+    no more than one per SERIAL_MERGE_ROWS runs, and at most one per batch to run; with one, the campaign runs in this process (``serial``) unless
     ``executor`` says otherwise. Every row is validated before anything is written: a refused
     spec leaves ``out`` as it was. campaign.json is written once the executor is up (a
     scheduler that cannot be reached leaves no campaign behind, so the same command can simply
@@ -313,7 +314,11 @@ def run_campaign(spec: CampaignSpec, out, workers: int | None = None,
     stream = stream or sys.stderr
     out = Path(out)
     if workers is None:
-        workers = default_workers()
+        # the local cores, each given at least one engine group's worth of runs: a worker costs
+        # a start-up and a design compile, which a smaller campaign does not repay (the
+        # 441-run paper grid: 5.6 s in this process, 10.6-12.5 s on two workers, 2026-12-16)
+        workers = max(1, min(default_workers(),
+                             math.ceil(spec.row_count() / SERIAL_MERGE_ROWS)))
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"--workers: must be an integer >= 1, got {workers!r}")
     if executor is not None and executor not in EXECUTORS:

@@ -160,7 +160,7 @@ def register(sub, add_command) -> None:
                    help="results directory: results.parquet, campaign.json, parts/, report.html")
     r.add_argument("--workers", type=int, default=None, metavar="N",
                    help="local worker processes (default: one per local core, at most one per "
-                        "batch; 1: the campaign's own process)")
+                        "1024 runs and one per batch; 1: the campaign's own process)")
     r.add_argument("--scheduler", metavar="ADDR",
                    help="run on a dask cluster: the scheduler's address, tcp://HOST:PORT")
     r.add_argument("--resume", action="store_true",

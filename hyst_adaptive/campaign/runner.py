@@ -8,21 +8,22 @@ a killed campaign keeps every finished batch and ``--resume`` runs only the othe
 lost with a dask worker is run again by the scheduler on another worker, and its rows are
 written once. Workers need only the package (no shared file system).
 
-Executors: ``serial`` (this process; ``--workers 1``), ``dask`` (an embedded
-``distributed.LocalCluster`` of worker processes, the default for ``--workers`` > 1), ``pool``
-(``concurrent.futures.ProcessPoolExecutor``), and a running dask scheduler (``--scheduler
-tcp://HOST:PORT``). docs/results.md has the measured comparison.
+Executors: ``serial`` (this process; ``--workers 1``, or a campaign of one batch), ``dask`` (an
+embedded ``distributed.LocalCluster`` of worker processes, the default: one per local core, at
+most one per batch), ``pool`` (``concurrent.futures.ProcessPoolExecutor``), and a running dask
+scheduler (``--scheduler tcp://HOST:PORT``). docs/results.md has the measured comparison.
 """
 from __future__ import annotations
 
 import datetime as _dt
 import errno
 import json
+import math
 import os
 import platform
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -34,10 +35,14 @@ from hyst_adaptive.campaign.spec import CampaignSpec
 from hyst_adaptive.core.config import ConfigError, Scenario
 
 __all__ = ["CampaignError", "CampaignWriteError", "Batch", "plan_batches", "run_campaign",
-           "run_batch_task", "EXECUTORS", "CAMPAIGN_FILE", "PARTS_DIR", "RESULTS_FILE",
-           "FORMAT_VERSION", "part_path", "load_campaign_file", "versions"]
+           "run_batch_task", "run_batches_task", "serial_units", "default_workers",
+           "EXECUTORS", "SERIAL_MERGE_ROWS", "CAMPAIGN_FILE", "PARTS_DIR",
+           "RESULTS_FILE", "FORMAT_VERSION", "part_path", "load_campaign_file", "versions"]
 
 EXECUTORS = ("serial", "dask", "pool")
+#: the campaign's own process (serial) runs consecutive batches of one structure together, up to
+#: this many rows: the engine's per-sample cost is shared by more runs (docs/results.md)
+SERIAL_MERGE_ROWS = 1024
 #: connecting to a scheduler gives up after this long [s]
 CONNECT_TIMEOUT = 10.0
 
@@ -47,6 +52,17 @@ class Batch:
     id: int
     rows: list          # row indices into spec.rows()
     key: str            # the structure key (engine.structure_key) shared by its rows
+    #: the rows' validated scenarios, kept for a run in this process (plan_batches)
+    scenarios: list | None = field(default=None, repr=False, compare=False)
+
+
+def default_workers() -> int:
+    """The default ``--workers``: the cores this process may run on (its CPU affinity where the
+    system has one, else ``os.cpu_count``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 def versions() -> dict:
@@ -63,18 +79,23 @@ def versions() -> dict:
     return out
 
 
-def plan_batches(spec: CampaignSpec, progress: Callable | None = None) -> tuple[list, list]:
+def plan_batches(spec: CampaignSpec, progress: Callable | None = None,
+                 keep_scenarios: bool = False) -> tuple[list, list]:
     """Every row validated (ConfigError naming the first refused row and field) and the rows
     grouped into batches of one structure, in row order, at most ``spec.batch_size`` each.
-    Returns (rows, batches)."""
+    Returns (rows, batches); ``keep_scenarios``: each batch keeps its rows' Scenario objects
+    (``Batch.scenarios``) for a run in this process."""
     rows = spec.rows()
     keys: dict[str, str] = {}
     groups: dict[str, list[int]] = {}
+    kept: dict[int, Scenario] = {}
     for i, values in enumerate(rows):
         sc = spec.row_scenario(values, i)
         key = structure_key(sc)
         key = keys.setdefault(key, key)
         groups.setdefault(key, []).append(i)
+        if keep_scenarios:
+            kept[i] = sc
         if progress is not None:
             progress(i + 1, len(rows))
     batches = []
@@ -89,19 +110,50 @@ def plan_batches(spec: CampaignSpec, progress: Callable | None = None) -> tuple[
             batches.append((idx[a], key, idx[a:b]))
             a = b
     batches.sort(key=lambda b: b[0])
-    return rows, [Batch(id=k, rows=b[2], key=b[1]) for k, b in enumerate(batches)]
+    return rows, [Batch(id=k, rows=b[2], key=b[1],
+                        scenarios=[kept[i] for i in b[2]] if keep_scenarios else None)
+                  for k, b in enumerate(batches)]
 
 
-def run_batch_task(batch_id: int, row_ids: list, scenario_dicts: list, band: float):
-    """The work of one batch, in a worker: the rows' scenarios rebuilt and run by the engine."""
-    scs = [Scenario.from_dict(d) for d in scenario_dicts]
+def run_batch_task(batch_id: int, row_ids: list, scenarios: list, band: float):
+    """The work of one batch: the rows' scenarios (dicts, rebuilt here in a worker; or the
+    validated Scenario objects, in the campaign's own process) run by the engine."""
+    return run_batches_task([batch_id], [row_ids], scenarios, band)[0]
+
+
+def run_batches_task(batch_ids: list, row_ids: list, scenarios: list, band: float) -> list:
+    """Several batches of one structure run together by the engine (``scenarios``: all their
+    rows, in order; ``row_ids``: one list per batch); the result of each, as run_batch_task's.
+    A run's row does not depend on the runs beside it, so this only shares the per-sample cost
+    (docs/campaigns.md, "Execution")."""
+    scs = [sc if isinstance(sc, Scenario) else Scenario.from_dict(sc) for sc in scenarios]
     t0 = time.perf_counter()
     rows = run_batch(scs, band)
     wall = time.perf_counter() - t0
-    for rid, r in zip(row_ids, rows):
-        r["row"] = rid
-        r["batch"] = batch_id
-    return batch_id, rows, wall, os.getpid()
+    out, a = [], 0
+    for bid, ids in zip(batch_ids, row_ids):
+        part = rows[a:a + len(ids)]
+        a += len(ids)
+        for rid, r in zip(ids, part):
+            r["row"] = rid
+            r["batch"] = bid
+        out.append((bid, part, wall, os.getpid()))
+    return out
+
+
+def serial_units(batches: list, max_rows: int = SERIAL_MERGE_ROWS) -> list:
+    """Consecutive batches of one structure grouped into units of at most ``max_rows`` rows (a
+    batch larger than that is a unit of its own): what the campaign's own process runs in one
+    engine call."""
+    units: list = []
+    for b in batches:
+        last = units[-1] if units else None
+        if (last is not None and last[-1].key == b.key
+                and sum(len(x.rows) for x in last) + len(b.rows) <= max_rows):
+            last.append(b)
+        else:
+            units.append([b])
+    return units
 
 
 # ----------------------------------------------------------------------------- files
@@ -143,12 +195,13 @@ def load_campaign_file(out: Path) -> dict:
     return doc
 
 
-def write_part(out: Path, batch_id: int, axis_names: list, axis_rows: list, rows: list) -> Path:
+def write_part(out: Path, batch_id: int, axis_names: list, axis_rows: list, rows: list,
+               axis_kinds: dict | None = None) -> Path:
     """One batch's rows as a parquet part file, atomically (temporary name, then rename)."""
     import pyarrow.parquet as pq
     path = part_path(out, batch_id)
     tmp = path.with_name("." + path.name + ".tmp")
-    table = rows_table(axis_names, axis_rows, rows)
+    table = rows_table(axis_names, axis_rows, rows, axis_kinds)
     try:
         pq.write_table(table, tmp)
         os.replace(tmp, path)
@@ -244,20 +297,31 @@ def _executor_submit(executor: str, workers: int, scheduler: str | None,
     return (lambda fn, *args, key=None: _Done(fn, args)), iter, lambda: None
 
 
-def run_campaign(spec: CampaignSpec, out, workers: int = 1, scheduler: str | None = None,
-                 resume: bool = False, executor: str | None = None, progress: bool = True,
+def run_campaign(spec: CampaignSpec, out, workers: int | None = None,
+                 scheduler: str | None = None, resume: bool = False,
+                 executor: str | None = None, progress: bool = True,
                  connect_timeout: float = CONNECT_TIMEOUT, stream=None,
                  on_batch: Callable | None = None) -> dict:
     """Run every row of ``spec`` into ``out``; returns the campaign.json document.
 
+    ``workers``: local worker processes, default one per local core (``default_workers``) but
+    no more than one per SERIAL_MERGE_ROWS runs, and at most one per batch to run; with one, the campaign runs in this process (``serial``) unless
+    ``executor`` says otherwise. Every row is validated before anything is written: a refused
+    spec leaves ``out`` as it was. campaign.json is written once the executor is up (a
+    scheduler that cannot be reached leaves no campaign behind, so the same command can simply
+    be run again); a campaign that stops on an error is marked ``failed``.
     ``on_batch(batch_id)`` is called after each part file is written (tests)."""
     stream = stream or sys.stderr
     out = Path(out)
+    if workers is None:
+        # the local cores, each given at least one engine group's worth of runs: a worker costs
+        # a start-up and a design compile, which a smaller campaign does not repay (the
+        # 441-run paper grid: 5.6 s in this process, 10.6-12.5 s on two workers, 2026-12-16)
+        workers = max(1, min(default_workers(),
+                             math.ceil(spec.row_count() / SERIAL_MERGE_ROWS)))
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"--workers: must be an integer >= 1, got {workers!r}")
-    if executor is None:
-        executor = "serial" if workers == 1 and scheduler is None else "dask"
-    if executor not in EXECUTORS:
+    if executor is not None and executor not in EXECUTORS:
         raise ConfigError(f"--executor: must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     t_start = time.perf_counter()
     started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
@@ -275,16 +339,21 @@ def run_campaign(spec: CampaignSpec, out, workers: int = 1, scheduler: str | Non
         raise ConfigError(f"--resume: {out} holds no {CAMPAIGN_FILE} (not a campaign directory)")
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out: {out} exists and is not a directory")
-    try:
-        (out / PARTS_DIR).mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out: cannot create {out / PARTS_DIR}: {exc.strerror}") from None
     if progress:
         stream.write(f"campaign {spec.name}: {spec.row_count()} runs; validating every row\n")
     t_val = time.perf_counter()
-    rows, batches = plan_batches(spec)
+    # the validated scenarios are kept for a run in this process (no second validation)
+    in_process = executor == "serial" or (executor is None and scheduler is None
+                                          and workers == 1)
+    rows, batches = plan_batches(spec, keep_scenarios=in_process)
     validate_s = time.perf_counter() - t_val
+    todo = [b for b in batches if not part_path(out, b.id).exists()]
+    if scheduler is None:
+        workers = max(1, min(workers, len(todo)))      # no idle worker processes
+    if executor is None:
+        executor = "serial" if workers == 1 and scheduler is None else "dask"
     axis_names = [a.name for a in spec.axes]
+    axis_kinds = {a.name: a.kind for a in spec.axes}
     doc = {"format": FORMAT_VERSION, "name": spec.name, "digest": spec.digest(),
            "spec": spec.to_dict(), "rows": len(rows), "batch_size": spec.batch_size,
            "batches": [{"id": b.id, "rows": b.rows} for b in batches],
@@ -293,54 +362,81 @@ def run_campaign(spec: CampaignSpec, out, workers: int = 1, scheduler: str | Non
            "scheduler": scheduler, "status": "running", "started": started,
            "timing": dict((prior or {}).get("timing") or {})}
     doc["timing"]["validate_s"] = validate_s
-    _write_json(out / CAMPAIGN_FILE, doc)
-    todo = [b for b in batches if not part_path(out, b.id).exists()]
     done_runs = sum(len(b.rows) for b in batches) - sum(len(b.rows) for b in todo)
-    if progress:
-        stream.write(f"  {len(batches)} batches of up to {spec.batch_size} runs"
-                     + (f", {len(batches) - len(todo)} already done" if prior else "")
-                     + f"; executor {doc['executor']}"
-                     + (f" ({workers} workers)" if doc["executor"] != "serial" else "") + "\n")
-    bar = _Progress(len(rows), done_runs, stream, progress)
-    t_run = time.perf_counter()
+    # the executor first: a scheduler that cannot be reached (CampaignError) leaves no
+    # directory and no campaign.json behind (and an earlier campaign.json as it was)
+    submit, completed, close = (_executor_submit(executor, workers, scheduler,
+                                                 connect_timeout) if todo
+                                else (None, None, lambda: None))
     batch_walls, pids = [], set()
-    if todo:
-        submit, completed, close = _executor_submit(executor, workers, scheduler,
-                                                    connect_timeout)
+    wrote_doc = False
+    try:
         try:
+            (out / PARTS_DIR).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out: cannot create {out / PARTS_DIR}: {exc.strerror}"
+                              ) from None
+        _write_json(out / CAMPAIGN_FILE, doc)
+        wrote_doc = True
+        if progress:
+            stream.write(f"  {len(batches)} batches of up to {spec.batch_size} runs"
+                         + (f", {len(batches) - len(todo)} already done" if prior else "")
+                         + f"; executor {doc['executor']}"
+                         + (f" ({workers} workers)" if doc["executor"] != "serial" else "")
+                         + "\n")
+        bar = _Progress(len(rows), done_runs, stream, progress)
+        t_run = time.perf_counter()
+        if todo:
             futs = []
             by_id = {b.id: b for b in todo}
-            for b in todo:
-                dicts = [spec.scenario_dict(rows[i]) for i in b.rows]
-                futs.append(submit(run_batch_task, b.id, b.rows, dicts, spec.band,
-                                   key=f"{spec.name}-{doc['digest']}-batch-{b.id}"))
+            # a worker takes one batch (the unit of retries); this process takes consecutive
+            # batches of one structure together, each still written as its own part
+            units = serial_units(todo) if executor == "serial" else [[b] for b in todo]
+            for unit in units:
+                items = []
+                for b in unit:
+                    items += (b.scenarios if b.scenarios is not None
+                              else [spec.scenario_dict(rows[i]) for i in b.rows])
+                    b.scenarios = None                # the engine's copy is the only one
+                if len(unit) == 1:
+                    b = unit[0]
+                    futs.append(submit(run_batch_task, b.id, b.rows, items, spec.band,
+                                       key=f"{spec.name}-{doc['digest']}-batch-{b.id}"))
+                else:
+                    futs.append(submit(run_batches_task, [b.id for b in unit],
+                                       [b.rows for b in unit], items, spec.band))
             finished = len(batches) - len(todo)
             for fut in completed(futs):
                 try:
-                    bid, brows, wall, pid = fut.result()
+                    res = fut.result()
                 except CampaignError:
                     raise
                 except Exception as exc:      # a batch failed in a worker (its traceback)
                     raise CampaignError(f"a batch failed: {type(exc).__name__}: {exc}") from exc
-                b = by_id[bid]
-                write_part(out, bid, axis_names, [rows[i] for i in b.rows], brows)
-                batch_walls.append(wall)
-                pids.add(pid)
-                finished += 1
-                bar.update(len(b.rows), finished, len(batches))
-                if on_batch is not None:
-                    on_batch(bid)
-        except CampaignWriteError:
+                for bid, brows, wall, pid in (res if isinstance(res, list) else [res]):
+                    b = by_id[bid]
+                    write_part(out, bid, axis_names, [rows[i] for i in b.rows], brows,
+                               axis_kinds)
+                    batch_walls.append(wall)
+                    pids.add(pid)
+                    finished += 1
+                    bar.update(len(b.rows), finished, len(batches))
+                    if on_batch is not None:
+                        on_batch(bid)
+        run_s = time.perf_counter() - t_run
+        table = combine_parts(out, [b.id for b in batches])
+    except BaseException as exc:
+        if wrote_doc:
             doc["status"] = "failed"
+            doc["error"] = (f"{type(exc).__name__}: {exc}" if not isinstance(
+                exc, KeyboardInterrupt) else "interrupted")
             try:
                 _write_json(out / CAMPAIGN_FILE, doc)
             except CampaignWriteError:
                 pass
-            raise
-        finally:
-            close()
-    run_s = time.perf_counter() - t_run
-    table = combine_parts(out, [b.id for b in batches])
+        raise
+    finally:
+        close()
     doc["status"] = "complete"
     doc["finished"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     ran = sum(len(b.rows) for b in todo)

@@ -24,6 +24,7 @@ work). The plant counts missed periods, outputs not back by its next tick, and t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
@@ -159,6 +160,31 @@ def make_nodes(role: str, m: int, context, steps: int, forward: bool = False):
     return nodes
 
 
+@contextlib.contextmanager
+def _chain(m: int, processes: bool, forward: bool = False):
+    """(context, children, served roles): with ``processes`` one process per served role (this
+    one is the plant), and this process's own rclpy context; both ended on the way out."""
+    import rclpy
+    from rclpy.context import Context
+    children = []
+    served = roles(m)[:-1]
+    if processes:
+        for role in served:
+            children.append(subprocess.Popen(
+                [sys.executable, __file__, "--serve", role, "--m", str(m)]
+                + (["--forward"] if forward else []), stdin=subprocess.DEVNULL))
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx, children, served
+    finally:
+        rclpy.try_shutdown(context=ctx)
+        for p in children:
+            p.terminate()
+        for p in children:
+            p.wait(timeout=10)
+
+
 def run(steps: int, m: int, processes: bool, timeout: float = 120.0) -> float:
     """Steps per second of the bare chain (composed in this process, or one process per role
     with this one the plant)."""
@@ -168,20 +194,9 @@ def run(steps: int, m: int, processes: bool, timeout: float = 120.0) -> float:
 def run_measured(steps: int, m: int, processes: bool, timeout: float = 120.0) -> dict:
     """``steps_per_s`` and ``cpu_s``: CPU seconds of each process over the steps, by role
     (``plant`` is this process; composed: ``composed``), read from /proc as the launcher does."""
-    import rclpy
-
     from hyst_adaptive.stack.launcher import cpu_seconds
-    from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
-    children = []
-    served = roles(m)[:-1]
-    if processes:
-        for role in served:
-            children.append(subprocess.Popen([sys.executable, __file__, "--serve", role,
-                                              "--m", str(m)], stdin=subprocess.DEVNULL))
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
+    with _chain(m, processes) as (ctx, children, served):
         nodes = make_nodes("plant" if processes else "all", m, ctx, steps)
         ex = EventsExecutor(context=ctx)
         for n in nodes:
@@ -218,12 +233,6 @@ def run_measured(steps: int, m: int, processes: bool, timeout: float = 120.0) ->
             raise RuntimeError(f"bare chain stalled at step {state['k']}")
         return {"steps_per_s": state["k"] / (state["t1"] - state["t0"]), "steps": state["k"],
                 "cpu_s": cpu}
-    finally:
-        rclpy.try_shutdown(context=ctx)
-        for p in children:
-            p.terminate()
-        for p in children:
-            p.wait(timeout=10)
 
 
 def _rt_plant(m: int, context, rate: float, ticks: int):
@@ -315,21 +324,9 @@ def run_realtime(rate: float, duration: float, m: int, processes: bool,
                  timeout: float = 120.0) -> dict:
     """The realtime floor: ``rt_report`` of ``duration`` s at ``rate`` Hz, with ``cpu_s`` by
     role and ``cores`` (all processes' CPU seconds over the wall time of the ticks)."""
-    import rclpy
-
     from hyst_adaptive.stack.launcher import cpu_seconds
-    from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
-    children = []
-    served = roles(m)[:-1]
-    if processes:
-        for role in served:
-            children.append(subprocess.Popen([sys.executable, __file__, "--serve", role,
-                                              "--m", str(m), "--forward"],
-                                             stdin=subprocess.DEVNULL))
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
+    with _chain(m, processes, forward=True) as (ctx, children, served):
         nodes = [] if processes else make_nodes(roles(m)[:-1], m, ctx, 0, forward=True)
         plant = _rt_plant(m, ctx, rate, int(round(duration * rate)) + 1)
         nodes.append(plant)
@@ -367,12 +364,6 @@ def run_realtime(rate: float, duration: float, m: int, processes: bool,
         out = rt_report(plant.bare_rt["sent"], plant.bare_rt["back"], 1.0 / rate)
         out.update(cpu_s=cpu, cores=sum(cpu.values()) / wall)
         return out
-    finally:
-        rclpy.try_shutdown(context=ctx)
-        for p in children:
-            p.terminate()
-        for p in children:
-            p.wait(timeout=10)
 
 
 def serve(role: str, m: int, forward: bool = False) -> None:

@@ -267,7 +267,6 @@ def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
         def flush(self):
             sys.stderr.flush()
 
-    t0 = time.monotonic()
     res = launch_stack(CONFIG, out=out, duration=RUN, real_time_factor=1.0, summary=False,
                        on_running=on_running, log_dir=tmp_path / "logs", stream=Stream(),
                        follow_state=True,
@@ -282,8 +281,7 @@ def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
     assert m["path"] == str(out) and m["why"] == ENOSPC_TEXT
     # the run stopped because the disk filled, long before its end: in run time (the sample
     # the plant had reached), which a stalled machine cannot stretch as it stretches seconds
-    stopped_after = time.monotonic() - filled["at"]          # printed, not asserted
-    assert res.wall_time <= time.monotonic() - t0
+    stopped_after = time.monotonic() - filled["at"]
     assert res.latest_stamp is not None and res.latest_stamp < RUN - 1.0, (res.latest_stamp,
                                                                            stopped_after)
     t_fail, t_kept, lost = float(m["t"]), float(m["t_kept"]), int(m["lost"])

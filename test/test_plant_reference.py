@@ -245,3 +245,49 @@ def test_step_does_not_change_its_arguments_and_returns_floats():
     assert len(out) == 3 and all(type(v) is float for v in out)
     f = p.f(0.0, x, u)
     assert f.dtype == np.float64 and f.shape == (3,)
+
+
+# ----------------------------------------------------------------------------- outputs that change mid-period
+@pytest.mark.parametrize("name", list(PLANTS))
+def test_advance_applies_each_output_from_its_change_time(name):
+    """advance(t0, t1, x, u, changes): u holds from t0 and each (t_c, i, u_i) replaces output i
+    from t_c on. Against scipy (DOP853, rtol 1e-12) on the hand-written eq. (1) from breakpoint to
+    breakpoint, with RK4 steps of at most 1e-4 s (error ~1e-14, atol 1e-11); the outputs in force
+    at t1 are returned; a change at t1 itself holds from t1 (returned, not integrated)."""
+    p = plant(name)
+    x0 = list(PLANTS[name]["x0"])
+    t0, t1 = 0.4, 0.4 + 0.006
+    u0 = [0.5, -0.2]
+    changes = [(0.4013, 0, 1.5), (0.4021, 1, 2.0), (0.4021, 0, -1.0), (0.4047, 1, 0.3),
+               (t1, 0, 7.0)]
+    edges = [t0, 0.4013, 0.4021, 0.4047, t1]
+    held = [[0.5, -0.2], [1.5, -0.2], [-1.0, 2.0], [-1.0, 0.3]]
+    x = x0
+    for a, b, u in zip(edges[:-1], edges[1:], held):
+        sol = solve_ivp(lambda t, y: rhs_by_hand(name, t, y, u), (a, b), x, method="DOP853",
+                        rtol=1e-12, atol=1e-13)
+        x = list(sol.y[:, -1])
+    got, u_end = p.advance(t0, t1, x0, u0, changes, max_step=1e-4)
+    np.testing.assert_allclose(got, x, rtol=0, atol=1e-11)
+    assert u_end == [7.0, 0.3] and u0 == [0.5, -0.2]
+
+
+@pytest.mark.parametrize("max_step, steps", [(None, 1), (0.01, 1), (0.0025, 4), (0.003, 4),
+                                             (0.004, 3), (0.02, 1)])
+def test_advance_takes_the_fewest_rk4_steps_of_at_most_max_step(max_step, steps):
+    """With no change, advance over dt is step(t0, x, u, dt, s) to the last bit, with
+    s = ceil(dt / max_step) (dt / max_step = 4 in floats counts as 4, not 5), s = 1 without
+    max_step; changes before t0 hold from t0, changes after t1 from t1 (they are returned)."""
+    p = plant("n3")
+    x0, u = list(N3["x0"]), [1.0, -0.5]
+    dt, t0 = 0.01, 1.3
+    want = p.step(t0, x0, u, (t0 + dt) - t0, steps)      # the span advance sees, in floats
+    got, u_end = p.advance(t0, t0 + dt, x0, u, (), max_step=max_step)
+    np.testing.assert_array_equal(got, want)
+    assert u_end == u
+    early = p.advance(t0, t0 + dt, x0, [0.0, 0.0], [(t0 - 1.0, 0, 1.0), (t0 - 0.5, 1, -0.5)],
+                      max_step=max_step)
+    np.testing.assert_array_equal(early[0], want)
+    late = p.advance(t0, t0 + dt, x0, u, [(t0 + 5.0, 1, 9.0)], max_step=max_step)
+    np.testing.assert_array_equal(late[0], want)
+    assert late[1] == [1.0, 9.0]

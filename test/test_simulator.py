@@ -345,3 +345,129 @@ def test_projection_flag_is_recorded_per_sample():
     assert np.all(b_hat[1:][res.projection[:-1]] == hi)
     inside = (np.diff(b_hat) > 0) & (b_hat[1:] < hi)   # moved and stayed below the bound
     assert inside.sum() >= 10 and not np.any(res.projection[:-1][inside])
+
+
+# ----------------------------------------------------------------------------- the timed twin
+def _twin_scenario(duration=0.06, faults=({"actuator": 2, "time": 0.0325, "stuck": 4.5},)):
+    """The paper plant with no dead zone and a fixed boundary layer (widen_layer off), so the
+    law and the update laws have closed forms at n = 1."""
+    d = _paper_dict(robust={"dead_zone": 0.0, "kappa_bounds": None, "theta_bounds": None,
+                            "D_max": None},
+                    delay={"predictor": False, "widen_layer": False, "freeze_when_late": False})
+    d["faults"] = list(faults)
+    d["simulation"] = {"dt": 0.001, "duration": duration}
+    return Scenario.from_dict(d)
+
+
+def _twin_timing(sc):
+    """Jittered ticks with one 15 dt gap (the update's h is capped at 10 dt), per-actuator delays
+    below and above dt (an output overtaken by the next one), and one lost output."""
+    from hyst_adaptive.core.timing import LoopTiming
+    dt = sc.simulation.dt
+    K = sc.simulation.steps + 1
+    ticks = np.arange(K) * dt + 1e-4 * np.sin(np.arange(K))
+    ticks[40:] += 15 * dt
+    delays = np.empty((K, sc.m))
+    delays[:, 0] = 3e-4 + 2e-4 * np.cos(np.arange(K))
+    delays[:, 1] = 6e-4
+    delays[7, 1] = 2.5e-3          # arrives after the outputs of samples 8 and 9
+    delays[20, 0] = np.nan         # never applied
+    return ticks, delays, LoopTiming.recorded(ticks, delays)
+
+
+def test_the_timed_twin_against_independent_references():
+    """_simulate_timed (loop timing given): the plant sees each actuator output from its arrival
+    t_k + d_ki (integrated here by scipy between every tick and arrival, rtol 1e-10, from the
+    resting outputs v0 = 0); z, r at the tick; the law (23)/(27) at n = 1 written out; theta_hat,
+    D_hat advanced by h = t_k - t_{k-1} (dt at k = 0, at most 10 dt) by forward Euler of (28);
+    the stuck fault from the first tick >= t_f; one event for it, stamped with that tick."""
+    from scipy.integrate import solve_ivp
+    from hyst_adaptive.core.plant import StrictFeedbackPlant
+    sc = _twin_scenario()
+    ticks, delays, timing = _twin_timing(sc)
+    res = simulate(sc, timing=timing)
+    K = len(ticks)
+    assert res.diverged_at is None and res.samples == K
+    np.testing.assert_array_equal(res.t, ticks)
+    # reference and tracking error at the tick (y_r = sin t, n = 1: z_1 = x_1 - y_r)
+    np.testing.assert_allclose(res.r, np.c_[np.sin(ticks), np.cos(ticks)], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(res.z[:, 0], res.x[:, 0] - np.sin(ticks), rtol=0, atol=1e-15)
+    # the law at each tick with the estimates before its update
+    names = res.estimate_names
+    th, k1, k21, k22, D, b = (res.estimates[:, names.index(nm)] for nm in
+                              ("theta_hat_1", "kappa_hat_1", "kappa_hat_2_1", "kappa_hat_2_2",
+                               "D_hat", "b_hat"))
+    x = res.x[:, 0]
+    z = res.z[:, 0]
+    phi = np.tanh(x / 2)                             # (1 - e^-x) / (1 + e^-x)
+    b1, b2 = 1.9 + 0.1 * np.sin(x), 2.0 + 0 * x
+    beta = (b1 ** 2 + b2 ** 2) / 2
+    alpha = (-z - th * phi + np.cos(ticks)
+             - np.tanh(z / 0.02) * (D + b * beta + 8 + 0.38 * np.sin(x)))
+    np.testing.assert_allclose(res.alpha, alpha, rtol=1e-12, atol=1e-12)
+    ko = k1 * alpha + k21 * b1 + k22 * b2
+    np.testing.assert_allclose(res.uc, np.c_[ko / b1, ko / b2], rtol=1e-12, atol=1e-12)
+    # forward Euler of theta_hat' = Gamma phi z_1 and D_hat' = eta_d |z_1| over h
+    h = np.minimum(np.diff(ticks, prepend=ticks[0] - 0.001), 0.01)
+    assert h[40] == 0.01 and h[0] == 0.001
+    np.testing.assert_allclose(np.diff(th), (h * 0.1 * phi * z)[:-1], rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(np.diff(D), (h * 0.1 * np.abs(z))[:-1], rtol=1e-10, atol=1e-15)
+    # the fault: from the first tick >= 0.0325 on, actuator 2 outputs 4.5 (t_f is off the grid,
+    # and no tick lies between it and the grid time 0.033 of its activation step)
+    kf = int(np.argmax(ticks >= 0.0325))
+    assert ticks[kf - 1] < 0.0325 and 0.033 <= ticks[kf]
+    assert np.all(res.u[kf:, 1] == 4.5) and not np.any(res.u[:kf, 1] == 4.5)
+    assert [(e["actuator"], e["kind"], e["t"], e["step"]) for e in res.events] == \
+        [(2, "stuck", ticks[kf], kf)]
+    # the plant: each output u_k from t_k + d_k on (a lost one never), integrated by scipy
+    arrivals = sorted((ticks[k] + delays[k, i], k, i) for k in range(K) for i in range(sc.m)
+                      if np.isfinite(delays[k, i]))
+    plant = StrictFeedbackPlant(sc.plant)
+    u = [0.0, 0.0]
+    xs = [0.5]
+    t = 0.0
+    got = [xs[0]]
+    j = 0
+    for k in range(1, K):
+        while True:
+            nxt = arrivals[j][0] if j < len(arrivals) else np.inf
+            end = min(nxt, ticks[k])
+            if end > t:
+                uu = list(u)
+                xs = solve_ivp(lambda tt, y: plant.f(tt, y, uu), (t, end), xs, rtol=1e-12,
+                               atol=1e-14).y[:, -1]
+                t = end
+            if nxt <= ticks[k]:
+                _, ka, i = arrivals[j]
+                u[i] = res.u[ka, i]
+                j += 1
+            else:
+                break
+        got.append(xs[0])
+    np.testing.assert_allclose(x, got, rtol=1e-10, atol=1e-12)
+
+
+def test_the_timed_twin_reports_progress_and_divergence():
+    """With a loop timing too: progress every 1024 samples and (last, K - 1); a run-away law
+    stops at the sample where it left the bounds, reported in diverged_at."""
+    from hyst_adaptive.core.timing import LoopTiming
+    sc = _twin_scenario(duration=2.1, faults=())
+    calls = []
+    res = simulate(sc, timing=LoopTiming.constant(2e-4),
+                   progress=lambda k, n: calls.append((k, n)), progress_every=0.0)
+    assert calls == [(0, 2100), (1024, 2100), (2048, 2100), (2100, 2100)]
+    assert res.diverged_at is None and res.samples == 2101
+    calls.clear()
+    simulate(sc.replace(duration=0.2), timing=LoopTiming.constant(2e-4),
+             progress=lambda k, n: calls.append((k, n)), progress_every=1e9)
+    assert calls == [(200, 200)]
+    d = _paper_dict(K=[1e4], sign={"mode": "sign", "epsilon": 0.02})
+    d["simulation"] = {"dt": 0.01, "duration": 5.0}
+    bad = simulate(Scenario.from_dict(d), timing=LoopTiming.constant(1e-3))
+    assert bad.diverged_at is not None and bad.samples < 501
+    assert bad.t[-1] == bad.diverged_at
+    for arr in (bad.x[:-1], bad.uc[:-1], bad.estimates[:-1]):
+        assert np.all(np.abs(arr) < DIVERGENCE_LIMIT)
+    assert not (np.all(np.abs(bad.x[-1]) < DIVERGENCE_LIMIT)
+                and np.all(np.abs(bad.uc[-1]) < DIVERGENCE_LIMIT)
+                and np.all(np.abs(bad.estimates[-1]) < DIVERGENCE_LIMIT))

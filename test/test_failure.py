@@ -204,3 +204,69 @@ def test_faultplan_entry_in_force_and_repair():
     assert plan.active(2, step=30) == again
     realtime = FaultPlan(2, 0.1, [Fault.loss(1, 1.04, 0.5)], grid=False)
     assert realtime.entries[0].time == 1.04 and realtime.entries[0].step == 11
+
+
+def test_faultplan_repair_edges_and_event_counts():
+    """A repair at R ends the failure at R: active for t < R - 1e-9, not from R - 1e-9 on
+    (within the activation tolerance a time counts as R); the /faults/events count includes a
+    failure from its step and a repair from its repair step on; an entry is found behind entries
+    of other actuators."""
+    plan = FaultPlan(3, 0.1, [Fault.loss(1, 0.5, 0.5), Fault.stuck(2, 1.0, 4.5)])
+    assert plan.active(2, step=10).actuator == 2 and plan.active(2, time=1.0).actuator == 2
+    assert plan.active(1, step=10).actuator == 1 and plan.active(3, step=10) is None
+    assert plan.generation == 2
+    rep = plan.repair(2, now=2.0)
+    assert plan.generation == 3
+    e = plan.entries[1]
+    assert e is rep and rep.repaired and not plan.entries[0].repaired
+    assert e.active_at_time(2.0 - 2e-9) and e.active_at_time(1.5)
+    assert not e.active_at_time(2.0 - 1e-9) and not e.active_at_time(2.0 - 0.5e-9)
+    assert not e.active_at_time(2.0) and not e.active_at_time(0.99)
+    assert e.active_at_time(1.0 - 0.5e-9)                            # due within the tolerance
+    assert [plan.events_up_to(k) for k in (4, 5, 9, 10, 19, 20, 100)] == [0, 1, 1, 2, 2, 3, 3]
+    assert rep.repair_event() == {"t": 2.0, "step": 20, "actuator": 2, "kind": "repair",
+                                  "value": 1.0, "rho": 1.0, "u_stuck": 0.0, "source": "service",
+                                  "requested_time": 2.0}
+    assert plan.entries[0].event() == {"t": 0.5, "step": 5, "actuator": 1, "kind": "loss",
+                                       "value": 0.5, "rho": 0.5, "u_stuck": 0.0,
+                                       "source": "schedule", "requested_time": 0.5}
+
+
+def test_faultplan_off_the_grid_in_real_time():
+    """grid=False (realtime): an entry takes effect, and is repaired, at the requested time
+    itself; its steps are still the activation samples (first t_k >= t)."""
+    plan = FaultPlan(2, 0.1, [Fault.stuck(2, 1.04, 4.5)], grid=False)
+    e = plan.entries[0]
+    assert (e.step, e.time, e.requested_time) == (11, 1.04, 1.04)
+    assert not e.due_by(1.04 - 2e-9) and e.due_by(1.04 - 0.5e-9) and e.due_by(1.05)
+    rep = plan.repair(2, now=2.07)
+    assert (rep.repaired_step, rep.repaired_time) == (21, 2.07)
+    assert rep.active_at_time(2.069) and not rep.active_at_time(2.07)
+    assert rep.repair_event()["t"] == 2.07 and rep.repair_event()["step"] == 21
+    grid = FaultPlan(2, 0.1, [Fault.stuck(2, 1.04, 4.5)])
+    rep = grid.repair(2, now=2.07)
+    assert (rep.repaired_step, rep.repaired_time) == (21, pytest.approx(2.1, abs=1e-12))
+
+
+def test_faultplan_release_horizon_and_generation():
+    """release(h) moves the lockstep horizon and bumps the generation once per change; every
+    accepted request and repair bumps it by one; a refused request does not."""
+    plan = FaultPlan(2, 0.1)
+    assert (plan.horizon, plan.generation) == (-1, 0)
+    plan.release(-1)
+    assert (plan.horizon, plan.generation) == (-1, 0)
+    plan.release(7)
+    assert (plan.horizon, plan.generation) == (7, 1)
+    plan.release(7)
+    assert (plan.horizon, plan.generation) == (7, 1)
+    plan.release(9)
+    assert (plan.horizon, plan.generation) == (9, 2)
+    plan.request(Fault.stuck(1, 1.0, 1.0))
+    assert plan.generation == 3
+    with pytest.raises(FaultError):
+        plan.request(Fault.stuck(2, 1.0, 1.0))
+    assert plan.generation == 3
+    plan.repair(1, now=1.5)
+    plan.request(Fault.stuck(1, 2.0, 1.0))
+    assert plan.generation == 5
+    assert FaultPlan(2, 0.1, horizon=4).horizon == 4

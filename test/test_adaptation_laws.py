@@ -482,3 +482,46 @@ def test_defaults():
     assert sc.controller.robust.to_dict()["dead_zone"] == 0.004
     assert not RobustConfig(**OFF).active
     assert math.isclose(sc.controller.robust.dead_zone, 0.2 * sc.controller.sign.epsilon)
+
+
+# ----------------------------------------------------------------------------- the law's helpers
+@pytest.mark.parametrize("mode", ["tanh", "sat"])
+def test_set_epsilon_changes_only_the_boundary_layer(design2, mode):
+    """set_epsilon(e): the law (23) then uses s(z_n) with the new width e and the same
+    realisation; z, the smooth part and the bracket D_hat + b_hat beta + h_n are unchanged."""
+    c = controller(design2, sign={"mode": mode, "epsilon": 0.02})
+    x, r = [0.31, 0.05], [0.0, 0.5, 0.0]
+    a = c.compute(x, r)
+    zn = a.z[-1]
+    bracket = c.D_hat + c.b_hat * a.beta + a.h_n
+    s = (lambda v: math.tanh(v)) if mode == "tanh" else (lambda v: max(-1.0, min(1.0, v)))
+    alpha_s = a.alpha + s(zn / 0.02) * bracket
+    assert abs(zn / 0.02) > 1 and abs(zn / 0.5) < 1           # sat clips at 0.02, not at 0.5
+    c.set_epsilon(0.5)
+    b = c.compute(x, r)
+    assert b.z == a.z and (b.beta, b.h_n) == (a.beta, a.h_n)
+    np.testing.assert_allclose(b.alpha, alpha_s - s(zn / 0.5) * bracket, rtol=1e-13, atol=1e-13)
+    assert c.scenario.controller.sign.epsilon == 0.02          # the configuration is not changed
+
+
+def test_tracking_errors_are_the_z_of_the_law(design2):
+    """tracking_errors(x, r) = z_1..z_n of eq. (7) with the current theta_hat: z_1 = x_1 - y_r
+    and z_2 = x_2 - alpha_1 - y_r' with alpha_1 = -K_1 z_1 - theta_hat phi_1(x_1) (n = 2)."""
+    c = controller(design2)
+    x, r = [0.31, -0.4], [0.2, 0.5, -0.1]
+    z = c.tracking_errors(x, r)
+    z1 = 0.31 - 0.2
+    alpha1 = -2.0 * z1 - 0.4 * 0.2 * math.sin(0.31)
+    np.testing.assert_allclose(z, [z1, -0.4 - alpha1 - 0.5], rtol=1e-13, atol=1e-15)
+    assert z == c.compute(x, r).z and isinstance(z, list)
+
+
+def test_hold_freezes_every_law_and_flags_stale(design2):
+    c = controller(design2)
+    c.update(sample([0.5, 0.5], beta=1e4), DT)               # b_hat leaves [b_lo, b_hi]: projected
+    assert c.projection_active
+    before = c.estimates()
+    c.hold()
+    assert c.estimates() == before and not c.projection_active
+    assert c.frozen == [True] * 4 and c.projected == [False] * 4 and c.leaking == [False] * 4
+    assert c.stale is True and len(c.activity) == len(ACTIVITY_NAMES)

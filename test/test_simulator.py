@@ -471,3 +471,16 @@ def test_the_timed_twin_reports_progress_and_divergence():
     assert not (np.all(np.abs(bad.x[-1]) < DIVERGENCE_LIMIT)
                 and np.all(np.abs(bad.uc[-1]) < DIVERGENCE_LIMIT)
                 and np.all(np.abs(bad.estimates[-1]) < DIVERGENCE_LIMIT))
+
+
+@pytest.mark.parametrize("path", [PAPER, ROOT / "config" / "third_order.yaml"])
+def test_result_bytes_is_what_simulate_allocates(path):
+    """result_bytes(scenario) = the bytes of the result arrays of a complete run (t, x, r, z,
+    u_c, u, v, the estimates, alpha as float64; the projection flag as bool)."""
+    from hyst_adaptive.core.simulator import result_bytes
+    sc = load_scenario(path).replace(duration=0.05)
+    res = simulate(sc)
+    assert res.samples == sc.simulation.steps + 1 and res.diverged_at is None
+    arrays = (res.t, res.x, res.r, res.z, res.uc, res.u, res.v, res.estimates, res.alpha,
+              res.projection)
+    assert result_bytes(sc) == sum(a.nbytes for a in arrays)

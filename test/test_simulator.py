@@ -419,13 +419,22 @@ def test_the_timed_twin_against_independent_references():
     assert np.all(res.u[kf:, 1] == 4.5) and not np.any(res.u[:kf, 1] == 4.5)
     assert [(e["actuator"], e["kind"], e["t"], e["step"]) for e in res.events] == \
         [(2, "stuck", ticks[kf], kf)]
-    # the plant: each output u_k from t_k + d_k on (a lost one never), integrated by scipy
+    np.testing.assert_allclose(x, _twin_plant_reference(sc, res, ticks, delays), rtol=1e-10,
+                               atol=1e-12)
+
+
+def _twin_plant_reference(sc, res, ticks, delays):
+    """x at each tick from scipy (rtol 1e-12): each output u_k from t_k + d_k on (a lost one
+    never; of two arriving at once the newer holds), the resting outputs 0 before the first."""
+    from scipy.integrate import solve_ivp
+    from hyst_adaptive.core.plant import StrictFeedbackPlant
+    K = len(ticks)
     arrivals = sorted((ticks[k] + delays[k, i], k, i) for k in range(K) for i in range(sc.m)
                       if np.isfinite(delays[k, i]))
     plant = StrictFeedbackPlant(sc.plant)
-    u = [0.0, 0.0]
-    xs = [0.5]
-    t = 0.0
+    u = [0.0] * sc.m
+    xs = list(sc.plant.x0)
+    t = float(ticks[0])
     got = [xs[0]]
     j = 0
     for k in range(1, K):
@@ -444,7 +453,49 @@ def test_the_timed_twin_against_independent_references():
             else:
                 break
         got.append(xs[0])
-    np.testing.assert_allclose(x, got, rtol=1e-10, atol=1e-12)
+    return np.array(got)
+
+
+def test_the_timed_twin_freezes_when_late_and_keeps_the_newest_output():
+    """freeze_when_late: no adaptation at a tick where an actuator's output for the previous
+    tick's state has not reached the plant (delay > t_k - t_{k-1}, or lost); an output arriving
+    exactly at the tick is on time. Ticks and delays are binary fractions, so arrivals coincide
+    exactly: of two outputs of one actuator arriving at once the newer holds. Faults accepted out
+    of time order take effect in time order, at the first tick >= t_f, stamped with that tick."""
+    sc = _twin_scenario(faults=({"actuator": 1, "time": 0.040, "rho": 0.5},
+                                {"actuator": 2, "time": 0.025, "stuck": 4.5}))
+    d = sc.to_dict()
+    d["controller"]["delay"]["freeze_when_late"] = True
+    sc = Scenario.from_dict(d)
+    q = 2.0 ** -10
+    K = 61
+    ticks = np.arange(K) * q
+    delays = np.empty((K, 2))
+    delays[:, 0], delays[:, 1] = q / 4, q / 2
+    delays[0, 0] = 2 * q            # sample 0 late at tick 1
+    delays[5, 0] = q                # exactly at tick 6: on time
+    delays[10, 1] = 1.5 * q         # late at tick 11
+    delays[20, 0] = np.nan          # lost: late at tick 21
+    for k in (30, 44, 52):          # sample k + 2 arrives with sample k, at t_{k+3}
+        delays[k, 0], delays[k + 2, 0] = 3 * q, q
+    from hyst_adaptive.core.timing import LoopTiming
+    res = simulate(sc, timing=LoopTiming.recorded(ticks, delays))
+    assert res.samples == K and res.diverged_at is None
+    late = np.zeros(K, dtype=bool)
+    late[1:] = ~np.all(delays[:-1] <= q, axis=1)         # NaN compares False: late
+    assert list(np.nonzero(late)[0]) == [1, 11, 21, 31, 45, 53]
+    assert res.adaptation["stale"].dtype == bool and res.projection.dtype == bool
+    np.testing.assert_array_equal(res.adaptation["stale"], late)
+    np.testing.assert_array_equal(res.adaptation["D_frozen"], late)
+    moved = np.diff(res.estimates, axis=0).any(axis=1)
+    np.testing.assert_array_equal(moved, ~late[:-1])
+    assert [(e["actuator"], e["t"], e["step"]) for e in res.events] == \
+        [(2, 26 * q, 26), (1, 41 * q, 41)]
+    assert np.all(res.u[26:, 1] == 4.5) and not np.any(res.u[:26, 1] == 4.5)
+    np.testing.assert_array_equal(res.u[41:, 0], 0.5 * res.v[41:, 0])
+    np.testing.assert_array_equal(res.u[:41, 0], res.v[:41, 0])
+    np.testing.assert_allclose(res.x[:, 0], _twin_plant_reference(sc, res, ticks, delays),
+                               rtol=1e-10, atol=1e-12)
 
 
 def test_the_timed_twin_reports_progress_and_divergence():
@@ -484,3 +535,102 @@ def test_result_bytes_is_what_simulate_allocates(path):
     arrays = (res.t, res.x, res.r, res.z, res.uc, res.u, res.v, res.estimates, res.alpha,
               res.projection)
     assert result_bytes(sc) == sum(a.nbytes for a in arrays)
+
+
+def _blows_up_in(where):
+    """n = 2 with x1 = -400: the law overflows (exp(-x1) squared in dalpha_1/dx1); n = 1 with
+    eta = exp(50 x1) at x1 = 10: the law is finite, the plant's RK4 stages overflow."""
+    act = {"alpha": 1.0, "c": 3.1635, "B1": 0.345}
+    if where == "law":
+        return Scenario.from_dict({
+            "plant": {"n": 2, "phi": [["(1 - exp(-x1)) / (1 + exp(-x1))"], ["0"]],
+                      "beta": ["1", "1"], "theta": [1.0], "b": [1.0, 1.0], "x0": [-400.0, 0.0]},
+            "actuators": [act, act], "reference": "0.5*sin(t)",
+            "controller": {"K": [1.0, 1.0], "b_min": [0.5, 0.5], "b_max": [1.5, 1.5]},
+            "simulation": {"dt": 0.001, "duration": 0.01}})
+    d = yaml.safe_load(PAPER.read_text())
+    d["plant"].update(eta="exp(50*x1)", x0=[10.0])
+    d["faults"] = []
+    d["simulation"] = {"dt": 0.001, "duration": 0.01}
+    return Scenario.from_dict(d)
+
+
+@pytest.mark.parametrize("where", ["law", "plant"])
+@pytest.mark.parametrize("delay", [None, 1e-4])
+def test_a_blow_up_in_the_law_or_the_plant_stops_the_run_at_that_sample(where, delay):
+    """Lockstep and timed twin: an overflow computing the law at t_0 (no command: u_c, z, alpha
+    NaN) or integrating the plant from t_0 ends the run there with diverged_at = 0 and the sample
+    as it was (x_0, r_0 = y_r(0), y_r'(0), ...); nothing is raised."""
+    from hyst_adaptive.core.timing import LoopTiming
+    sc = _blows_up_in(where)
+    res = simulate(sc, timing=None if delay is None else LoopTiming.constant(delay))
+    assert res.diverged_at == 0.0 and res.samples == 1
+    np.testing.assert_array_equal(res.t, [0.0])
+    np.testing.assert_array_equal(res.x[0], sc.plant.x0)
+    if where == "law":
+        np.testing.assert_allclose(res.r[0], [0.0, 0.5, 0.0], rtol=0, atol=1e-15)
+        assert np.all(np.isnan(res.uc[0])) and np.all(np.isnan(res.z[0]))
+        assert np.isnan(res.alpha[0]) and np.all(np.isnan(res.u[0]))
+    else:
+        np.testing.assert_allclose(res.r[0], [0.0, 1.0], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(res.z[0], [10.0], rtol=0, atol=1e-15)
+        assert np.all(np.isfinite(res.uc[0]))
+
+
+def test_the_timed_twin_integrates_with_substeps_of_dt():
+    """The twin integrates each segment in RK4 steps of at most dt / substeps: with dt = 0.05 and
+    10 substeps, scipy agrees to 1e-9 (one RK4 step per 0.05 s segment would be ~1e-6 off)."""
+    from hyst_adaptive.core.timing import LoopTiming
+    d = yaml.safe_load(PAPER.read_text())
+    d["faults"] = []
+    d["simulation"] = {"dt": 0.05, "duration": 0.15, "substeps": 10}
+    sc = Scenario.from_dict(d)
+    res = simulate(sc, timing=LoopTiming.constant(0.01))
+    ticks = np.arange(4) * 0.05
+    delays = np.full((4, 2), 0.01)
+    np.testing.assert_allclose(res.t, ticks, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(res.x[:, 0], _twin_plant_reference(sc, res, ticks, delays),
+                               rtol=0, atol=1e-9)
+
+
+class _CountingDesign:
+    """A BacksteppingDesign that counts its evaluations."""
+
+    def __init__(self, design):
+        self._d, self.calls = design, 0
+
+    def __getattr__(self, name):
+        return getattr(self._d, name)
+
+    def evaluate(self, *args):
+        self.calls += 1
+        return self._d.evaluate(*args)
+
+
+@pytest.mark.parametrize("delay", [None, 2e-4])
+def test_a_given_design_is_reused_and_the_result_is_complete(delay):
+    """design=: the run evaluates the given design (once per sample) and gives the run a fresh
+    derivation gives; the result holds the scenario, v (the hysteresis of u_c), the flags as
+    bool arrays per ACTIVITY_NAMES, no link events and the loop's wall time."""
+    import time
+    from hyst_adaptive.core.backstepping import BacksteppingDesign
+    from hyst_adaptive.core.controller import ACTIVITY_NAMES
+    from hyst_adaptive.core.timing import LoopTiming
+    sc = _twin_scenario(duration=0.05)
+    timing = None if delay is None else LoopTiming.constant(delay)
+    design = _CountingDesign(BacksteppingDesign(sc))
+    t0 = time.perf_counter()
+    res = simulate(sc, timing=timing, design=design)
+    elapsed = time.perf_counter() - t0
+    assert design.calls == res.samples == 51
+    fresh = simulate(sc, timing=timing)
+    for name in ("x", "uc", "u", "v", "estimates", "alpha"):
+        np.testing.assert_array_equal(getattr(res, name), getattr(fresh, name))
+    assert res.scenario is sc and res.link_events == [] and 0.0 < res.wall_time <= elapsed
+    assert list(res.adaptation) == list(ACTIVITY_NAMES)
+    assert all(a.dtype == bool and a.shape == (51,) for a in res.adaptation.values())
+    assert res.projection.dtype == bool and res.projection.shape == (51,)
+    for i, a in enumerate(sc.actuators):
+        h = BacklashHysteresis(a.alpha, a.c, a.B1, a.uc0, a.v0)
+        np.testing.assert_allclose(res.v[:, i], [h.step(u) for u in res.uc[:, i]], rtol=1e-14,
+                                   atol=1e-14)

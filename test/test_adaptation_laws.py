@@ -193,6 +193,25 @@ def test_switching_sigma_is_zero_inside_the_ball_and_continuous(norm, expected):
     np.testing.assert_allclose(switching_sigma(norm, 1.0, 0.2), expected, rtol=1e-15, atol=0)
 
 
+@pytest.mark.parametrize("norm, expected", [(0.5, 0.0), (0.8, 0.12), (1.0, 0.2), (1.2, 0.2),
+                                            (1.45, 0.2), (3.0, 0.2)])
+def test_switching_sigma_ramps_between_M_and_2M(norm, expected):
+    """M = 0.5, sigma0 = 0.2: the ramp sigma0 (||.||/M - 1) ends at 2M = 1.0 (not at 3M, nor at
+    2/M = 4), where it reaches sigma0."""
+    np.testing.assert_allclose(switching_sigma(norm, 0.5, 0.2), expected, rtol=1e-14, atol=0)
+
+
+def test_clip_moves_only_what_leaves_the_box():
+    """_clip onto [(lo, hi), ...]: below lo -> lo, above hi -> hi, the rest (bounds included)
+    unchanged; the flag says whether any entry moved."""
+    from hyst_adaptive.core.controller import _clip
+    box = [(0.0, 1.0), (-2.0, 2.0), (-1.0, 0.5)]
+    assert _clip([-0.5, 3.0, 0.2], box) == ([0.0, 2.0, 0.2], True)
+    assert _clip([0.5, -2.5, 0.5], box) == ([0.5, -2.0, 0.5], True)
+    assert _clip([0.0, 2.0, -1.0], box) == ([0.0, 2.0, -1.0], False)
+    assert _clip([0.3, 0.0, 0.4], box) == ([0.3, 0.0, 0.4], False)
+
+
 def test_switching_sigma_acts_only_outside_the_balls(design2):
     sw = {"sigma0": 0.4, "theta_radius": 0.25, "kappa_radius": 0.5, "D_radius": 0.04}
     c = controller(design2, {"sigma_switch": sw})

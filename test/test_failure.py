@@ -239,6 +239,7 @@ def test_faultplan_off_the_grid_in_real_time():
     e = plan.entries[0]
     assert (e.step, e.time, e.requested_time) == (11, 1.04, 1.04)
     assert not e.due_by(1.04 - 2e-9) and e.due_by(1.04 - 0.5e-9) and e.due_by(1.05)
+    assert (1.04 - 1e-9) + 1e-9 == 1.04 and e.due_by(1.04 - 1e-9)   # the tolerance's edge is in
     rep = plan.repair(2, now=2.07)
     assert (rep.repaired_step, rep.repaired_time) == (21, 2.07)
     assert rep.active_at_time(2.069) and not rep.active_at_time(2.07)

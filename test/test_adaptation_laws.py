@@ -541,6 +541,6 @@ def test_hold_freezes_every_law_and_flags_stale(design2):
     assert c.projection_active
     before = c.estimates()
     c.hold()
-    assert c.estimates() == before and not c.projection_active
+    assert c.estimates() == before and c.projection_active is False
     assert c.frozen == [True] * 4 and c.projected == [False] * 4 and c.leaking == [False] * 4
     assert c.stale is True and len(c.activity) == len(ACTIVITY_NAMES)

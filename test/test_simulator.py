@@ -634,3 +634,27 @@ def test_a_given_design_is_reused_and_the_result_is_complete(delay):
         h = BacklashHysteresis(a.alpha, a.c, a.B1, a.uc0, a.v0)
         np.testing.assert_allclose(res.v[:, i], [h.step(u) for u in res.uc[:, i]], rtol=1e-14,
                                    atol=1e-14)
+
+
+def test_the_timed_twin_records_the_projection_flag_and_refuses_link_faults():
+    """Twin: b_max = 0.78 (b_hat's bound 0.6084): the flag of tick k is set exactly where that
+    tick's update was clipped onto the bound; a scenario with communication.faults is refused
+    with the reason."""
+    from hyst_adaptive.core.timing import LoopTiming
+    d = _paper_dict(b_max=[0.78, 0.78])
+    d["simulation"] = {"dt": 0.002, "duration": 2.0}
+    res = simulate(Scenario.from_dict(d), timing=LoopTiming.constant(3e-4))
+    b_hat = res.estimates[:, res.estimate_names.index("b_hat")]
+    hi = 0.78 ** 2
+    assert res.projection.sum() >= 10
+    assert np.all(b_hat[1:][res.projection[:-1]] == hi)
+    inside = (np.diff(b_hat) > 0) & (b_hat[1:] < hi)
+    assert inside.sum() >= 10 and not np.any(res.projection[:-1][inside])
+    d = yaml.safe_load(PAPER.read_text())
+    d["communication"] = {"faults": [{"link": "plant_to_controller", "time": 1.0, "drop": 0.5}]}
+    with pytest.raises(ValueError) as err:
+        simulate(Scenario.from_dict(d), timing=LoopTiming.constant(0.001))
+    assert str(err.value) == (
+        "loop timing: the twin models the loop's own timing; a scenario with "
+        "communication.faults is not supported with a loop timing (the recorded timing of a "
+        "realtime run already holds their effect on when outputs arrived)")

@@ -24,6 +24,8 @@ from hyst_adaptive.core.faultplan import FaultPlan, activation_step
     (dict(actuator=1, time=1.0, rho=1.0), r"rho = 1 is the normal actuator"),
     (dict(actuator=1, time=1.0, rho=math.nan), r"rho = nan is not finite"),
     (dict(actuator=1, time=1.0, u_stuck=math.inf), r"u_stuck = inf is not finite"),
+    (dict(actuator=1, time=10 ** 400), r"time = 1000.* is not finite"),   # beyond the floats
+    (dict(actuator=1, time=1.0, u_stuck=-10 ** 400), r"u_stuck = -1000.* is not finite"),
     (dict(actuator=1, time=1.0, rho=0.5, u_stuck=2.0), r"rho \* u_stuck must be 0 \(eq\. 4\)"),
     (dict(actuator=1, time=1.0, source="ros"), r"source must be one of"),
 ])

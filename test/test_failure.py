@@ -141,8 +141,12 @@ def test_faultplan_request_refused_changes_nothing(existing, new, message):
 
 
 def test_faultplan_schedule_is_validated():
-    with pytest.raises(FaultError, match=r"already fails"):
+    with pytest.raises(FaultError, match=r"^faults\[1\]: actuator 1 already fails in faults\[0\]"):
         FaultPlan(2, 0.1, [Fault.loss(1, 1.0, 0.5), Fault.loss(1, 2.0, 0.2)])
+    plan = FaultPlan(2, 0.1, [Fault.stuck(1, 1.0, 0.5)])
+    with pytest.raises(FaultError, match=r"^fault request: 2 of 2 actuators fail totally"):
+        plan.check([Fault.stuck(2, 3.0, 1.0)])         # the injector's check, nothing changed
+    assert len(plan.entries) == 1 and plan.generation == 1
 
 
 def test_faultplan_due_order_and_once():

@@ -107,6 +107,24 @@ def test_alpha1_is_eq_10():
     assert sp.simplify(design.virtual_control(1) - want) == 0
 
 
+@pytest.mark.parametrize("n, p", [(1, 1), (2, 1)])
+def test_alpha_smooth_is_the_expression_evaluate_uses(n, p):
+    """design.alpha_smooth (eq. 23 without the s(z_n) terms; the campaign engine compiles it) is
+    the expression whose value evaluate() returns: n = 1 by hand,
+    -K1 z1 - phi_1 theta_hat - phi_0 + y_r' (Section IV plant, K1 = 1, phi_0 = 0); n = 2
+    against evaluate at a point."""
+    design = BacksteppingDesign(paper_scenario() if n == 1 else strict_scenario(n, p))
+    x, th, r = [0.3, -0.2][:n], [0.4], [0.1, 0.5, -0.2]
+    subs = {**dict(zip(design.x, x)), **dict(zip(design.theta_hat, th)),
+            **dict(zip(design.r, r))}
+    got = float(design.alpha_smooth.subs(subs))
+    if n == 1:
+        z1 = 0.3 - 0.1
+        want = -z1 - (1 - math.exp(-0.3)) / (1 + math.exp(-0.3)) * 0.4 + 0.5
+        np.testing.assert_allclose(got, want, rtol=1e-13)
+    np.testing.assert_allclose(got, design.evaluate(x, th, r)[n], rtol=1e-12)
+
+
 # ----------------------------------------------------------------------------- (b) n = 1 law
 def paper_scenario(p=1, phi0="0", Gamma=0.1, Gamma_kappa=1.0, mode="sign", eps=0.02,
                    theta_hat0=None, kappa_hat0=(0.0, 0.0, 0.0), D_hat0=0.0, b_hat0=0.6,

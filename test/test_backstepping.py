@@ -114,7 +114,7 @@ def test_alpha_smooth_is_the_expression_evaluate_uses(n, p):
     -K1 z1 - phi_1 theta_hat - phi_0 + y_r' (Section IV plant, K1 = 1, phi_0 = 0); n = 2
     against evaluate at a point."""
     design = BacksteppingDesign(paper_scenario() if n == 1 else strict_scenario(n, p))
-    x, th, r = [0.3, -0.2][:n], [0.4], [0.1, 0.5, -0.2]
+    x, th, r = [0.3, -0.2][:n], [0.4], [0.1, 0.5, -0.2][:n + 1]
     subs = {**dict(zip(design.x, x)), **dict(zip(design.theta_hat, th)),
             **dict(zip(design.r, r))}
     got = float(design.alpha_smooth.subs(subs))

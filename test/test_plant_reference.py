@@ -247,7 +247,7 @@ def test_step_does_not_change_its_arguments_and_returns_floats():
     assert f.dtype == np.float64 and f.shape == (3,)
 
 
-# ----------------------------------------------------------------------------- outputs that change mid-period
+# ------------------------------------------------------------- advance: outputs change mid-period
 @pytest.mark.parametrize("name", list(PLANTS))
 def test_advance_applies_each_output_from_its_change_time(name):
     """advance(t0, t1, x, u, changes): u holds from t0 and each (t_c, i, u_i) replaces output i

@@ -544,3 +544,15 @@ def test_hold_freezes_every_law_and_flags_stale(design2):
     assert c.estimates() == before and c.projection_active is False
     assert c.frozen == [True] * 4 and c.projected == [False] * 4 and c.leaking == [False] * 4
     assert c.stale is True and len(c.activity) == len(ACTIVITY_NAMES)
+
+
+def test_D_max_flags_only_a_clipped_step(design2):
+    """D_max = 8: a D_hat step that stays inside [0, D_max] (here 0.05 -> 0.051, below 1) is not
+    a projection; one that leaves it is clipped onto D_max and flagged."""
+    c = controller(design2, {"D_max": 8.0})
+    c.update(sample([0.0, 0.5]), DT)
+    np.testing.assert_allclose(c.D_hat, 0.05 + DT * 0.2 * 0.5, rtol=1e-14)
+    assert flags(c, "projected")[2] is False
+    c.D_hat = 7.9999
+    c.update(sample([0.0, 0.5]), DT)
+    assert c.D_hat == 8.0 and flags(c, "projected")[2] is True

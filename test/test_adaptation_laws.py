@@ -193,6 +193,25 @@ def test_switching_sigma_is_zero_inside_the_ball_and_continuous(norm, expected):
     np.testing.assert_allclose(switching_sigma(norm, 1.0, 0.2), expected, rtol=1e-15, atol=0)
 
 
+@pytest.mark.parametrize("norm, expected", [(0.5, 0.0), (0.8, 0.12), (1.0, 0.2), (1.2, 0.2),
+                                            (1.45, 0.2), (3.0, 0.2)])
+def test_switching_sigma_ramps_between_M_and_2M(norm, expected):
+    """M = 0.5, sigma0 = 0.2: the ramp sigma0 (||.||/M - 1) ends at 2M = 1.0 (not at 3M, nor at
+    2/M = 4), where it reaches sigma0."""
+    np.testing.assert_allclose(switching_sigma(norm, 0.5, 0.2), expected, rtol=1e-14, atol=0)
+
+
+def test_clip_moves_only_what_leaves_the_box():
+    """_clip onto [(lo, hi), ...]: below lo -> lo, above hi -> hi, the rest (bounds included)
+    unchanged; the flag says whether any entry moved."""
+    from hyst_adaptive.core.controller import _clip
+    box = [(0.0, 1.0), (-2.0, 2.0), (-1.0, 0.5)]
+    assert _clip([-0.5, 3.0, 0.2], box) == ([0.0, 2.0, 0.2], True)
+    assert _clip([0.5, -2.5, 0.5], box) == ([0.5, -2.0, 0.5], True)
+    assert _clip([0.0, 2.0, -1.0], box) == ([0.0, 2.0, -1.0], False)
+    assert _clip([0.3, 0.0, 0.4], box) == ([0.3, 0.0, 0.4], False)
+
+
 def test_switching_sigma_acts_only_outside_the_balls(design2):
     sw = {"sigma0": 0.4, "theta_radius": 0.25, "kappa_radius": 0.5, "D_radius": 0.04}
     c = controller(design2, {"sigma_switch": sw})
@@ -482,3 +501,58 @@ def test_defaults():
     assert sc.controller.robust.to_dict()["dead_zone"] == 0.004
     assert not RobustConfig(**OFF).active
     assert math.isclose(sc.controller.robust.dead_zone, 0.2 * sc.controller.sign.epsilon)
+
+
+# ----------------------------------------------------------------------------- the law's helpers
+@pytest.mark.parametrize("mode", ["tanh", "sat"])
+def test_set_epsilon_changes_only_the_boundary_layer(design2, mode):
+    """set_epsilon(e): the law (23) then uses s(z_n) with the new width e and the same
+    realisation; z, the smooth part and the bracket D_hat + b_hat beta + h_n are unchanged."""
+    c = controller(design2, sign={"mode": mode, "epsilon": 0.02})
+    x, r = [0.31, 0.05], [0.0, 0.5, 0.0]
+    a = c.compute(x, r)
+    zn = a.z[-1]
+    bracket = c.D_hat + c.b_hat * a.beta + a.h_n
+    s = (lambda v: math.tanh(v)) if mode == "tanh" else (lambda v: max(-1.0, min(1.0, v)))
+    alpha_s = a.alpha + s(zn / 0.02) * bracket
+    assert abs(zn / 0.02) > 1 and abs(zn / 0.5) < 1           # sat clips at 0.02, not at 0.5
+    c.set_epsilon(0.5)
+    b = c.compute(x, r)
+    assert b.z == a.z and (b.beta, b.h_n) == (a.beta, a.h_n)
+    np.testing.assert_allclose(b.alpha, alpha_s - s(zn / 0.5) * bracket, rtol=1e-13, atol=1e-13)
+    assert c.scenario.controller.sign.epsilon == 0.02          # the configuration is not changed
+
+
+def test_tracking_errors_are_the_z_of_the_law(design2):
+    """tracking_errors(x, r) = z_1..z_n of eq. (7) with the current theta_hat: z_1 = x_1 - y_r
+    and z_2 = x_2 - alpha_1 - y_r' with alpha_1 = -K_1 z_1 - theta_hat phi_1(x_1) (n = 2)."""
+    c = controller(design2)
+    x, r = [0.31, -0.4], [0.2, 0.5, -0.1]
+    z = c.tracking_errors(x, r)
+    z1 = 0.31 - 0.2
+    alpha1 = -2.0 * z1 - 0.4 * 0.2 * math.sin(0.31)
+    np.testing.assert_allclose(z, [z1, -0.4 - alpha1 - 0.5], rtol=1e-13, atol=1e-15)
+    assert z == c.compute(x, r).z and isinstance(z, list)
+
+
+def test_hold_freezes_every_law_and_flags_stale(design2):
+    c = controller(design2)
+    c.update(sample([0.5, 0.5], beta=1e4), DT)               # b_hat leaves [b_lo, b_hi]: projected
+    assert c.projection_active
+    before = c.estimates()
+    c.hold()
+    assert c.estimates() == before and c.projection_active is False
+    assert c.frozen == [True] * 4 and c.projected == [False] * 4 and c.leaking == [False] * 4
+    assert c.stale is True and len(c.activity) == len(ACTIVITY_NAMES)
+
+
+def test_D_max_flags_only_a_clipped_step(design2):
+    """D_max = 8: a D_hat step that stays inside [0, D_max] (here 0.05 -> 0.051, below 1) is not
+    a projection; one that leaves it is clipped onto D_max and flagged."""
+    c = controller(design2, {"D_max": 8.0})
+    c.update(sample([0.0, 0.5]), DT)
+    np.testing.assert_allclose(c.D_hat, 0.05 + DT * 0.2 * 0.5, rtol=1e-14)
+    assert flags(c, "projected")[2] is False
+    c.D_hat = 7.9999
+    c.update(sample([0.0, 0.5]), DT)
+    assert c.D_hat == 8.0 and flags(c, "projected")[2] is True

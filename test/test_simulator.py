@@ -658,3 +658,20 @@ def test_the_timed_twin_records_the_projection_flag_and_refuses_link_faults():
         "loop timing: the twin models the loop's own timing; a scenario with "
         "communication.faults is not supported with a loop timing (the recorded timing of a "
         "realtime run already holds their effect on when outputs arrived)")
+
+
+def test_the_timed_twin_applies_a_fault_at_the_first_tick_after_it_not_after_its_grid_time():
+    """Recorded ticks are off the grid: a fault at 0.03017 s acts from the tick at 0.03096 s
+    (k = 31), as the realtime stack's plan (grid=False) does; the grid would put it at t = 0.031
+    and so at the next tick, 0.03196 s."""
+    from hyst_adaptive.core.timing import LoopTiming
+    sc = _twin_scenario(faults=({"actuator": 2, "time": 0.03017, "stuck": 4.5},))
+    K = sc.simulation.steps + 1
+    ticks = np.arange(K) * 0.001 - 4e-5
+    ticks[0] = 0.0
+    delays = np.full((K, sc.m), 3e-4)
+    res = simulate(sc, timing=LoopTiming.recorded(ticks, delays))
+    assert [(e["actuator"], e["step"]) for e in res.events] == [(2, 31)]
+    np.testing.assert_allclose(res.events[0]["t"], ticks[31], rtol=0, atol=1e-12)
+    assert np.all(res.u[31:, 1] == 4.5) and not np.any(res.u[:31, 1] == 4.5)
+

@@ -242,7 +242,10 @@ def _simulate_timed(scenario: Scenario, timing: LoopTiming, progress, progress_e
     PROJ = np.zeros(K, dtype=bool)
     ACT = np.zeros((K, len(ACTIVITY_NAMES)), dtype=bool)
     events = []
-    pending = sorted(loop.faults.entries, key=lambda e: e.fault.time)
+    # the realtime rule (docs/node_stack.md): from the first tick t_k >= t_f itself, not from the
+    # grid time t_f rounds up to (recorded ticks are off the grid)
+    pending = sorted(FaultPlan(m, dt, scenario.faults, grid=False).entries,
+                     key=lambda e: e.fault.time)
     x = list(loop.x)
     u_plant = [a.v0 for a in scenario.actuators]     # resting outputs until the first arrives
     arrivals: list = []                     # heap of (arrival time, seq, actuator, u, sample t)

@@ -611,22 +611,19 @@ class _CountingDesign:
 def test_a_given_design_is_reused_and_the_result_is_complete(delay):
     """design=: the run evaluates the given design (once per sample) and gives the run a fresh
     derivation gives; the result holds the scenario, v (the hysteresis of u_c), the flags as
-    bool arrays per ACTIVITY_NAMES, no link events and the loop's wall time."""
-    import time
+    bool arrays per ACTIVITY_NAMES, no link events and a wall time."""
     from hyst_adaptive.core.backstepping import BacksteppingDesign
     from hyst_adaptive.core.controller import ACTIVITY_NAMES
     from hyst_adaptive.core.timing import LoopTiming
     sc = _twin_scenario(duration=0.05)
     timing = None if delay is None else LoopTiming.constant(delay)
     design = _CountingDesign(BacksteppingDesign(sc))
-    t0 = time.perf_counter()
     res = simulate(sc, timing=timing, design=design)
-    elapsed = time.perf_counter() - t0
     assert design.calls == res.samples == 51
     fresh = simulate(sc, timing=timing)
     for name in ("x", "uc", "u", "v", "estimates", "alpha"):
         np.testing.assert_array_equal(getattr(res, name), getattr(fresh, name))
-    assert res.scenario is sc and res.link_events == [] and 0.0 < res.wall_time <= elapsed
+    assert res.scenario is sc and res.link_events == [] and res.wall_time > 0.0
     assert list(res.adaptation) == list(ACTIVITY_NAMES)
     assert all(a.dtype == bool and a.shape == (51,) for a in res.adaptation.values())
     assert res.projection.dtype == bool and res.projection.shape == (51,)

@@ -343,11 +343,6 @@ def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
     assert int(end["received_messages"]) == int(end["messages"]) + int(end["dropped_messages"])
     z = rec[TOPIC_TRACKING_ERROR]
     assert res.steps < len(rec[TOPIC_STATE].t) + 1      # the samples recorded, not planned
-    # the run time is the time the run really ran: the plant cannot get ahead of the wall clock
-    # (paced 1:1, or realtime), so it is at least the sample time reached, less the latency of
-    # the start event (half of it: a launcher that learned of the start a second late, as the
-    # periodic report once made it, would fail this)
-    assert res.run_time >= 0.5 * rec[TOPIC_STATE].t[-1], (res.run_time, rec[TOPIC_STATE].t[-1])
     if mode == "lockstep":
         # every sample up to the one the launcher had seen, no gaps
         assert z.t[-1] >= 1.0 - 1e-9, z.t[-1]

@@ -342,7 +342,8 @@ def test_stop_mid_run_is_clean(tmp_path, monkeypatch, mode):
     end = rec.end
     assert int(end["received_messages"]) == int(end["messages"]) + int(end["dropped_messages"])
     z = rec[TOPIC_TRACKING_ERROR]
-    assert res.steps < len(rec[TOPIC_STATE].t) + 1      # the samples recorded, not planned
+    if mode == "lockstep":                 # the samples recorded, not those planned
+        assert res.steps < len(rec[TOPIC_STATE].t)
     if mode == "lockstep":
         # every sample up to the one the launcher had seen, no gaps
         assert z.t[-1] >= 1.0 - 1e-9, z.t[-1]

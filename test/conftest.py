@@ -58,8 +58,8 @@ def pytest_unconfigure(config):
 
 def pytest_collection_modifyitems(config, items):
     """Tests that run a realtime loop (``realtime`` in their file name, name or parameters) are
-    marked ``realtime``: scripts/test runs them on their own, after the other tests ran on two
-    workers, so that a second worker's load never decides their timing."""
+    marked ``realtime``: with HYST_TEST_WORKERS, scripts/test runs them on their own after the
+    other tests ran on the workers, so that a second worker's load never decides their timing."""
     for item in items:
         if "realtime" in item.nodeid:
             item.add_marker(pytest.mark.realtime)

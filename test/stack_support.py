@@ -186,3 +186,13 @@ def plan_message(sc, horizon: int, faults=(), requested=None):
     for f in faults:
         plan.request(f, requested=requested)
     return M.diag_array(0, R.plan_statuses(plan))
+
+
+def short_recording(tmp_path_factory, name: str, duration: float) -> Path:
+    """A recording of ``simulate`` on the short paper scenario (analysis/synth.py), for module
+    fixtures of tests that need a real file to read."""
+    from hyst_adaptive.analysis.synth import short_scenario, simulate_to
+    path = tmp_path_factory.mktemp(name) / "run.mcap"
+    simulate_to(path, short_scenario(duration=duration))
+    return path
+

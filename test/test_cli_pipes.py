@@ -9,7 +9,7 @@ import subprocess
 
 import pytest
 
-from stack_support import CONFIG, ROOT
+from stack_support import CONFIG, ROOT, short_recording
 
 HYST = str(ROOT / ".venv" / "bin" / "hyst-adaptive")
 
@@ -25,10 +25,7 @@ def _through_head(args: list[str], lines: int = 1, timeout: float = 120.0, env=N
 
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory):
-    from hyst_adaptive.analysis.synth import short_scenario, simulate_to
-    path = tmp_path_factory.mktemp("pipes") / "run.mcap"
-    simulate_to(path, short_scenario(duration=1.0))
-    return path
+    return short_recording(tmp_path_factory, "pipes", 1.0)
 
 
 @pytest.mark.parametrize("args", [

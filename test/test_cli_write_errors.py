@@ -18,7 +18,7 @@ import pytest
 
 from hyst_adaptive.cli import main
 
-from stack_support import CONFIG, ROOT
+from stack_support import CONFIG, ROOT, short_recording
 
 HYST = str(ROOT / ".venv" / "bin" / "hyst-adaptive")
 FULL = Path("/dev/full")
@@ -52,10 +52,7 @@ def _full(tmp_path, name: str) -> Path:
 
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory):
-    from hyst_adaptive.analysis.synth import short_scenario, simulate_to
-    path = tmp_path_factory.mktemp("write_errors") / "run.mcap"
-    simulate_to(path, short_scenario(duration=0.5))
-    return path
+    return short_recording(tmp_path_factory, "write_errors", 0.5)
 
 
 @pytest.mark.parametrize("args", [

@@ -79,10 +79,11 @@ def dask_cluster(tmp_path):
     finally:
         if client is not None:
             client.close()
-        for p in procs:
+        # the workers first, while their scheduler still answers: a worker told to stop at
+        # the moment its scheduler closes had its own close cancelled and hung for 30 s
+        for p in procs[1:] + procs[:1]:
             if p.poll() is None:
                 os.kill(p.pid, signal.SIGTERM)
-        for p in procs:
             try:
                 p.wait(timeout=30)
             except subprocess.TimeoutExpired:

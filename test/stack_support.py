@@ -93,7 +93,7 @@ def spin_composed(ctx, nodes, extra=(), timeout=60.0):
     """Spin a composed stack (launcher.build_composed, the recorder last) plus ``extra`` nodes on
     one EventsExecutor until the recorder is done; always closes and destroys every node.
     Returns whether the recorder finished."""
-    from hyst_adaptive.stack.base import make_executor
+    from hyst_adaptive.stack.base import make_executor, release_executor
     ex = make_executor("events", ctx)
     for n in list(nodes) + list(extra):
         ex.add_node(n)
@@ -103,7 +103,7 @@ def spin_composed(ctx, nodes, extra=(), timeout=60.0):
     finally:
         for n in nodes:
             n.close()
-        ex.shutdown()
+        release_executor(ex)    # before the nodes go (base.release_executor)
         for n in list(nodes) + list(extra):
             n.destroy_node()
     return done
@@ -141,6 +141,8 @@ def set_parameters(node: str, values: dict, timeout: float = 60.0) -> bool:
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
+
+    from hyst_adaptive.stack.base import release_executor
     ctx = Context()
     rclpy.init(context=ctx)
     try:
@@ -153,7 +155,7 @@ def set_parameters(node: str, values: dict, timeout: float = 60.0) -> bool:
         ex.add_node(n)
         ex.spin_until_future_complete(fut, timeout_sec=timeout)
         ok = fut.done() and all(r.successful for r in fut.result().results)
-        ex.shutdown()
+        release_executor(ex)    # before the nodes go (base.release_executor)
         n.destroy_node()
         return ok
     finally:

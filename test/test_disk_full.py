@@ -141,7 +141,7 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
 
     from hyst_adaptive.core.config import load_scenario
     from hyst_adaptive.stack import messages as M
-    from hyst_adaptive.stack.base import ERROR
+    from hyst_adaptive.stack.base import ERROR, release_executor
     from hyst_adaptive.stack.recorder_node import WRITE_FAILED, RecorderNode
 
     out = tmp_path / "run.mcap"
@@ -185,7 +185,7 @@ def test_recorder_node_reports_and_stops_on_write_error(ros_ctx, tmp_path, code)
         assert values["state"] == "failed" and values["lost"] == "50"
     finally:
         node.close()
-        ex.shutdown()
+        release_executor(ex)
         node.destroy_node()
         listener.destroy_node()
     rec = read_recording(out)

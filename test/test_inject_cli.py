@@ -23,6 +23,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 
 from hyst_adaptive.cli import main  # noqa: E402
 from hyst_adaptive.core.config import load_scenario  # noqa: E402
+from hyst_adaptive.stack.base import release_executor  # noqa: E402
 
 from stack_support import ROOT, ctx  # noqa: E402,F401
 
@@ -53,7 +54,7 @@ def spinning(ctx, node):
     finally:
         stop.set()
         th.join(timeout=5)
-        ex.shutdown()
+        release_executor(ex)
         node.destroy_node()
 
 

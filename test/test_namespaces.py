@@ -301,7 +301,7 @@ def test_nodes_created_in_a_namespace_publish_under_it(ctx, monkeypatch):
     from hyst_adaptive.record import topics as T
     from hyst_adaptive.stack import messages as M
     from hyst_adaptive.stack.actuator_node import ActuatorNode
-    from hyst_adaptive.stack.base import make_executor
+    from hyst_adaptive.stack.base import make_executor, release_executor
     from hyst_adaptive.stack.plant_node import PlantNode
     import rclpy
     sc = load_scenario(CONFIG).replace(duration=0.1)
@@ -341,7 +341,7 @@ def test_nodes_created_in_a_namespace_publish_under_it(ctx, monkeypatch):
         assert plant.create_publisher(JointState, "~/private", 10).topic_name == \
             "/rig_a/plant/private"
     finally:
-        ex.shutdown()
+        release_executor(ex)    # before the nodes go (base.release_executor)
         for n in (plant, act, probe):
             n.destroy_node()
 
@@ -396,7 +396,7 @@ def _assert_equals_simulate(path, sc, ns):
 def test_two_composed_lockstep_stacks_on_one_domain(ctx, tmp_path):
     """Both stacks' nodes in this process on one executor and one domain, in /rig_a and
     /rig_b; each recording equals simulate of its own fault plan."""
-    from hyst_adaptive.stack.base import make_executor
+    from hyst_adaptive.stack.base import make_executor, release_executor
     from hyst_adaptive.stack.launcher import build_composed
     scenarios = {ns: load_scenario(CONFIG).replace(duration=0.3, faults=plan)
                  for ns, plan in PLANS.items()}
@@ -421,7 +421,7 @@ def test_two_composed_lockstep_stacks_on_one_domain(ctx, tmp_path):
     finally:
         for n in nodes:
             n.close()
-        ex.shutdown()
+        release_executor(ex)    # before the nodes go (base.release_executor)
         for n in nodes:
             n.destroy_node()
     for ns, sc in scenarios.items():

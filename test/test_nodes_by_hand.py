@@ -121,7 +121,7 @@ def test_nodes_that_stay_up_still_log_that_the_run_finished(ctx, tmp_path):
     from rclpy.task import Future
 
     from hyst_adaptive.core.config import load_scenario
-    from hyst_adaptive.stack.base import make_executor
+    from hyst_adaptive.stack.base import make_executor, release_executor
     from hyst_adaptive.stack.launcher import build_composed
     sc = load_scenario(CONFIG).replace(duration=0.2)
     common = {"scenario": str(CONFIG), "mode": "lockstep", "executor": "events",
@@ -159,7 +159,7 @@ def test_nodes_that_stay_up_still_log_that_the_run_finished(ctx, tmp_path):
     finally:
         for n in nodes:
             n.close()
-        ex.shutdown()
+        release_executor(ex)    # before the nodes go (base.release_executor)
         for n in nodes + [listener]:
             n.destroy_node()
     for role, got in lines.items():
@@ -172,3 +172,34 @@ def test_nodes_that_stay_up_still_log_that_the_run_finished(ctx, tmp_path):
         else:       # at INFO whatever its health (the stuck actuator is ERROR on /diagnostics)
             assert "finished: run over: the plant finished (run complete: 200 steps)" in info, \
                 (role, got)
+
+
+@pytest.mark.timeout(60)
+def test_an_executor_lets_go_of_its_nodes_before_they_are_destroyed(ctx):
+    """The teardown order of every node process and composed stack (base.release_executor): the
+    executor removes its nodes and shuts down before their entities go. An EventsExecutor left to
+    the garbage collector after its nodes were destroyed could deadlock in an event handler's
+    ``__exit__`` (a by-hand node that logged "exiting" and never left); the timeout mark ends
+    a hang here."""
+    import gc
+
+    from rclpy.node import Node
+    from std_msgs.msg import String
+
+    from hyst_adaptive.stack.base import make_executor, release_executor
+    for kind in ("events", "single"):
+        nodes = [Node(f"teardown_{kind}_{i}", context=ctx) for i in range(2)]
+        for n in nodes:     # publishers and subscriptions carry rclpy's default event handlers
+            n.create_publisher(String, "/teardown", 10)
+            n.create_subscription(String, "/teardown", lambda _m: None, 10)
+        ex = make_executor(kind, ctx)
+        for n in nodes:
+            ex.add_node(n)
+        ex.spin_once(timeout_sec=0.05)
+        release_executor(ex)
+        assert list(ex.get_nodes()) == [], kind
+        for n in nodes:
+            n.destroy_node()
+        del ex
+        gc.collect()
+    release_executor(None)          # nothing to let go of: no error

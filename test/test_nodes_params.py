@@ -10,6 +10,7 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 
 from hyst_adaptive.core.config import ConfigError, load_scenario  # noqa: E402
+from hyst_adaptive.stack.base import release_executor  # noqa: E402
 from stack_support import CONFIG, ctx, isolate  # noqa: E402,F401  (ctx: fixture)
 
 pytestmark = pytest.mark.timeout(120)
@@ -227,7 +228,7 @@ def test_refusal_reason_reaches_a_service_client(ctx, scenario):
         assert h["actuators"][0]["state"] == "loss" and h["actuators"][0]["time"] == 2.5
         assert h["actuators"][1]["state"] == "stuck"
     finally:
-        ex.shutdown()
+        release_executor(ex)
         client_node.destroy_node()
         inj.destroy_node()
 

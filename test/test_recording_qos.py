@@ -111,6 +111,7 @@ def test_replay_honours_the_recorded_qos(ctx, tmp_path):
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
     from hyst_adaptive.stack import messages as M
+    from hyst_adaptive.stack.base import release_executor
     from hyst_adaptive.stack.replay import replay
     bag = tmp_path / "latch.mcap"
     simulate_to(bag, short_scenario(duration=0.3, faults=[
@@ -157,7 +158,7 @@ def test_replay_honours_the_recorded_qos(ctx, tmp_path):
     finally:
         stop.set()
         th.join(timeout=30)
-        ex.shutdown()
+        release_executor(ex)
         node.destroy_node()
 
 

@@ -20,6 +20,7 @@ from hyst_adaptive.record import read_recording  # noqa: E402
 from hyst_adaptive.analysis.synth import short_scenario, simulate_to  # noqa: E402
 from hyst_adaptive.cli import main  # noqa: E402
 from hyst_adaptive.record import RecordingError  # noqa: E402
+from hyst_adaptive.stack.base import release_executor  # noqa: E402
 from hyst_adaptive.stack.replay import CLOCK_QOS, DATA_QOS, EVENTS_QOS, message_class, replay  # noqa
 
 from stack_support import fresh_domain  # noqa: E402
@@ -93,7 +94,7 @@ class Listener:
     def close(self):
         self.stop.set()
         self.th.join(timeout=5)
-        self.ex.shutdown()
+        release_executor(self.ex)
         self.node.destroy_node()
         self.ctx.try_shutdown()
 

@@ -22,6 +22,7 @@ from hyst_adaptive import record as R
 from hyst_adaptive.core.config import load_scenario  # noqa: E402
 from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_STATE, actuator_topic,  # noqa: E402
                                      signal_names)
+from hyst_adaptive.stack.base import release_executor  # noqa: E402
 from stack_support import CONFIG, ctx, isolate, plan_message, spin_composed  # noqa: E402,F401
 
 pytestmark = pytest.mark.timeout(120)
@@ -115,7 +116,7 @@ class Rogue:
         assert self.diag_value(key) == str(value)
 
     def close(self):
-        self.ex.shutdown()
+        release_executor(self.ex)
         self.node.destroy_node()
         self.target.destroy_node()
 

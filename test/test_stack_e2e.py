@@ -22,6 +22,7 @@ pytest.importorskip("rclpy")
 from hyst_adaptive.core.config import load_scenario  # noqa: E402
 from hyst_adaptive.record import (TOPIC_COMMAND, TOPIC_STATE, TOPIC_TRACKING_ERROR,  # noqa: E402
                                      actuator_topic, read_recording)
+from hyst_adaptive.stack.base import release_executor  # noqa: E402
 from stack_support import (CONFIG, ROOT, env_for, fresh_domain, isolate,  # noqa: E402
                            tolerant_realtime_config)
 
@@ -260,7 +261,7 @@ def _wait_for_state(t: float, timeout: float) -> bool:
         end = time.monotonic() + timeout
         while not (seen and seen[-1] >= t) and time.monotonic() < end:
             ex.spin_once(timeout_sec=0.05)
-        ex.shutdown()
+        release_executor(ex)
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)

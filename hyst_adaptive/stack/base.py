@@ -602,6 +602,8 @@ def flush_publishers(node, timeout: float = FLUSH_TIMEOUT) -> list[str]:
 #: its log and exits with status 1 (the launcher waits 10 s before it sends SIGTERM); the
 #: recorder allows for its drain and close (``StackNode.stop_watchdog``)
 STOP_WATCHDOG = 4.0
+#: the same after a normal end, for the teardown alone; generous, as only a hang is meant
+EXIT_WATCHDOG = 30.0
 
 
 class _StopSignals:
@@ -633,11 +635,23 @@ class _StopSignals:
             signal.signal(s, h)
 
 
+def release_executor(executor) -> None:
+    """Let go of an executor before its nodes are destroyed (rclpy.spin's order): it removes
+    every node and shuts down. Left to the garbage collector, an EventsExecutor's destructor ran
+    after the nodes' entities were gone and could deadlock in an event handler's ``__exit__``
+    (seen in 1 of ~25 by-hand runs: a node logged "exiting" and never left)."""
+    if executor is None:
+        return
+    for node in list(executor.get_nodes()):
+        executor.remove_node(node)
+    executor.shutdown(timeout_sec=1.0)
+
+
 def run_node(factory, args=None) -> int:
     """The Jazzy main pattern for one node in its own process; returns the exit status."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = _StopSignals()
-    node = None
+    node = executor = None
     status = 0
     try:
         node = factory()
@@ -650,6 +664,10 @@ def run_node(factory, args=None) -> int:
         while not node.done.done():
             executor.spin_until_future_complete(node.done, timeout_sec=0.5)
         status = int(node.done.result() or 0)
+        if stop.signum is None:
+            # a normal end: a teardown that hangs dumps every thread's stack to the log and
+            # exits 1 instead of staying up (a signal arms the shorter STOP_WATCHDOG)
+            faulthandler.dump_traceback_later(EXIT_WATCHDOG, exit=True)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ConfigError, ParameterException) as exc:
@@ -666,6 +684,8 @@ def run_node(factory, args=None) -> int:
             node.close()
             if stop.signum is not None:
                 node.get_logger().info("stopped")
+            release_executor(executor)
+            executor = None
             node.destroy_node()
         rclpy.try_shutdown()
         stop.restore()

@@ -751,7 +751,7 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
     from rclpy.context import Context
     from rclpy.task import Future
 
-    from hyst_adaptive.stack.base import make_executor, quiet_gc
+    from hyst_adaptive.stack.base import make_executor, quiet_gc, release_executor
     t0 = time.perf_counter()
     res = LaunchResult(status=1, out=out)
     ctx = Context()
@@ -836,8 +836,8 @@ def _launch_composed(scenario, config, out, common, node_params, timeout, stream
             res.node_reports = {r: dict(v) for r, v in monitor.states.items()}
         for n in nodes:
             n.close()
-        if executor is not None:
-            executor.shutdown()
+        release_executor(executor)
+        executor = None
         for n in nodes + ([monitor.node] if monitor is not None else []):
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)

@@ -639,7 +639,7 @@ def release_executor(executor) -> None:
     """Let go of an executor before its nodes are destroyed (rclpy.spin's order): it removes
     every node and shuts down. Left to the garbage collector, an EventsExecutor's destructor ran
     after the nodes' entities were gone and could deadlock in an event handler's ``__exit__``
-    (seen in 1 of ~25 by-hand runs: a node logged "exiting" and never left)."""
+    (2 of 30 by-hand runs: a node logged "exiting" and never left; 0 of 90 since)."""
     if executor is None:
         return
     for node in list(executor.get_nodes()):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import sys
@@ -129,11 +130,19 @@ def test_killed_node(tmp_path, monkeypatch, capsys, mode, role):
         capsys.readouterr()
         # the file ends ~1 s into the run, inside the transient from x0: whether tracking is
         # judged there depends on how far past t = 1 s the kill landed (a CI run reached
-        # 1.27 s and exited 5). Settling beyond the end leaves it not judged: what is tested
-        # is that a truncated file is read and said so, with the bounded verdict's status
-        assert main(["analyze", str(c.out), "--quiet", "--tracking-settle", str(RUN)]) == 0
+        # 1.27 s and exited 5), and the growth rule of the bounded verdict compares the last
+        # quarter of that first second with the rest (a quiet-machine run whose plant missed
+        # 39 % of its first ticks read "growing": exit 3). Settling beyond the end leaves
+        # tracking not judged: what is tested is that a truncated file is read and said so,
+        # with the status of the verdict it prints
+        status = main(["analyze", str(c.out), "--quiet", "--tracking-settle", str(RUN)])
         cap = capsys.readouterr()
         assert "TRUNCATED at byte" in cap.out and "truncated" in cap.err
+        bounded = re.search(r"^  bounded +: (yes|NO)", cap.out, re.M)
+        assert bounded and (bounded[1] == "yes") == r["bounded"], cap.out
+        assert status == (0 if r["bounded"] else 3), (status, cap.out)
+        assert re.search(r"^  tracks +: (not judged|NO \(the run is not bounded\))", cap.out,
+                         re.M), cap.out
         return
     # any other node: the recorder finalized the file on the launcher's SIGINT
     assert not rec.truncated, rec.truncation

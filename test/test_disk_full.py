@@ -18,7 +18,6 @@ import re
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 from mcap.writer import MCAP0_MAGIC
@@ -255,35 +254,25 @@ def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
                 return
             filled["size_before"] = out.stat().st_size
             filled["bytes"] = _fill(tiny_disk)
-            filled["at"] = time.monotonic()
+            filled["at_sample"] = res.latest_stamp
         threading.Thread(target=fill, daemon=True).start()
 
-    class Stream:                                  # the launcher's output, time-stamped
-        def write(self, text):
-            if "write failed" in text:
-                filled.setdefault("reported", time.monotonic())
-            sys.stderr.write(text)
-
-        def flush(self):
-            sys.stderr.flush()
-
     res = launch_stack(CONFIG, out=out, duration=RUN, real_time_factor=1.0, summary=False,
-                       on_running=on_running, log_dir=tmp_path / "logs", stream=Stream(),
+                       on_running=on_running, log_dir=tmp_path / "logs", stream=sys.stderr,
                        follow_state=True,
                        startup_timeout=30.0, timeout=120.0)
     for pid in res.pids.values():                  # nothing left running
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
-    assert "at" in filled, f"the disk was never filled: {res.message}"
+    assert "bytes" in filled, f"the disk was never filled: {res.message}"
     assert res.status == WRITE_FAILED == 4, res.message
     m = MESSAGE.search(res.message)
     assert m, res.message
     assert m["path"] == str(out) and m["why"] == ENOSPC_TEXT
     # the run stopped because the disk filled, long before its end: in run time (the sample
     # the plant had reached), which a stalled machine cannot stretch as it stretches seconds
-    stopped_after = time.monotonic() - filled["at"]
     assert res.latest_stamp is not None and res.latest_stamp < RUN - 1.0, (res.latest_stamp,
-                                                                           stopped_after)
+                                                                           filled)
     t_fail, t_kept, lost = float(m["t"]), float(m["t_kept"]), int(m["lost"])
     assert lost > 0 and 0.2 < t_kept <= t_fail < RUN / 2
     r = analyze_file(out)
@@ -306,5 +295,5 @@ def test_disk_fills_during_a_run(tiny_disk, tmp_path, monkeypatch, capsys):
         print(f"\n  disk full: filler {filled['bytes'] / 1e6:.1f} MB at file size "
               f"{filled['size_before'] / 1e6:.2f} MB; write failed at t = {t_fail} s, kept up to "
               f"t = {r['t_end']:.3f} s ({rec.message_count} messages, {m['how']}), {lost} lost; "
-              f"reported {filled['reported'] - filled['at']:.2f} s and every process stopped "
-              f"{stopped_after:.2f} s after the fill; launcher {res.wall_time:.1f} s")
+              f"filled at t = {filled['at_sample']:.3f} s, every process stopped by "
+              f"t = {res.latest_stamp:.3f} s (run time)")
